@@ -1,0 +1,42 @@
+// Every schema of the grt operator library, in one place.
+//
+// Kernels are registered per backend in csrc/cpu/<op>.cpp
+// (TORCH_LIBRARY_IMPL(grt, CPU, m)) and csrc/cuda/<op>.cu
+// (TORCH_LIBRARY_IMPL(grt, CUDA, m)); fake kernels and autograd live in
+// src/grt/ops/<op>.py.  Call through torch.ops.grt.<name> (or grt.ops).
+//
+// Conventions (DESIGN.md §1): packed clouds, `offset` = (B,) int32/int64
+// cumulative END index of each cloud, no leading zero, offset[-1] == N.
+
+#include <Python.h>
+#include <torch/library.h>
+
+TORCH_LIBRARY(grt, m) {
+  // Farthest point sampling.
+  //   points (N, D) float, offset (B,), new_offset (B,) same dtype as offset,
+  //   num_samples = new_offset[-1] (an argument so no kernel reads it back).
+  //   -> idx (num_samples,) int64, global rows of `points`.
+  m.def("fps(Tensor points, Tensor offset, Tensor new_offset, SymInt num_samples) -> Tensor");
+
+  // k nearest neighbours within each cloud.
+  //   query (M, D), query_offset (B,), ref (N, D), ref_offset (B,), k >= 1
+  //   -> idx (M, k) int64 (global rows of `ref`, -1 padding),
+  //      dist2 (M, k) squared distance, dtype of query (+inf padding),
+  //      ascending, ties to the lower index.
+  m.def("knn(Tensor query, Tensor query_offset, Tensor ref, Tensor ref_offset, int k) -> (Tensor, Tensor)");
+
+  // Fused Gaussian / softmax vector attention (DESIGN.md §2).
+  //   q (N, C), k (M, C), v (M, C), pe (N, K, C), idx (N, K) int64 (-1 = none)
+  //   mode: "gaussian" | "softmax"  -> out (N, C)
+  m.def(
+      "gaussian_vector_attention(Tensor q, Tensor k, Tensor v, Tensor pe, Tensor idx, str mode, "
+      "bool pe_in_value) -> Tensor");
+  //   -> (grad_q (N, C), grad_k (M, C), grad_v (M, C), grad_pe (N, K, C))
+  m.def(
+      "gaussian_vector_attention_backward(Tensor grad_out, Tensor q, Tensor k, Tensor v, Tensor pe, "
+      "Tensor idx, str mode, bool pe_in_value, bool deterministic) -> (Tensor, Tensor, Tensor, Tensor)");
+}
+
+// `import grt._C` loads this library and with it the registrations above.
+static struct PyModuleDef grt_module = {PyModuleDef_HEAD_INIT, "_C", "grt operator library", -1, nullptr};
+PyMODINIT_FUNC PyInit__C(void) { return PyModule_Create(&grt_module); }

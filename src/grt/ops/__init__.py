@@ -1,0 +1,24 @@
+"""Fused point-cloud operators of grt, over ``torch.ops.grt.*``.
+
+Every function validates its inputs at the boundary (naming the culprit),
+dispatches to the CPU or CUDA kernel, has a fake kernel for ``torch.compile``
+and autograd where differentiable, and a pure-PyTorch twin in
+:mod:`grt.ops.reference` (selected for all ops by :func:`use_reference`).
+"""
+
+from . import _extension  # noqa: F401  (must come first: loads the kernels)
+from ._state import reference_enabled, use_reference
+from .fps import fps, sample_offsets
+from .knn import knn
+from .attention import gaussian_vector_attention
+from . import reference
+
+__all__ = [
+    "fps",
+    "sample_offsets",
+    "knn",
+    "gaussian_vector_attention",
+    "use_reference",
+    "reference_enabled",
+    "reference",
+]
