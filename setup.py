@@ -11,6 +11,7 @@
 
 import glob
 import os
+import shutil
 
 from setuptools import setup
 
@@ -51,7 +52,20 @@ def extensions():
     return [CppExtension(sources=sources, extra_compile_args={"cxx": cxx}, **kwargs)]
 
 
+class AtomicBuildExtension(BuildExtension):
+    """Replaces an in-place ``.so`` by rename, so a process that has the old one
+    loaded keeps running while a rebuild lands."""
+
+    def copy_file(self, infile, outfile, *args, **kwargs):
+        if str(outfile).endswith(".so"):
+            tmp = f"{outfile}.tmp{os.getpid()}"
+            shutil.copyfile(infile, tmp)
+            os.replace(tmp, outfile)
+            return outfile, 1
+        return super().copy_file(infile, outfile, *args, **kwargs)
+
+
 setup(
     ext_modules=extensions(),
-    cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
+    cmdclass={"build_ext": AtomicBuildExtension.with_options(use_ninja=True)},
 )

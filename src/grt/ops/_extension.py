@@ -1,5 +1,7 @@
 """Loads the compiled library ``grt._C`` (its import registers torch.ops.grt.*)."""
 
+import torch  # noqa: F401  (libc10/libtorch must be loaded before grt._C)
+
 try:
     from grt import _C  # noqa: F401
 except ImportError as exc:  # pragma: no cover - only without a build
@@ -9,16 +11,10 @@ except ImportError as exc:  # pragma: no cover - only without a build
         "(or `python setup.py build_ext --inplace`) against the installed torch."
     ) from exc
 
-HAS_CUDA_KERNELS = hasattr(__import__("torch"), "cuda")  # refined below
+
+def has_kernel(op: str, dispatch_key: str) -> bool:
+    """Whether ``torch.ops.grt.<op>`` has a kernel for ``dispatch_key`` ("CPU", "CUDA")."""
+    return torch._C._dispatch_has_kernel_for_dispatch_key(f"grt::{op}", dispatch_key)
 
 
-def _has_cuda_kernels() -> bool:
-    import torch
-
-    try:
-        return torch._C._dispatch_has_kernel_for_dispatch_key("grt::knn", "CUDA")
-    except Exception:  # pragma: no cover
-        return False
-
-
-HAS_CUDA_KERNELS = _has_cuda_kernels()
+HAS_CUDA_KERNELS = has_kernel("fps", "CUDA") if hasattr(torch.ops.grt, "fps") else False
