@@ -1,0 +1,122 @@
+"""Shared helpers of the grt benchmark scripts.
+
+Every benchmark warms up, synchronises, takes the median of many repetitions
+and prints the device that produced each number.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from typing import Callable, Iterable, Sequence
+
+import torch
+
+_L2_FLUSH: dict[torch.device, torch.Tensor] = {}
+
+
+def device_name(device: torch.device | str) -> str:
+    """Human-readable name of ``device`` (the GPU's name, or the CPU and thread count)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU {platform.processor() or platform.machine()} ({torch.get_num_threads()} threads)"
+
+
+def median(xs: Iterable[float]) -> float:
+    return statistics.median(list(xs))
+
+
+def _flush_l2(device: torch.device) -> None:
+    # Writing a buffer larger than the L2 cache (50-60 MB on Hopper) evicts
+    # whatever the previous repetition left there.
+    buf = _L2_FLUSH.get(device)
+    if buf is None:
+        buf = _L2_FLUSH[device] = torch.empty(256 * 1024 * 1024 // 4, dtype=torch.float32, device=device)
+    buf.zero_()
+
+
+def time_cuda(fn: Callable[[], object], warmup: int = 5, reps: int = 30, flush_l2: bool = True) -> list[float]:
+    """Milliseconds of each of ``reps`` calls of ``fn`` on the current CUDA stream (CUDA events)."""
+    device = torch.device("cuda", torch.cuda.current_device())
+    for _ in range(warmup):
+        fn()
+    torch.cuda.synchronize()
+    times = []
+    for _ in range(reps):
+        if flush_l2:
+            _flush_l2(device)
+        start = torch.cuda.Event(enable_timing=True)
+        end = torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        times.append(start.elapsed_time(end))
+    return times
+
+
+def time_cpu(fn: Callable[[], object], warmup: int = 2, reps: int = 10) -> list[float]:
+    """Milliseconds of each of ``reps`` calls of ``fn`` (wall clock)."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def time_fn(fn: Callable[[], object], device: torch.device | str, warmup: int = 3, reps: int = 20, flush_l2: bool = True) -> float:
+    """Median milliseconds of ``fn`` on ``device`` (CUDA events on a GPU, wall clock on the CPU)."""
+    if torch.device(device).type == "cuda":
+        return median(time_cuda(fn, warmup, reps, flush_l2))
+    return median(time_cpu(fn, warmup, reps))
+
+
+def copy_bandwidth(device: torch.device | str, nbytes: int = 1 << 30) -> float:
+    """Measured device-to-device copy bandwidth in bytes/s, counting bytes read plus written."""
+    device = torch.device(device)
+    src = torch.empty(nbytes // 4, dtype=torch.float32, device=device).fill_(1.0)
+    dst = torch.empty_like(src)
+    ms = time_fn(lambda: dst.copy_(src), device, warmup=3, reps=10, flush_l2=False)
+    return 2 * nbytes / (ms * 1e-3)
+
+
+def peak_memory(fn: Callable[[], object], device: torch.device | str) -> int:
+    """Peak bytes allocated by ``fn`` on a CUDA device above what was allocated before it
+    (0 on the CPU, where torch keeps no allocator statistics)."""
+    device = torch.device(device)
+    if device.type != "cuda":
+        return 0
+    torch.cuda.synchronize(device)
+    base = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    fn()
+    torch.cuda.synchronize(device)
+    return torch.cuda.max_memory_allocated(device) - base
+
+
+def print_table(rows: Sequence[dict], columns: Sequence[str]) -> None:
+    """Prints ``rows`` (dicts) as an aligned text table with the given columns."""
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+
+    cells = [[fmt(r.get(c, "")) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c) for i, c in enumerate(columns)]
+    print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
+    for row in cells:
+        print("  ".join(v.rjust(w) for v, w in zip(row, widths)))
+
+
+def write_json(path: str, rows: Sequence[dict], meta: dict | None = None) -> None:
+    """Writes ``{"meta": meta, "rows": rows}`` to ``path``."""
+    meta = dict(meta or {})
+    meta.setdefault("torch", torch.__version__)
+    with open(path, "w") as f:
+        json.dump({"meta": meta, "rows": list(rows)}, f, indent=1)
