@@ -27,14 +27,19 @@ TORCH_LIBRARY(grt, m) {
 
   // Fused Gaussian / softmax vector attention (DESIGN.md §2).
   //   q (N, C), k (M, C), v (M, C), pe (N, K, C), idx (N, K) int64 (-1 = none)
-  //   mode: "gaussian" | "softmax"  -> out (N, C)
+  //   mode: "gaussian" | "softmax"
+  //   -> (out (N, C), lse): lse = per-(n, c) log-sum-exp of z over the valid
+  //      neighbours (softmax; (N, C), float32, float64 for float64 inputs) or
+  //      an empty (0,) tensor (gaussian); saved for the backward.
   m.def(
       "gaussian_vector_attention(Tensor q, Tensor k, Tensor v, Tensor pe, Tensor idx, str mode, "
-      "bool pe_in_value) -> Tensor");
+      "bool pe_in_value) -> (Tensor, Tensor)");
+  //   out, lse: the forward's outputs (read in softmax mode only)
   //   -> (grad_q (N, C), grad_k (M, C), grad_v (M, C), grad_pe (N, K, C))
   m.def(
       "gaussian_vector_attention_backward(Tensor grad_out, Tensor q, Tensor k, Tensor v, Tensor pe, "
-      "Tensor idx, str mode, bool pe_in_value, bool deterministic) -> (Tensor, Tensor, Tensor, Tensor)");
+      "Tensor idx, Tensor out, Tensor lse, str mode, bool pe_in_value, bool deterministic) "
+      "-> (Tensor, Tensor, Tensor, Tensor)");
 }
 
 // `import grt._C` loads this library and with it the registrations above.

@@ -1,0 +1,322 @@
+// CPU kernels of the fused Gaussian / softmax vector attention (DESIGN.md §2).
+//
+//   z[n,j,c] = q[n,c] - k[idx[n,j],c] + pe[n,j,c]
+//   gaussian: a = exp(-z^2/2);   softmax: a = softmax_j(z)  (valid j only)
+//   out[n,c] = sum_j a[n,j,c] * (v[idx[n,j],c] + (pe_in_value ? pe[n,j,c] : 0))
+//
+// Forward: at::parallel_for over query rows; per row a C-long accumulator and
+// an inner loop over the channels (contiguous, vectorisable).
+// Backward, in two passes, both without write conflicts (hence deterministic
+// for any thread count, and no atomics):
+//   1. over query rows: grad_q[n] and grad_pe[n, j] (row-local);
+//   2. over key rows, through a reverse-neighbour CSR (key m -> the (n, j)
+//      that reference it, in increasing n*K+j): grad_k[m] and grad_v[m],
+//      recomputing the weight of each pair on the fly.
+// Neither a nor k[idx]/v[idx] is ever stored as an (N, K, C) tensor.
+
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <type_traits>
+#include <vector>
+
+namespace grt {
+namespace {
+
+// |z| beyond this gives a == 0 in float and double alike (exp(-z^2/2)
+// underflows from |z| ~ 39); clamping keeps z^2 and z * a finite for any
+// finite input.
+constexpr double kZClamp = 1.0e4;
+
+template <typename T>
+inline T clampz(T z) {
+  return std::min<T>(std::max<T>(z, T(-kZClamp)), T(kZClamp));
+}
+
+inline bool valid_index(int64_t m, int64_t M) { return m >= 0 && m < M; }
+
+// ----------------------------------------------------------------- forward
+
+template <typename T, bool SOFTMAX, bool PIV>
+void forward_rows(const T* __restrict q, const T* __restrict k, const T* __restrict v, const T* __restrict pe,
+                  const int64_t* __restrict idx, T* __restrict out, T* __restrict lse, int64_t N, int64_t M,
+                  int64_t K, int64_t C) {
+  const int64_t grain = std::max<int64_t>(1, 4096 / std::max<int64_t>(1, K * C));
+  at::parallel_for(0, N, grain, [&](int64_t begin, int64_t end) {
+    std::vector<T> acc_buf(C), mx_buf(C), s_buf(C);
+    T* __restrict acc = acc_buf.data();
+    T* __restrict mx = mx_buf.data();
+    T* __restrict s = s_buf.data();
+    for (int64_t n = begin; n < end; ++n) {
+      const T* __restrict qn = q + n * C;
+      const int64_t* __restrict in = idx + n * K;
+      std::fill(acc, acc + C, T(0));
+      bool any = false;
+      if (SOFTMAX) {
+        std::fill(mx, mx + C, -std::numeric_limits<T>::infinity());
+        std::fill(s, s + C, T(0));
+        for (int64_t j = 0; j < K; ++j) {  // pass 1: per-channel max of z
+          const int64_t m = in[j];
+          if (!valid_index(m, M)) continue;
+          any = true;
+          const T* __restrict km = k + m * C;
+          const T* __restrict pj = pe + (n * K + j) * C;
+          for (int64_t c = 0; c < C; ++c) mx[c] = std::max(mx[c], qn[c] - km[c] + pj[c]);
+        }
+      }
+      for (int64_t j = 0; j < K; ++j) {
+        const int64_t m = in[j];
+        if (!valid_index(m, M)) continue;
+        any = true;
+        const T* __restrict km = k + m * C;
+        const T* __restrict vm = v + m * C;
+        const T* __restrict pj = pe + (n * K + j) * C;
+        if (SOFTMAX) {
+          for (int64_t c = 0; c < C; ++c) {
+            const T e = std::exp(qn[c] - km[c] + pj[c] - mx[c]);
+            s[c] += e;
+            acc[c] += e * (PIV ? vm[c] + pj[c] : vm[c]);
+          }
+        } else {
+          for (int64_t c = 0; c < C; ++c) {
+            const T z = clampz(qn[c] - km[c] + pj[c]);
+            acc[c] += std::exp(T(-0.5) * z * z) * (PIV ? vm[c] + pj[c] : vm[c]);
+          }
+        }
+      }
+      T* __restrict on = out + n * C;
+      if (SOFTMAX) {
+        T* __restrict ln = lse + n * C;
+        if (any) {
+          for (int64_t c = 0; c < C; ++c) {
+            on[c] = acc[c] / s[c];
+            ln[c] = mx[c] + std::log(s[c]);
+          }
+        } else {
+          for (int64_t c = 0; c < C; ++c) on[c] = ln[c] = T(0);
+        }
+      } else {
+        for (int64_t c = 0; c < C; ++c) on[c] = acc[c];
+      }
+    }
+  });
+}
+
+// ----------------------------------------------------------------- backward
+
+// dz and the value-gradient g*a of one (n, j) pair, channel c.
+template <typename T, bool SOFTMAX, bool PIV>
+inline void pair_grads(T qc, T kc, T vc, T pc, T gc, T oc, T lc, T& dz, T& ga) {
+  const T val = PIV ? vc + pc : vc;
+  if (SOFTMAX) {
+    const T a = std::exp(qc - kc + pc - lc);
+    ga = gc * a;
+    dz = ga * (val - oc);
+  } else {
+    const T z = clampz(qc - kc + pc);
+    const T a = std::exp(T(-0.5) * z * z);
+    ga = gc * a;
+    dz = -z * ga * val;
+  }
+}
+
+template <typename T, bool SOFTMAX, bool PIV>
+void backward_impl(const T* __restrict go, const T* __restrict q, const T* __restrict k, const T* __restrict v,
+                   const T* __restrict pe, const int64_t* __restrict idx, const T* __restrict out,
+                   const T* __restrict lse, T* __restrict gq, T* __restrict gk, T* __restrict gv,
+                   T* __restrict gpe, int64_t N, int64_t M, int64_t K, int64_t C) {
+  const int64_t grain = std::max<int64_t>(1, 4096 / std::max<int64_t>(1, K * C));
+  // pass 1: rows -> grad_q, grad_pe
+  at::parallel_for(0, N, grain, [&](int64_t begin, int64_t end) {
+    std::vector<T> acc_buf(C);
+    T* __restrict acc = acc_buf.data();
+    for (int64_t n = begin; n < end; ++n) {
+      const T* __restrict qn = q + n * C;
+      const T* __restrict gn = go + n * C;
+      const T* __restrict on = SOFTMAX ? out + n * C : nullptr;
+      const T* __restrict ln = SOFTMAX ? lse + n * C : nullptr;
+      const int64_t* __restrict in = idx + n * K;
+      std::fill(acc, acc + C, T(0));
+      for (int64_t j = 0; j < K; ++j) {
+        const int64_t m = in[j];
+        T* __restrict gp = gpe + (n * K + j) * C;
+        if (!valid_index(m, M)) {
+          std::fill(gp, gp + C, T(0));
+          continue;
+        }
+        const T* __restrict km = k + m * C;
+        const T* __restrict vm = v + m * C;
+        const T* __restrict pj = pe + (n * K + j) * C;
+        for (int64_t c = 0; c < C; ++c) {
+          T dz, ga;
+          pair_grads<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),
+                                      SOFTMAX ? ln[c] : T(0), dz, ga);
+          acc[c] += dz;
+          gp[c] = PIV ? dz + ga : dz;
+        }
+      }
+      std::copy(acc, acc + C, gq + n * C);
+    }
+  });
+
+  // reverse-neighbour CSR: key m -> pairs p = n*K + j in increasing order
+  std::vector<int64_t> rowptr(M + 1, 0);
+  const int64_t NK = N * K;
+  for (int64_t p = 0; p < NK; ++p) {
+    const int64_t m = idx[p];
+    if (valid_index(m, M)) ++rowptr[m + 1];
+  }
+  for (int64_t m = 0; m < M; ++m) rowptr[m + 1] += rowptr[m];
+  std::vector<int64_t> pairs(rowptr[M]);
+  {
+    std::vector<int64_t> fill(rowptr.begin(), rowptr.end() - 1);
+    for (int64_t p = 0; p < NK; ++p) {
+      const int64_t m = idx[p];
+      if (valid_index(m, M)) pairs[fill[m]++] = p;
+    }
+  }
+
+  // pass 2: keys -> grad_k, grad_v
+  const int64_t kgrain = std::max<int64_t>(1, 4096 / std::max<int64_t>(1, C * std::max<int64_t>(1, K)));
+  at::parallel_for(0, M, kgrain, [&](int64_t begin, int64_t end) {
+    for (int64_t m = begin; m < end; ++m) {
+      T* __restrict gkm = gk + m * C;
+      T* __restrict gvm = gv + m * C;
+      std::fill(gkm, gkm + C, T(0));
+      std::fill(gvm, gvm + C, T(0));
+      const T* __restrict km = k + m * C;
+      const T* __restrict vm = v + m * C;
+      for (int64_t r = rowptr[m]; r < rowptr[m + 1]; ++r) {
+        const int64_t p = pairs[r];
+        const int64_t n = p / K;
+        const T* __restrict qn = q + n * C;
+        const T* __restrict gn = go + n * C;
+        const T* __restrict on = SOFTMAX ? out + n * C : nullptr;
+        const T* __restrict ln = SOFTMAX ? lse + n * C : nullptr;
+        const T* __restrict pj = pe + p * C;
+        for (int64_t c = 0; c < C; ++c) {
+          T dz, ga;
+          pair_grads<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),
+                                      SOFTMAX ? ln[c] : T(0), dz, ga);
+          gkm[c] -= dz;
+          gvm[c] += ga;
+        }
+      }
+    }
+  });
+}
+
+// ----------------------------------------------------------------- op entry points
+
+// Calls f(integral_constant<bool, a>, integral_constant<bool, b>).
+template <typename F>
+void with_flags(bool a, bool b, F&& f) {
+  using T = std::true_type;
+  using N = std::false_type;
+  if (a) {
+    if (b) f(T{}, T{}); else f(T{}, N{});
+  } else {
+    if (b) f(N{}, T{}); else f(N{}, N{});
+  }
+}
+
+void check_common(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& pe,
+                  const at::Tensor& idx, c10::string_view mode) {
+  TORCH_CHECK(mode == "gaussian" || mode == "softmax",
+              "gaussian_vector_attention: mode must be 'gaussian' or 'softmax', got '", std::string(mode), "'");
+  TORCH_CHECK(q.dim() == 2, "gaussian_vector_attention: q must be (N, C)");
+  TORCH_CHECK(k.dim() == 2 && k.size(1) == q.size(1), "gaussian_vector_attention: k must be (M, C)");
+  TORCH_CHECK(v.sizes() == k.sizes(), "gaussian_vector_attention: v must have the shape of k");
+  TORCH_CHECK(idx.dim() == 2 && idx.size(0) == q.size(0), "gaussian_vector_attention: idx must be (N, K)");
+  TORCH_CHECK(pe.dim() == 3 && pe.size(0) == q.size(0) && pe.size(1) == idx.size(1) && pe.size(2) == q.size(1),
+              "gaussian_vector_attention: pe must be (N, K, C)");
+  TORCH_CHECK(idx.scalar_type() == at::kLong, "gaussian_vector_attention: idx must be int64");
+  TORCH_CHECK(k.scalar_type() == q.scalar_type() && v.scalar_type() == q.scalar_type() &&
+                  pe.scalar_type() == q.scalar_type(),
+              "gaussian_vector_attention: q, k, v, pe must share one dtype");
+  TORCH_CHECK(q.scalar_type() == at::kFloat || q.scalar_type() == at::kDouble,
+              "gaussian_vector_attention (CPU): dtype must be float32 or float64, got ", q.scalar_type());
+}
+
+std::tuple<at::Tensor, at::Tensor> gva_forward_cpu(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_,
+                                                   const at::Tensor& pe_, const at::Tensor& idx_,
+                                                   c10::string_view mode, bool pe_in_value) {
+  check_common(q_, k_, v_, pe_, idx_, mode);
+  const bool softmax = mode == "softmax";
+  auto q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous(), pe = pe_.contiguous(),
+       idx = idx_.contiguous();
+  const int64_t N = q.size(0), C = q.size(1), M = k.size(0), K = idx.size(1);
+  auto out = at::empty({N, C}, q.options());
+  auto lse = softmax ? at::empty({N, C}, q.options()) : at::empty({0}, q.options());
+  if (N == 0 || C == 0) return {out, lse};
+  AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "gva_forward_cpu", [&] {
+    const auto* qp = q.data_ptr<scalar_t>();
+    const auto* kp = k.data_ptr<scalar_t>();
+    const auto* vp = v.data_ptr<scalar_t>();
+    const auto* pp = pe.data_ptr<scalar_t>();
+    const auto* ip = idx.data_ptr<int64_t>();
+    auto* op = out.data_ptr<scalar_t>();
+    auto* lp = softmax ? lse.data_ptr<scalar_t>() : nullptr;
+    with_flags(softmax, pe_in_value, [&](auto sm, auto pv) {
+      forward_rows<scalar_t, decltype(sm)::value, decltype(pv)::value>(qp, kp, vp, pp, ip, op, lp, N, M, K, C);
+    });
+  });
+  return {out, lse};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> gva_backward_cpu(
+    const at::Tensor& go_, const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& pe_,
+    const at::Tensor& idx_, const at::Tensor& out_, const at::Tensor& lse_, c10::string_view mode, bool pe_in_value,
+    bool /*deterministic: the CPU backward always is*/) {
+  check_common(q_, k_, v_, pe_, idx_, mode);
+  const bool softmax = mode == "softmax";
+  TORCH_CHECK(go_.sizes() == q_.sizes() && go_.scalar_type() == q_.scalar_type(),
+              "gaussian_vector_attention_backward: grad_out must be (N, C) in the dtype of q");
+  if (softmax) {
+    TORCH_CHECK(out_.sizes() == q_.sizes() && lse_.sizes() == q_.sizes() && out_.scalar_type() == q_.scalar_type() &&
+                    lse_.scalar_type() == q_.scalar_type(),
+                "gaussian_vector_attention_backward: softmax mode needs the forward's out and lse, (N, C)");
+  }
+  auto go = go_.contiguous(), q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous(),
+       pe = pe_.contiguous(), idx = idx_.contiguous();
+  at::Tensor out = softmax ? out_.contiguous() : out_, lse = softmax ? lse_.contiguous() : lse_;
+  const int64_t N = q.size(0), C = q.size(1), M = k.size(0), K = idx.size(1);
+  auto gq = at::empty_like(q), gpe = at::empty_like(pe);
+  auto gk = at::zeros_like(k), gv = at::zeros_like(v);
+  if (N == 0 || C == 0) {
+    gq.zero_();
+    gpe.zero_();
+    return {gq, gk, gv, gpe};
+  }
+  AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "gva_backward_cpu", [&] {
+    const auto* gop = go.data_ptr<scalar_t>();
+    const auto* qp = q.data_ptr<scalar_t>();
+    const auto* kp = k.data_ptr<scalar_t>();
+    const auto* vp = v.data_ptr<scalar_t>();
+    const auto* pp = pe.data_ptr<scalar_t>();
+    const auto* ip = idx.data_ptr<int64_t>();
+    const scalar_t* op = softmax ? out.data_ptr<scalar_t>() : nullptr;
+    const scalar_t* lp = softmax ? lse.data_ptr<scalar_t>() : nullptr;
+    auto* gqp = gq.data_ptr<scalar_t>();
+    auto* gkp = gk.data_ptr<scalar_t>();
+    auto* gvp = gv.data_ptr<scalar_t>();
+    auto* gpp = gpe.data_ptr<scalar_t>();
+    with_flags(softmax, pe_in_value, [&](auto sm, auto pv) {
+      backward_impl<scalar_t, decltype(sm)::value, decltype(pv)::value>(gop, qp, kp, vp, pp, ip, op, lp, gqp, gkp,
+                                                                        gvp, gpp, N, M, K, C);
+    });
+  });
+  return {gq, gk, gv, gpe};
+}
+
+}  // namespace
+}  // namespace grt
+
+TORCH_LIBRARY_IMPL(grt, CPU, m) {
+  m.impl("gaussian_vector_attention", &grt::gva_forward_cpu);
+  m.impl("gaussian_vector_attention_backward", &grt::gva_backward_cpu);
+}

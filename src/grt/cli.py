@@ -1,0 +1,385 @@
+"""The ``grt`` command line (also ``python -m grt``).
+
+Subcommands::
+
+    grt demo    [--out DIR]                       synthetic data -> train -> eval -> plots (CPU, minutes)
+    grt synth   --out DIR [...]                   write a synthetic RadarScenes-format data set
+    grt train   --data DIR --out RUN [...]        train (single process, or DDP under torchrun)
+    grt eval    --data DIR --checkpoint CKPT      Table-I metrics, metrics.json, confusion-matrix PNG
+    grt predict --data DIR --checkpoint CKPT --out DIR   viewer prediction JSON + BEV PNGs
+
+Multi-GPU: ``torchrun --standalone --nproc_per_node=G -m grt train --data DIR --out RUN``.
+
+User errors (bad ``--data``, missing/corrupt/mismatched checkpoint, bad option
+values) print one line ``grt <command>: error: ...`` and exit with status 2;
+set ``GRT_DEBUG=1`` to see the traceback instead.  Ctrl-C during training
+saves ``last.pt`` and exits with status 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import List, Optional
+
+__all__ = ["main", "build_parser"]
+
+_TRAIN_DEFAULTS = None
+
+
+def _defaults():
+    from .train import TrainConfig
+
+    return TrainConfig()
+
+
+def _int_list(text: str):
+    try:
+        vals = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not vals or any(v <= 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return vals
+
+
+def _features(text: str):
+    names = tuple(s.strip() for s in text.split(","))
+    allowed = ("x", "y", "v", "rcs")
+    if not names or any(n not in allowed for n in names) or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"expected distinct names from x,y,v,rcs, got {text!r}")
+    return names
+
+
+def _add_model_args(p: argparse.ArgumentParser, d) -> None:
+    g = p.add_argument_group("model (Table II switches)")
+    g.add_argument("--no-ads", dest="ads", action="store_false",
+                   help="replace attentive downsampling by kNN max pooling (default: ADS on)")
+    g.add_argument("--no-aus", dest="aus", action="store_false",
+                   help="replace attentive upsampling by inverse-distance interpolation (default: AUS on)")
+    g.add_argument("--attention", choices=("gaussian", "softmax"), default=d.attention,
+                   help="attention of the transformer layers: the paper's Gaussian, or softmax (default: %(default)s)")
+    g.add_argument("--widths", type=_int_list, default=",".join(map(str, d.widths)),
+                   help="channel widths of the stem and the 4 encoder stages (default: %(default)s)")
+    g.add_argument("--num-neighbors", type=int, default=d.num_neighbors,
+                   help="kNN size of the Gaussian transformer layers (default: %(default)s)")
+    p.set_defaults(ads=d.ads, aus=d.aus)
+
+
+def _add_train_args(p: argparse.ArgumentParser) -> None:
+    d = _defaults()
+    p.add_argument("--data", required=True, help="RadarScenes root (the folder holding data/sequences.json)")
+    p.add_argument("--out", default=d.out, help="run directory for checkpoints and logs (default: %(default)s)")
+    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs (default: %(default)s)")
+    p.add_argument("--batch-size", type=int, default=d.batch_size,
+                   help="clouds per optimiser step, over all processes (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=d.lr, help="initial SGD learning rate (default: %(default)s)")
+    p.add_argument("--momentum", type=float, default=d.momentum, help="SGD momentum (default: %(default)s)")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay,
+                   help="SGD weight decay of the weight matrices, not biases/norms; the paper gives none, "
+                        "Point Transformer uses 1e-4 (default: %(default)s)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device,
+                   help="auto = CUDA if available, else CPU (default: %(default)s)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt, exactly")
+    p.add_argument("--overwrite", action="store_true", help="start over even if --out already holds a run")
+    p.add_argument("--amp", action="store_true", help="mixed precision on CUDA (autocast; see --amp-dtype)")
+    p.add_argument("--amp-dtype", choices=("bf16", "fp16"), default=d.amp_dtype,
+                   help="autocast dtype for --amp; fp16 adds a gradient scaler (default: %(default)s)")
+    p.add_argument("--compile", action="store_true", help="wrap the model in torch.compile")
+    p.add_argument("--workers", type=int, default=d.workers, help="DataLoader worker processes (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="random seed of init, data order and augmentation (default: %(default)s)")
+    p.add_argument("--features", type=_features, default=",".join(d.features),
+                   help="input features, a subset of x,y,v,rcs as in Table III (default: %(default)s)")
+    p.add_argument("--no-augment", dest="augment", action="store_false",
+                   help="disable training augmentation (scaling, rotation, jitter, instance augmentation)")
+    p.add_argument("--val-split", default=d.val_split, help="split validated on after epochs (default: %(default)s)")
+    p.add_argument("--val-every", type=int, default=d.val_every, help="validate every N epochs, and after the last (default: %(default)s)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="stop after this many optimiser steps in all (saves a resumable last.pt; the LR schedule still spans --epochs)")
+    p.add_argument("--limit-train", type=int, default=None, help="use only N training clouds, evenly spread (default: all)")
+    p.add_argument("--limit-val", type=int, default=None, help="validate on only N clouds, evenly spread (default: all)")
+    p.add_argument("--normalizer-items", type=int, default=d.normalizer_items,
+                   help="clouds used to fit the feature normaliser (default: %(default)s)")
+    p.add_argument("--cache-dir", default=None, help="cache folder for the data reader (default: none)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm progress bars")
+    _add_model_args(p, d)
+
+
+def _add_eval_args(p: argparse.ArgumentParser, out_required: bool = False) -> None:
+    p.add_argument("--data", required=True, help="RadarScenes root (the folder holding data/sequences.json)")
+    p.add_argument("--checkpoint", required=True, help="checkpoint written by grt train (best.pt or last.pt)")
+    p.add_argument("--split", default="test" if not out_required else "val",
+                   help="split to run on: train, val, test or all (default: %(default)s)")
+    p.add_argument("--out", required=out_required, default=None,
+                   help="output folder" + ("" if out_required else " (default: <checkpoint dir>/eval_<split>)"))
+    p.add_argument("--batch-size", type=int, default=16, help="clouds per forward pass (default: %(default)s)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="(default: %(default)s)")
+    p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes (default: %(default)s)")
+    p.add_argument("--limit", type=int, default=None, help="only N clouds of the split, evenly spread (default: all)")
+    p.add_argument("--cache-dir", default=None, help="cache folder for the data reader (default: none)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="grt",
+        description="Gaussian Radar Transformer: semantic segmentation of moving objects in radar point clouds.",
+        epilog="multi-GPU: torchrun --standalone --nproc_per_node=G -m grt train --data DIR --out RUN",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("train", help="train a model", description="Train GRT (DESIGN.md §5 recipe).")
+    _add_train_args(p)
+
+    p = sub.add_parser("eval", help="metrics of a checkpoint on a split (Table I layout)",
+                       description="Evaluate over all points of a split: per-class IoU/F1, mIoU, macro F1, "
+                                   "confusion matrix; writes metrics.json and confusion_matrix.png.")
+    _add_eval_args(p)
+
+    p = sub.add_parser("predict", help="viewer prediction JSON and BEV plots of a checkpoint",
+                       description="Per-detection predictions in the RadarScenes viewer format, plus "
+                                   "bird's-eye-view PNGs (ground truth beside prediction).")
+    _add_eval_args(p, out_required=True)
+    p.add_argument("--num-plots", type=int, default=6, help="number of BEV PNGs to draw (default: %(default)s)")
+
+    p = sub.add_parser("demo", help="synthetic data -> train -> eval -> plots, in minutes on a CPU",
+                       description="Generate a small synthetic set, train a small GRT briefly, evaluate it "
+                                   "against the majority-class baseline and plot predictions.")
+    p.add_argument("--out", default="grt-demo", help="output folder (default: %(default)s)")
+    p.add_argument("--sequences", type=int, default=12, help="synthetic sequences to generate (default: %(default)s)")
+    p.add_argument("--epochs", type=int, default=6, help="training epochs (default: %(default)s)")
+    p.add_argument("--batch-size", type=int, default=8, help="clouds per step (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=0.05, help="initial learning rate (default: %(default)s)")
+    p.add_argument("--widths", type=_int_list, default="16,32,48,64,96",
+                   help="model widths, smaller than the paper's for speed (default: %(default)s)")
+    p.add_argument("--limit-train", type=int, default=None, help="use only N training clouds (default: all)")
+    p.add_argument("--limit-val", type=int, default=None, help="validate on only N clouds (default: all)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="(default: %(default)s)")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of data generation and training (default: %(default)s)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm progress bars")
+
+    p = sub.add_parser("synth", help="write a synthetic RadarScenes-format data set",
+                       description="Generate synthetic sequences in the RadarScenes file layout.")
+    try:
+        from .data import synthetic
+
+        synthetic.add_arguments(p)
+    except ImportError as exc:  # data package not importable: keep the rest of the CLI usable
+        p.set_defaults(_synth_error=str(exc))
+    return parser
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def _train_config_from_args(args):
+    from .train import TrainConfig
+
+    fields = TrainConfig.__dataclass_fields__
+    kw = {k: getattr(args, k) for k in fields if hasattr(args, k)}
+    return TrainConfig(**kw)
+
+
+def cmd_train(args) -> int:
+    from .train import check_data_root, train
+
+    check_data_root(args.data)
+    res = train(_train_config_from_args(args))
+    if res.stop_reason == "ctrl-c":
+        return 130
+    from . import distributed as gdist
+
+    if gdist.is_main():
+        best = f"{100 * res.best_miou:.1f}" if res.best_miou >= 0 else "n/a"
+        print(f"[grt] done: {res.epochs_done} epochs, {res.global_step} steps, best val mIoU {best}; "
+              f"checkpoints in {res.out}")
+    return 0
+
+
+def _open_eval_data(args, features):
+    from .train import open_split
+
+    return open_split(args.data, args.split, features, args.cache_dir, args.limit)
+
+
+def cmd_eval(args) -> int:
+    from . import distributed as gdist
+    from .data import IGNORE_INDEX
+    from .evaluate import evaluate_model, format_table, majority_baseline, plot_confusion_matrix, write_metrics
+    from .predict import load_model
+    from .train import check_data_root, make_loader, resolve_device
+
+    check_data_root(args.data)
+    device = resolve_device(args.device)
+    info = gdist.setup(device.type)
+    try:
+        if device.type == "cuda" and info.distributed:
+            import torch
+
+            device = torch.device("cuda", torch.cuda.current_device())
+        model, normalizer, state = load_model(args.checkpoint, device)
+        names = list(state["class_names"])
+        features = state.get("features") or state["train_config"]["features"]
+        ds = _open_eval_data(args, features)
+        loader = make_loader(ds, args.batch_size, shuffle=False, workers=args.workers,
+                             sampler=gdist.ShardSampler(len(ds)))
+        t0 = time.perf_counter()
+        cm = evaluate_model(model, loader, num_classes=len(names), device=device, normalizer=normalizer,
+                            ignore_index=IGNORE_INDEX, progress=gdist.is_main())
+        dt = time.perf_counter() - t0
+        if not gdist.is_main():
+            return 0
+        metrics = cm.compute(names)
+        base = majority_baseline(cm.matrix, names)
+        out = Path(args.out) if args.out else Path(args.checkpoint).resolve().parent / f"eval_{args.split}"
+        metrics.update({"split": args.split, "checkpoint": str(args.checkpoint), "num_clouds": len(ds),
+                        "clouds_per_s": len(ds) / dt if dt > 0 else None,
+                        "majority_baseline": {"miou": base["miou"], "f1": base["f1"]}})
+        write_metrics(metrics, out / "metrics.json")
+        png = plot_confusion_matrix(cm.matrix, names, out / "confusion_matrix.png",
+                                    title=f"{Path(args.checkpoint).name} on {args.split}")
+        print(f"{len(ds)} clouds, {metrics['num_points']} labelled points of split {args.split!r}\n")
+        print(format_table({"GRT (this checkpoint)": metrics, "majority class": base}))
+        print(f"\nwrote {out / 'metrics.json'} and {png}")
+        return 0
+    finally:
+        gdist.cleanup(info)
+
+
+def cmd_predict(args) -> int:
+    from .data import IGNORE_INDEX
+    from .evaluate import format_table
+    from .predict import load_model, predict_split, write_viewer_predictions
+    from .train import check_data_root, make_loader, resolve_device
+
+    check_data_root(args.data)
+    device = resolve_device(args.device)
+    model, normalizer, state = load_model(args.checkpoint, device)
+    names = list(state["class_names"])
+    features = state.get("features") or state["train_config"]["features"]
+    ds = _open_eval_data(args, features)
+    loader = make_loader(ds, args.batch_size, shuffle=False, workers=args.workers)
+    out = Path(args.out)
+    every = max(1, len(ds) // max(1, args.num_plots))
+    preds, cm, pngs = predict_split(model, loader, device=device, normalizer=normalizer, num_classes=len(names),
+                                    ignore_index=IGNORE_INDEX, plot_dir=out / "bev", num_plots=args.num_plots,
+                                    plot_every=every, class_names=names, progress=True)
+    path = write_viewer_predictions(out / f"predictions_{args.split}.json", preds, names)
+    print(format_table({"GRT (this checkpoint)": cm.compute(names)}))
+    print(f"\nwrote {len(preds)} detection predictions to {path}")
+    print(f"wrote {len(pngs)} bird's-eye views to {out / 'bev'}")
+    return 0
+
+
+def cmd_synth(args) -> int:
+    if getattr(args, "_synth_error", None):
+        raise RuntimeError(f"grt.data.synthetic is not available: {args._synth_error}")
+    from .data import synthetic
+
+    res = synthetic.run(args)
+    return int(res) if isinstance(res, int) else 0
+
+
+def cmd_demo(args) -> int:
+    """Synthetic data -> train -> evaluate (vs majority baseline) -> plots."""
+    import torch
+
+    from .data import CLASS_NAMES, IGNORE_INDEX, synthetic
+    from .evaluate import format_table, majority_baseline, plot_confusion_matrix, write_metrics
+    from .predict import predict_split, write_viewer_predictions
+    from .train import TrainConfig, make_loader, open_split, resolve_device, train
+
+    t_start = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_root = out / "synthetic"
+    if (data_root / "data" / "sequences.json").is_file():
+        print(f"[demo] 1/4 reusing synthetic data in {data_root}")
+    else:
+        print(f"[demo] 1/4 generating {args.sequences} synthetic sequences in {data_root} ...", flush=True)
+        synthetic.generate(data_root, sequences=args.sequences, seed=args.seed)
+    t_data = time.perf_counter() - t_start
+
+    print(f"[demo] 2/4 training a small GRT (widths {','.join(map(str, args.widths))}) for {args.epochs} epochs ...",
+          flush=True)
+    cfg = TrainConfig(data=str(data_root), out=str(out / "run"), epochs=args.epochs, batch_size=args.batch_size,
+                      lr=args.lr, device=args.device, workers=args.workers, seed=args.seed, widths=args.widths,
+                      limit_train=args.limit_train, limit_val=args.limit_val, overwrite=True,
+                      progress=args.progress)
+    res = train(cfg)
+    if res.stop_reason == "ctrl-c":
+        return 130
+    t_train = time.perf_counter() - t_start - t_data
+
+    print("[demo] 3/4 evaluating the best checkpoint on the validation split ...", flush=True)
+    from .predict import load_model
+
+    device = resolve_device(args.device)
+    model, normalizer, state = load_model(out / "run" / "best.pt", device)
+    val = open_split(str(data_root), "val", cfg.features, None, args.limit_val)
+    loader = make_loader(val, args.batch_size, shuffle=False, workers=args.workers)
+    every = max(1, len(val) // 4)
+    preds, cm, pngs = predict_split(model, loader, device=device, normalizer=normalizer,
+                                    num_classes=len(CLASS_NAMES), ignore_index=IGNORE_INDEX,
+                                    plot_dir=out / "bev", num_plots=4, plot_every=every,
+                                    class_names=CLASS_NAMES)
+    names = list(CLASS_NAMES)
+    metrics = cm.compute(names)
+    base = majority_baseline(cm.matrix, names)
+    metrics["majority_baseline"] = {"miou": base["miou"], "f1": base["f1"]}
+    write_metrics(metrics, out / "metrics.json")
+    cm_png = plot_confusion_matrix(cm.matrix, names, out / "confusion_matrix.png", title="demo: validation split")
+    pred_json = write_viewer_predictions(out / "predictions_val.json", preds, names)
+
+    print("[demo] 4/4 results on the synthetic validation split\n")
+    print(format_table({"GRT (demo)": metrics, "majority class": base}))
+    total = time.perf_counter() - t_start
+    print(f"\n[demo] val mIoU {100 * metrics['miou']:.1f} vs majority-class baseline {100 * base['miou']:.1f} "
+          f"(F1 {100 * metrics['f1']:.1f} vs {100 * base['f1']:.1f}); "
+          f"{'LEARNED: well above the baseline' if metrics['miou'] > base['miou'] + 0.15 else 'below the expected margin'}")
+    print(f"[demo] time: data {t_data:.0f} s, training {t_train:.0f} s, total {total:.0f} s "
+          f"(torch threads: {torch.get_num_threads()})")
+    print(f"[demo] outputs in {out}/:")
+    print(f"  run/best.pt, run/last.pt   checkpoints     run/log.jsonl   per-epoch log")
+    print(f"  metrics.json               metrics         {cm_png.name:<15} confusion matrix")
+    print(f"  {pred_json.name:<26} viewer predictions")
+    for p in pngs:
+        print(f"  {p.relative_to(out)}")
+    print(f"next: grt eval --data {data_root} --checkpoint {out / 'run' / 'best.pt'} --split val")
+    return 0
+
+
+_COMMANDS = {"train": cmd_train, "eval": cmd_eval, "predict": cmd_predict, "demo": cmd_demo, "synth": cmd_synth}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .checkpoint import CheckpointError
+
+    try:
+        from .train import DataError
+    except ImportError:  # pragma: no cover - broken install
+        DataError = ValueError
+    try:
+        return _COMMANDS[args.command](args)
+    except (DataError, CheckpointError, FileNotFoundError, NotADirectoryError, PermissionError, ValueError,
+            RuntimeError) as exc:
+        if os.environ.get("GRT_DEBUG"):
+            raise
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        hint = "" if isinstance(exc, (DataError, CheckpointError)) else " (GRT_DEBUG=1 shows the traceback)"
+        print(f"grt {args.command}: error: {msg}{hint}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"grt {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,22 @@
+"""RadarScenes data for GRT: reader, synthetic generator, augmentation, batching.
+
+* :class:`RadarScenes` -- the reader (real or synthetic files), one item per
+  GRT input cloud (see :mod:`grt.data.radarscenes` for the cloud-building rule);
+* :func:`collate` / :class:`FeatureNormalizer` -- packed batches and feature scaling;
+* :mod:`grt.data.transforms` -- train-time augmentation (``train_transform``);
+* :mod:`grt.data.synthetic` -- ``generate(out_dir, sequences, seed)``, ``grt synth``;
+* :func:`plot_cloud` -- bird's-eye-view PNG of a cloud.
+"""
+
+from .labels import CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, RAW_TO_CLASS, map_labels
+from .radarscenes import RadarScenes, RadarScenesError, build_clouds, split_of
+from .collate import FeatureNormalizer, collate, offset2batch, batch2offset
+from .plot import plot_cloud
+from . import synthetic, transforms  # noqa: F401
+
+__all__ = [
+    "CLASS_NAMES", "FEATURE_NAMES", "IGNORE_INDEX", "RAW_TO_CLASS", "map_labels",
+    "RadarScenes", "RadarScenesError", "build_clouds", "split_of",
+    "collate", "FeatureNormalizer", "offset2batch", "batch2offset",
+    "plot_cloud", "synthetic", "transforms",
+]

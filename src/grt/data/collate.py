@@ -1,0 +1,160 @@
+"""Batching of clouds into the packed layout of :mod:`grt.nn`, and feature scaling."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+__all__ = ["collate", "FeatureNormalizer", "offset2batch", "batch2offset"]
+
+_PACKED = {"points": torch.float32, "features": torch.float32, "labels": torch.int64}
+
+
+def _as_tensor(x, dtype, key, i):
+    t = torch.as_tensor(np.asarray(x)) if not isinstance(x, torch.Tensor) else x
+    if key == "points" and (t.dim() != 2 or t.shape[1] < 1):
+        raise ValueError(f"collate: items[{i}]['points'] must be (n, D), got shape {tuple(t.shape)}")
+    if key == "features" and t.dim() != 2:
+        raise ValueError(f"collate: items[{i}]['features'] must be (n, F), got shape {tuple(t.shape)}")
+    if key == "labels" and t.dim() != 1:
+        raise ValueError(f"collate: items[{i}]['labels'] must be (n,), got shape {tuple(t.shape)}")
+    return t.to(dtype)
+
+
+def collate(items: Sequence[dict]) -> dict:
+    """Pack a list of cloud items into one batch.
+
+    Returns ``points`` (N, 2) float32, ``features`` (N, F) float32, ``labels``
+    (N,) int64 (only if every item has labels), ``offset`` (B,) int64 with
+    ``offset[b]`` the END row of cloud ``b`` (no leading zero, ``offset[-1] ==
+    N``; empty clouds repeat the previous value).  Every other key is collected
+    into a list of length B (``uuids``, ``track_ids``: list of per-cloud arrays;
+    ``sequence``, ``timestamp``: lists).
+    """
+    if len(items) == 0:
+        raise ValueError("collate: items is empty")
+    out: dict = {}
+    sizes = []
+    for i, it in enumerate(items):
+        if "points" not in it or "features" not in it:
+            raise ValueError(f"collate: items[{i}] lacks 'points' or 'features' (keys {sorted(it)})")
+        n = len(it["points"])
+        if len(it["features"]) != n or ("labels" in it and len(it["labels"]) != n):
+            raise ValueError(f"collate: items[{i}] has {n} points but {len(it['features'])} feature rows"
+                             + (f" and {len(it['labels'])} labels" if "labels" in it else ""))
+        sizes.append(n)
+    widths = {np.shape(it["features"])[1] for it in items}
+    if len(widths) != 1:
+        raise ValueError(f"collate: items have different feature widths {sorted(widths)}")
+    for key, dt in _PACKED.items():
+        if key == "labels" and not all("labels" in it for it in items):
+            continue
+        out[key] = torch.cat([_as_tensor(it[key], dt, key, i) for i, it in enumerate(items)], 0)
+    out["offset"] = torch.as_tensor(np.cumsum(sizes), dtype=torch.int64)
+    keys = []
+    for it in items:
+        keys += [k for k in it if k not in _PACKED and k not in keys]
+    for k in keys:
+        out[k] = [it.get(k) for it in items]
+    return out
+
+
+def offset2batch(offset: torch.Tensor) -> torch.Tensor:
+    """``offset`` (B,) -> ``batch`` (N,) int64: the cloud index of each row."""
+    offset = torch.as_tensor(offset)
+    counts = torch.diff(offset, prepend=offset.new_zeros(1))
+    return torch.repeat_interleave(torch.arange(len(offset), device=offset.device), counts)
+
+
+def batch2offset(batch: torch.Tensor, num_clouds: int | None = None) -> torch.Tensor:
+    """``batch`` (N,) sorted cloud indices -> ``offset`` (B,) int64."""
+    batch = torch.as_tensor(batch)
+    b = int(batch.max()) + 1 if num_clouds is None and len(batch) else (num_clouds or 0)
+    return torch.cumsum(torch.bincount(batch, minlength=b), 0)
+
+
+class FeatureNormalizer:
+    """Per-column standardisation ``(features - mean) / std`` of the input features.
+
+    Fit on the train split (``fit``), keep with the model (``state_dict`` holds
+    plain lists, so it survives ``torch.load(weights_only=True)`` and JSON), and
+    rebuild with :meth:`from_state_dict`.  ``__call__`` takes a ``(N, F)``
+    tensor (or array) and returns a float tensor on the input's device.
+    """
+
+    def __init__(self, mean=None, std=None, names: Sequence[str] | None = None, eps: float = 1e-6):
+        self.mean = None if mean is None else torch.as_tensor(mean, dtype=torch.float64).reshape(-1)
+        self.std = None if std is None else torch.as_tensor(std, dtype=torch.float64).reshape(-1)
+        if self.mean is not None and self.std is not None and self.mean.shape != self.std.shape:
+            raise ValueError(f"mean {tuple(self.mean.shape)} and std {tuple(self.std.shape)} differ in shape")
+        self.names = None if names is None else tuple(names)
+        self.eps = float(eps)
+
+    def fit(self, dataset, max_items: int | None = None) -> "FeatureNormalizer":
+        """Compute mean/std over all points of ``dataset`` (or ``max_items`` clouds
+        spread evenly over it).  Uses ``dataset.load(i)`` (no augmentation) when
+        the dataset has it, else ``dataset[i]``."""
+        n = len(dataset)
+        if n == 0:
+            raise ValueError("FeatureNormalizer.fit: dataset is empty")
+        if max_items is not None and max_items < n:
+            if max_items < 1:
+                raise ValueError(f"max_items must be >= 1, got {max_items}")
+            ids = np.unique(np.linspace(0, n - 1, max_items).round().astype(np.int64))
+        else:
+            ids = np.arange(n)
+        get = getattr(dataset, "load", None) or dataset.__getitem__
+        s = s2 = None
+        count = 0
+        for i in ids:
+            f = np.asarray(get(int(i))["features"], dtype=np.float64)
+            if s is None:
+                s = np.zeros(f.shape[1])
+                s2 = np.zeros(f.shape[1])
+            s += f.sum(0)
+            s2 += (f * f).sum(0)
+            count += len(f)
+        if count == 0:
+            raise ValueError("FeatureNormalizer.fit: the dataset has no points")
+        mean = s / count
+        var = np.maximum(s2 / count - mean**2, 0.0)
+        std = np.sqrt(var)
+        std[std < self.eps] = 1.0
+        self.mean = torch.as_tensor(mean)
+        self.std = torch.as_tensor(std)
+        names = getattr(dataset, "features", None)
+        self.names = tuple(names) if names is not None else None
+        return self
+
+    def __call__(self, features):
+        if self.mean is None:
+            raise RuntimeError("FeatureNormalizer is not fitted (call fit or from_state_dict)")
+        t = torch.as_tensor(features)
+        if t.dim() != 2 or t.shape[1] != self.mean.numel():
+            raise ValueError(f"features must be (N, {self.mean.numel()}), got shape {tuple(t.shape)}")
+        if not t.is_floating_point():
+            t = t.float()
+        mean = self.mean.to(device=t.device, dtype=t.dtype)
+        std = self.std.to(device=t.device, dtype=t.dtype)
+        return (t - mean) / std
+
+    def state_dict(self) -> dict:
+        if self.mean is None:
+            raise RuntimeError("FeatureNormalizer is not fitted")
+        return {"mean": self.mean.tolist(), "std": self.std.tolist(),
+                "names": None if self.names is None else list(self.names), "eps": self.eps}
+
+    @classmethod
+    def from_state_dict(cls, d: dict) -> "FeatureNormalizer":
+        try:
+            return cls(d["mean"], d["std"], d.get("names"), d.get("eps", 1e-6))
+        except KeyError as e:
+            raise ValueError(f"FeatureNormalizer state dict lacks {e}") from e
+
+    def __repr__(self) -> str:
+        if self.mean is None:
+            return "FeatureNormalizer(unfitted)"
+        return (f"FeatureNormalizer(names={self.names}, mean={[round(x, 3) for x in self.mean.tolist()]}, "
+                f"std={[round(x, 3) for x in self.std.tolist()]})")

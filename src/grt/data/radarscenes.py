@@ -1,0 +1,451 @@
+"""Reader for RadarScenes (real or synthetic): one item = one GRT input cloud.
+
+Layout read (see ``RADARSCENES.md``)::
+
+    <root>/data/sequences.json
+    <root>/data/sensors.json                      (optional for reading)
+    <root>/data/sequence_<N>/radar_data.h5       (datasets radar_data, odometry)
+    <root>/data/sequence_<N>/scenes.json
+
+Cloud-building rule (exactly as the issue specifies): the scans of a sequence
+are taken in time order into a group; a scan from a sensor the group already
+holds replaces the older scan of that sensor; the moment the group holds one
+scan of each of the four sensors it is emitted as a cloud and a new, empty
+group starts.  Clouds are therefore disjoint and every detection is in at most
+one cloud.  All points of a cloud are moved into the car frame of its newest
+scan: ``(x_seq, y_seq)`` minus the position of that scan's odometry row
+(``scenes.json`` ``odometry_index``), rotated by ``-yaw_seq``.  Clouds with a
+NaN in a used field (``x_seq``/``y_seq`` and the pose always, ``vr_compensated``
+if ``"v"`` is a requested feature, ``rcs`` if ``"rcs"`` is) are skipped, and
+the number skipped is reported with a warning.
+
+Scaling to the real data set (158 sequences, ~800k scans): the index of the
+clouds of each sequence (row ranges of its four scans, pose, NaN flags) is
+built once from ``scenes.json`` and a few columns of ``radar_data`` and cached
+in an ``.npz`` file keyed by the size and mtime of both files (in
+``cache_dir``, else ``<data>/.grt_cache`` if writable, else
+``~/.cache/grt/``).  HDF5 files are opened lazily, once per process (so each
+DataLoader worker opens its own handles; the dataset pickles without them),
+and an item reads only the contiguous span of rows of its four scans.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import warnings
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import torch.utils.data
+
+from .labels import FEATURE_NAMES, SPLITS, VAL_SEQUENCES, map_labels
+
+__all__ = ["RadarScenes", "RadarScenesError", "build_clouds", "split_of", "find_data_dir"]
+
+SENSOR_IDS = (1, 2, 3, 4)
+RADAR_FIELDS = ("timestamp", "sensor_id", "x_seq", "y_seq", "vr_compensated", "rcs",
+                "label_id", "uuid", "track_id")
+ODOMETRY_FIELDS = ("timestamp", "x_seq", "y_seq", "yaw_seq")
+_INDEX_VERSION = 2
+# bits of the per-cloud NaN mask
+_NAN_XY, _NAN_V, _NAN_RCS = 1, 2, 4
+
+
+class RadarScenesError(RuntimeError):
+    """A RadarScenes file is truncated, malformed or inconsistent.
+
+    The message names the sequence and the file."""
+
+
+def find_data_dir(root: str | os.PathLike) -> Path:
+    """Return the folder holding ``sequences.json``: ``root`` itself or ``root/data``."""
+    root = Path(root)
+    for cand in (root, root / "data"):
+        if (cand / "sequences.json").is_file():
+            return cand
+    raise FileNotFoundError(
+        f"root={str(root)!r}: no sequences.json in it or in its data/ folder "
+        "(expected the RadarScenes top folder or its data/ folder)")
+
+
+def sequence_number(name: str) -> int:
+    """``"sequence_42" -> 42``; ``ValueError`` for other names."""
+    head, _, num = name.rpartition("_")
+    if head != "sequence" or not num.isdigit():
+        raise ValueError(f"sequence name {name!r} is not of the form 'sequence_<N>'")
+    return int(num)
+
+
+def split_of(name: str, category: str) -> str:
+    """The paper's split of a sequence: ``"train"``, ``"val"`` or ``"test"``.
+
+    ``train`` category -> ``"train"``; ``validation`` category -> ``"val"`` for
+    sequences 6, 42, 58, 85, 99, 122 and ``"test"`` for the others.
+    """
+    if category == "train":
+        return "train"
+    if category == "validation":
+        return "val" if sequence_number(name) in VAL_SEQUENCES else "test"
+    raise ValueError(f"{name}: category {category!r} is neither 'train' nor 'validation'")
+
+
+def build_clouds(sensor_ids: Sequence[int], sensors: Sequence[int] = SENSOR_IDS) -> np.ndarray:
+    """Group scans (given in time order by their sensor ids) into clouds.
+
+    Returns ``(n_clouds, len(sensors))`` int64: ``out[c, k]`` is the index (into
+    ``sensor_ids``) of the scan of sensor ``sensors[k]`` in cloud ``c``.  A scan of
+    a sensor already in the open group replaces the older one; a full group is
+    emitted and a new one opened.  Scans of unknown sensors raise ``ValueError``.
+    """
+    slot = {int(s): k for k, s in enumerate(sensors)}
+    n = len(slot)
+    cur = [-1] * n
+    have = 0
+    out = []
+    for j, sid in enumerate(sensor_ids):
+        k = slot.get(int(sid))
+        if k is None:
+            raise ValueError(f"scan {j}: sensor_id {sid} not in {tuple(sensors)}")
+        if cur[k] < 0:
+            have += 1
+        cur[k] = j
+        if have == n:
+            out.append(cur)
+            cur = [-1] * n
+            have = 0
+    return np.asarray(out, dtype=np.int64).reshape(-1, n)
+
+
+def _file_key(path: Path) -> list:
+    st = path.stat()
+    return [st.st_size, st.st_mtime_ns]
+
+
+def _as_str(a: np.ndarray) -> np.ndarray:
+    """Fixed-length bytes / variable-length strings -> numpy unicode array."""
+    if a.dtype.kind == "S":
+        return a.astype(str)
+    if a.dtype.kind == "U":
+        return a
+    return np.array([x.decode() if isinstance(x, bytes) else str(x) for x in a], dtype=str)
+
+
+def _read_fields(ds, fields: Iterable[str], name: str, path: Path) -> dict:
+    """Read whole columns of a compound dataset by name (only those fields)."""
+    have = ds.dtype.names or ()
+    missing = [f for f in fields if f not in have]
+    if missing:
+        raise RadarScenesError(f"{name}: {path} dataset {ds.name!r} lacks fields {missing} "
+                               f"(has {list(have)})")
+    return {f: ds.fields(f)[...] for f in fields}
+
+
+def _index_sequence(seq_dir: Path, name: str) -> dict:
+    """Build the cloud index of one sequence (see module docstring)."""
+    import h5py
+
+    scenes_path = seq_dir / "scenes.json"
+    h5_path = seq_dir / "radar_data.h5"
+    for p in (scenes_path, h5_path):
+        if not p.is_file():
+            raise FileNotFoundError(f"{name}: missing file {p}")
+    try:
+        with open(scenes_path) as f:
+            scenes = json.load(f)["scenes"]
+        ts_keys = sorted(scenes, key=int)
+        scan_ts = np.array([int(t) for t in ts_keys], dtype=np.int64)
+        scan_sensor = np.array([int(scenes[t]["sensor_id"]) for t in ts_keys], dtype=np.int64)
+        scan_rows = np.array([scenes[t]["radar_indices"] for t in ts_keys], dtype=np.int64).reshape(-1, 2)
+        scan_odo = np.array([int(scenes[t]["odometry_index"]) for t in ts_keys], dtype=np.int64)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RadarScenesError(f"{name}: malformed {scenes_path}: {type(e).__name__}: {e}") from e
+
+    try:
+        with h5py.File(h5_path, "r") as f:
+            for dname in ("radar_data", "odometry"):
+                if dname not in f:
+                    raise RadarScenesError(f"{name}: {h5_path} has no dataset {dname!r}")
+            rd = f["radar_data"]
+            n_rows = rd.shape[0]
+            cols = _read_fields(rd, ("timestamp", "sensor_id", "x_seq", "y_seq", "vr_compensated", "rcs"),
+                                name, h5_path)
+            odo = _read_fields(f["odometry"], ODOMETRY_FIELDS, name, h5_path)
+            # the item reader needs these too: check now, not in a worker
+            missing = [x for x in RADAR_FIELDS if x not in (rd.dtype.names or ())]
+            if missing:
+                raise RadarScenesError(f"{name}: {h5_path} radar_data lacks fields {missing}")
+    except RadarScenesError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise RadarScenesError(f"{name}: cannot read {h5_path} (truncated or malformed?): "
+                               f"{type(e).__name__}: {e}") from e
+
+    # consistency of scenes.json with radar_data
+    bad = (scan_rows[:, 0] < 0) | (scan_rows[:, 1] < scan_rows[:, 0]) | (scan_rows[:, 1] > n_rows)
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        raise RadarScenesError(f"{name}: {scenes_path} scan {ts_keys[j]} radar_indices "
+                               f"{scan_rows[j].tolist()} outside radar_data's {n_rows} rows of {h5_path}")
+    n_odo = len(odo["timestamp"])
+    if ((scan_odo < 0) | (scan_odo >= n_odo)).any():
+        raise RadarScenesError(f"{name}: {scenes_path} odometry_index outside the {n_odo} rows "
+                               f"of {h5_path} odometry")
+    row_ts = cols["timestamp"].astype(np.int64)
+    row_sensor = cols["sensor_id"].astype(np.int64)
+    scan_of_row = np.full(n_rows, -1, dtype=np.int64)
+    lens = scan_rows[:, 1] - scan_rows[:, 0]
+    if lens.sum():
+        rows = np.concatenate([np.arange(a, b) for a, b in scan_rows if b > a])
+        scan_of_row[rows] = np.repeat(np.arange(len(scan_rows)), lens)
+        covered = scan_of_row >= 0
+        if (row_ts[covered] != scan_ts[scan_of_row[covered]]).any() or \
+                (row_sensor[covered] != scan_sensor[scan_of_row[covered]]).any():
+            raise RadarScenesError(f"{name}: rows of {h5_path} disagree with the timestamp/sensor_id "
+                                   f"of their scan in {scenes_path}")
+    unknown = sorted(set(np.unique(scan_sensor).tolist()) - set(SENSOR_IDS))
+    if unknown:
+        raise RadarScenesError(f"{name}: {scenes_path} has scans of unknown sensors {unknown}")
+
+    # per-scan NaN counts through cumulative sums over rows
+    def scan_has_nan(*arrays):
+        flag = np.zeros(n_rows, dtype=bool)
+        for a in arrays:
+            flag |= np.isnan(a.astype(np.float64))
+        cs = np.concatenate([[0], np.cumsum(flag)])
+        return (cs[scan_rows[:, 1]] - cs[scan_rows[:, 0]]) > 0
+
+    nan_xy = scan_has_nan(cols["x_seq"], cols["y_seq"])
+    nan_v = scan_has_nan(cols["vr_compensated"])
+    nan_rcs = scan_has_nan(cols["rcs"])
+
+    clouds = build_clouds(scan_sensor)  # (n, 4) scan indices
+    newest = clouds.max(axis=1) if len(clouds) else np.zeros(0, np.int64)
+    pose = np.stack([odo[k].astype(np.float64)[scan_odo[newest]] for k in ("x_seq", "y_seq", "yaw_seq")],
+                    axis=1).reshape(-1, 3)
+    mask = np.zeros(len(clouds), dtype=np.uint8)
+    mask[nan_xy[clouds].any(axis=1) | ~np.isfinite(pose).all(axis=1)] |= _NAN_XY
+    mask[nan_v[clouds].any(axis=1)] |= _NAN_V
+    mask[nan_rcs[clouds].any(axis=1)] |= _NAN_RCS
+    # keep the scans of a cloud in time order (oldest first)
+    order = np.argsort(clouds, axis=1)
+    clouds = np.take_along_axis(clouds, order, axis=1)
+    return {
+        "rows": scan_rows[clouds].reshape(-1, clouds.shape[1], 2),  # (n, 4, [start, end))
+        "timestamp": scan_ts[newest],
+        "pose": pose,
+        "nan_mask": mask,
+        "n_scans": np.int64(len(scan_ts)),
+    }
+
+
+def _default_cache_root(data_dir: Path) -> Path:
+    cand = data_dir / ".grt_cache"
+    try:
+        cand.mkdir(exist_ok=True)
+        probe = cand / f".probe{os.getpid()}"
+        probe.touch()
+        probe.unlink()
+        return cand
+    except OSError:
+        h = hashlib.sha1(str(data_dir.resolve()).encode()).hexdigest()[:12]
+        return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "grt" / h
+
+
+def load_index(seq_dir: Path, name: str, cache_root: Path | None) -> dict:
+    """The cloud index of one sequence, from the cache when its key matches."""
+    h5_path, scenes_path = seq_dir / "radar_data.h5", seq_dir / "scenes.json"
+    for p in (scenes_path, h5_path):
+        if not p.is_file():
+            raise FileNotFoundError(f"{name}: missing file {p}")
+    key = json.dumps([_INDEX_VERSION, _file_key(h5_path), _file_key(scenes_path)])
+    cache = None if cache_root is None else cache_root / f"{name}.index.npz"
+    if cache is not None and cache.is_file():
+        try:
+            with np.load(cache, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    return {k: z[k] for k in z.files if k != "key"}
+        except (OSError, ValueError, KeyError):
+            pass  # unreadable cache: rebuild
+    idx = _index_sequence(seq_dir, name)
+    if cache is not None:
+        try:
+            cache_root.mkdir(parents=True, exist_ok=True)
+            tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp.npz")
+            np.savez(tmp, key=np.array(key), **idx)
+            os.replace(tmp, cache)
+        except OSError as e:
+            warnings.warn(f"RadarScenes: could not write index cache {cache}: {e}")
+    return idx
+
+
+class RadarScenes(torch.utils.data.Dataset):
+    """RadarScenes clouds as a map-style dataset.
+
+    Args:
+        root: the data set's top folder (holding ``data/``) or ``data/`` itself.
+        split: ``"train"`` (category train), ``"val"`` (validation sequences 6,
+            42, 58, 85, 99, 122), ``"test"`` (the other validation sequences)
+            or ``"all"``.
+        features: names from :data:`FEATURE_NAMES` (any subset, any order) giving
+            the columns of ``item["features"]``; ``"v"`` is ``vr_compensated``.
+        transform: optional callable ``item -> item`` applied in ``__getitem__``.
+        cache_dir: where the per-sequence cloud index is cached (see module doc).
+        sequences: optional iterable of sequence names (``"sequence_3"``) or
+            numbers to restrict to (intersected with the split).
+        progress: show a tqdm bar while indexing (default: only on a terminal).
+
+    Item (``__getitem__``), for a cloud of ``n`` points, oldest scan first:
+        ``points`` (n, 2) float32, x/y in metres, car frame of the newest scan;
+        ``features`` (n, F) float32, columns as ``features``;
+        ``labels`` (n,) int64, class index into ``CLASS_NAMES`` or ``IGNORE_INDEX``;
+        ``uuids`` (n,) str, detection uuids; ``track_ids`` (n,) str (``""`` = no
+        object); ``sequence`` str; ``timestamp`` int (newest scan, microseconds).
+
+    Attributes: ``sequence_names``, ``num_skipped`` (clouds dropped for NaN),
+    ``cloud_sequence`` / ``cloud_timestamp`` (per item).
+    """
+
+    def __init__(self, root, split: str = "train", features: Sequence[str] = FEATURE_NAMES,
+                 transform: Callable | None = None, cache_dir=None, *,
+                 sequences: Iterable | None = None, progress: bool | None = None):
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        if isinstance(features, str):
+            features = (features,)
+        features = tuple(features)
+        bad = [f for f in features if f not in FEATURE_NAMES]
+        if bad or not features or len(set(features)) != len(features):
+            raise ValueError(f"features must be distinct names from {FEATURE_NAMES}, got {features!r}")
+        self.root = Path(root)
+        self.data_dir = find_data_dir(root)
+        self.split = split
+        self.features = features
+        self.transform = transform
+
+        seq_json = self.data_dir / "sequences.json"
+        try:
+            with open(seq_json) as f:
+                meta = json.load(f)["sequences"]
+            cats = {name: m["category"] for name, m in meta.items()}
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise RadarScenesError(f"malformed {seq_json}: {type(e).__name__}: {e}") from e
+        names = [n for n in cats if split == "all" or split_of(n, cats[n]) == split]
+        if sequences is not None:
+            want = {s if isinstance(s, str) else f"sequence_{int(s)}" for s in sequences}
+            names = [n for n in names if n in want]
+        self.sequence_names = sorted(names, key=sequence_number)
+        self.categories = {n: cats[n] for n in self.sequence_names}
+
+        cache_root = Path(cache_dir) if cache_dir is not None else _default_cache_root(self.data_dir)
+        from tqdm.auto import tqdm
+
+        need = _NAN_XY | (_NAN_V if "v" in features else 0) | (_NAN_RCS if "rcs" in features else 0)
+        rows, ts, pose, seq = [], [], [], []
+        total = 0
+        for k, name in enumerate(tqdm(self.sequence_names, desc=f"indexing RadarScenes {split}",
+                                      unit="seq", disable=(not progress) if progress is not None else None)):
+            idx = load_index(self.data_dir / name, name, cache_root)
+            keep = (idx["nan_mask"] & need) == 0
+            total += len(keep)
+            rows.append(idx["rows"][keep])
+            ts.append(idx["timestamp"][keep])
+            pose.append(idx["pose"][keep])
+            seq.append(np.full(int(keep.sum()), k, dtype=np.int32))
+        cat = lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt)  # noqa: E731
+        self._rows = cat(rows, (0, len(SENSOR_IDS), 2), np.int64)
+        self.cloud_timestamp = cat(ts, (0,), np.int64)
+        self._pose = cat(pose, (0, 3), np.float64)
+        self.cloud_sequence = cat(seq, (0,), np.int32)
+        self.num_skipped = total - len(self._rows)
+        if self.num_skipped:
+            warnings.warn(f"RadarScenes({split!r}): skipped {self.num_skipped} of {total} clouds "
+                          "with NaN in a used field (x_seq/y_seq/pose"
+                          + (", vr_compensated" if "v" in features else "")
+                          + (", rcs" if "rcs" in features else "") + ")")
+        self._handles: dict = {}
+        self._pid = None
+
+    # -- pickling: never carry open HDF5 handles into workers -----------------
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_handles"] = {}
+        state["_pid"] = None
+        return state
+
+    def _file(self, name: str):
+        import h5py
+
+        if self._pid != os.getpid():  # new process (forked worker): own handles
+            self._handles = {}
+            self._pid = os.getpid()
+        f = self._handles.get(name)
+        if f is None:
+            path = self.data_dir / name / "radar_data.h5"
+            try:
+                f = h5py.File(path, "r")
+            except OSError as e:
+                raise RadarScenesError(f"{name}: cannot open {path}: {e}") from e
+            self._handles[name] = f
+        return f
+
+    def close(self) -> None:
+        """Close the HDF5 handles of this process."""
+        for f in self._handles.values():
+            try:
+                f.close()
+            except Exception:  # noqa: BLE001
+                pass
+        self._handles = {}
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def __getitem__(self, i: int) -> dict:
+        item = self.load(i)
+        if self.transform is not None:
+            item = self.transform(item)
+        return item
+
+    def load(self, i: int) -> dict:
+        """The item of cloud ``i`` without the transform."""
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"cloud index {i} out of range for {n} clouds")
+        i = int(i) % n
+        name = self.sequence_names[self.cloud_sequence[i]]
+        rows = self._rows[i]
+        a, b = int(rows[:, 0].min()), int(rows[:, 1].max())
+        sel = np.concatenate([np.arange(s, e) for s, e in rows]) - a
+        path = self.data_dir / name / "radar_data.h5"
+        try:
+            block = self._file(name)["radar_data"][a:b]
+        except RadarScenesError:
+            raise
+        except (OSError, KeyError, ValueError) as e:
+            raise RadarScenesError(f"{name}: cannot read rows {a}:{b} of {path}: {e}") from e
+        block = block[sel]
+        px, py, yaw = self._pose[i]
+        dx = block["x_seq"].astype(np.float64) - px
+        dy = block["y_seq"].astype(np.float64) - py
+        c, s = np.cos(yaw), np.sin(yaw)
+        x = (c * dx + s * dy).astype(np.float32)
+        y = (-s * dx + c * dy).astype(np.float32)
+        cols = {"x": x, "y": y,
+                "v": block["vr_compensated"].astype(np.float32),
+                "rcs": block["rcs"].astype(np.float32)}
+        return {
+            "points": np.stack([x, y], axis=1),
+            "features": np.stack([cols[f] for f in self.features], axis=1).astype(np.float32, copy=False),
+            "labels": map_labels(block["label_id"]),
+            "uuids": _as_str(block["uuid"]),
+            "track_ids": _as_str(block["track_id"]),
+            "sequence": name,
+            "timestamp": int(self.cloud_timestamp[i]),
+        }
+
+    def __repr__(self) -> str:
+        return (f"RadarScenes(root={str(self.root)!r}, split={self.split!r}, features={self.features}, "
+                f"sequences={len(self.sequence_names)}, clouds={len(self)}, skipped={self.num_skipped})")

@@ -1,0 +1,939 @@
+"""A synthetic RadarScenes: simulated drives written in the data set's format.
+
+``generate(out_dir, sequences=12, seed=0)`` writes a complete tree::
+
+    <out_dir>/data/sequences.json, sensors.json
+    <out_dir>/data/sequence_<k>/radar_data.h5, scenes.json      (no camera images)
+
+that :class:`grt.data.RadarScenes` (or any reader of the real files) reads.
+Command line: ``grt synth --out DIR [--sequences N] [--seed S] [--plot]`` or
+``python -m grt.data.synthetic --out DIR ...``.
+
+What is simulated, per sequence (deterministic per ``seed``):
+
+* a road (straights and curves; 1 or 2 lanes per direction) and an ego car
+  driving on the right lane with a speed controller, standing at a junction
+  in some sequences (odometry at 100 Hz: pose, ``vx``, ``yaw_rate``);
+* four radars at the real mountings (``sensors.json``), +-60 deg field of view,
+  100 m range, firing in a fixed, per-sequence order about 15 ms apart in a
+  ~74 ms cycle; about 3 % of the cycles miss one sensor;
+* a static world in road coordinates: building facades (with corners and side
+  walls), guard rails, curbs, parked cars, poles, trees and ground clutter.
+  Each static scatterer is detected with a Swerling-1 probability from its
+  SNR (RCS, ``r**-4``, antenna gain, incidence angle); detections in the same
+  (range, Doppler) resolution cell merge into the strongest one.  While the
+  ego car stands, every static return has zero Doppler and many share cells,
+  so standing scans hold fewer detections -- the effect seen in the real data;
+* moving road users with real extents, speeds and trajectories: a car (or
+  bus) ahead that the ego car follows, oncoming cars and large vehicles,
+  overtaking traffic in a second lane, cyclists and motorbikes, pedestrians and
+  pedestrian groups on the sidewalks, pedestrians crossing in front of a
+  standing ego car and cross traffic at its junction, rare dogs (``animal``)
+  and other objects.  Detections lie on the sides of the object's box that
+  face the sensor; their number per scan follows the class's count-vs-range
+  curve of RADARSCENES.md (cars ~12 at 1 m, ~2 at 40 m);
+* measurements: range (sigma 4 cm) and azimuth noise (growing towards the FoV
+  edge), RCS by class and distance, raw radial velocity ``vr`` from the true
+  relative motion of target and sensor (so crossing objects show little
+  Doppler) plus noise and pedestrian micro-Doppler, ``vr_compensated`` from
+  ``vr`` with the odometry (exactly the RADARSCENES.md formula), multipath
+  ghosts of moving objects mirrored in facades/guard rails and random
+  clutter -- all labelled static;
+* frames: ``x_cc, y_cc`` from the measured range/azimuth and the mounting;
+  ``x_seq, y_seq`` with the ego pose at the scan time; scans before the first
+  odometry row have NaN ``x_seq, y_seq, vr_compensated`` (as at the ends of
+  real sequences).
+
+Choices for learnability (stated, within plausible statistics): sequences are
+short (about 20-30 s) and traffic is kept near the ego car, so moving
+detections are ~3-5 % of all (RadarScenes: 3-4 %); the mix among moving
+classes targets the data set's (car ~43 %, pedestrian group ~22 %, large
+vehicle ~21 %, pedestrian ~9.5 %, two-wheeler ~4.7 %).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from .labels import DEFAULT_MOUNTINGS, VAL_SEQUENCES
+
+__all__ = ["generate", "add_arguments", "run", "sequence_plan", "RADAR_DTYPE", "ODOMETRY_DTYPE"]
+
+#: compound row of ``radar_data`` as the real files store it
+RADAR_DTYPE = np.dtype([
+    ("timestamp", "<u8"), ("sensor_id", "u1"), ("range_sc", "<f4"), ("azimuth_sc", "<f4"),
+    ("rcs", "<f4"), ("vr", "<f4"), ("vr_compensated", "<f4"), ("x_cc", "<f4"), ("y_cc", "<f4"),
+    ("x_seq", "<f4"), ("y_seq", "<f4"), ("uuid", "S36"), ("track_id", "S36"), ("label_id", "u1"),
+])
+ODOMETRY_DTYPE = np.dtype([
+    ("timestamp", "<u8"), ("x_seq", "<f8"), ("y_seq", "<f8"), ("yaw_seq", "<f8"),
+    ("vx", "<f8"), ("yaw_rate", "<f8"),
+])
+
+FOV = np.deg2rad(60.0)
+MAX_RANGE = 100.0
+CYCLE_S = 0.074
+SCAN_GAP_S = 0.015
+ODO_DT = 0.01
+LANE = 3.5
+_SCENARIOS = ("urban", "junction", "arterial", "urban", "junction")
+# raw label ids
+CAR, LARGE, TRUCK, BUS, TRAIN, BICYCLE, MOTO, PED, GROUP, ANIMAL, OTHER, STATIC = range(12)
+
+# detections per object per scan: n(r) = a * max(r, 1) ** -b  (RADARSCENES.md)
+_COUNT_CURVE = {CAR: (20.0, 0.62), LARGE: (26.0, 0.65), TRUCK: (26.0, 0.65), BUS: (26.0, 0.65),
+                TRAIN: (26.0, 0.65), BICYCLE: (4.0, 0.3), MOTO: (4.5, 0.33), PED: (3.5, 0.27),
+                GROUP: (2.3, 0.18), ANIMAL: (1.5, 0.09), OTHER: (2.0, 0.15)}
+# measured RCS: a + b*log10(max(r, 1)) + N(0, sigma)   (cars -7 at 1 m, +12 at 40 m; peds -16 / -5)
+_RCS_CURVE = {CAR: (-7.0, 11.9, 6.0), LARGE: (-2.0, 12.0, 7.0), TRUCK: (-2.0, 12.0, 7.0),
+              BUS: (-2.0, 12.0, 7.0), TRAIN: (0.0, 12.0, 7.0), BICYCLE: (-13.0, 10.0, 5.0),
+              MOTO: (-10.0, 11.0, 5.0), PED: (-16.0, 11.0, 4.5), GROUP: (-15.0, 11.0, 4.5),
+              ANIMAL: (-18.0, 10.0, 4.0), OTHER: (-14.0, 10.0, 5.0)}
+
+
+# ----------------------------------------------------------------------------
+# helpers
+# ----------------------------------------------------------------------------
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _uuids(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` random version-4 UUID strings as an ``S36`` array (vectorised)."""
+    b = rng.integers(0, 256, size=(n, 16), dtype=np.uint8)
+    b[:, 6] = (b[:, 6] & 0x0F) | 0x40
+    b[:, 8] = (b[:, 8] & 0x3F) | 0x80
+    hexd = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
+    h = np.empty((n, 32), np.uint8)
+    h[:, 0::2] = hexd[b >> 4]
+    h[:, 1::2] = hexd[b & 15]
+    out = np.full((n, 36), ord("-"), np.uint8)
+    for src, dst in ((slice(0, 8), slice(0, 8)), (slice(8, 12), slice(9, 13)), (slice(12, 16), slice(14, 18)),
+                     (slice(16, 20), slice(19, 23)), (slice(20, 32), slice(24, 36))):
+        out[:, dst] = h[:, src]
+    return out.view("S36").reshape(n)
+
+
+def _box_template(length: float, width: float, k: int = 24):
+    """``k`` scatterers on a box perimeter (local frame, x forward) and their outward normals."""
+    per = 2 * (length + width)
+    u = (np.arange(k) + 0.5) / k * per
+    pts = np.zeros((k, 2))
+    nrm = np.zeros((k, 2))
+    hl, hw = length / 2, width / 2
+    e1 = u < length  # right side (y = -hw), rear->front
+    e2 = (u >= length) & (u < length + width)  # front
+    e3 = (u >= length + width) & (u < 2 * length + width)  # left side, front->rear
+    e4 = u >= 2 * length + width  # rear
+    pts[e1] = np.c_[-hl + u[e1], np.full(e1.sum(), -hw)]
+    nrm[e1] = (0, -1)
+    pts[e2] = np.c_[np.full(e2.sum(), hl), -hw + (u[e2] - length)]
+    nrm[e2] = (1, 0)
+    pts[e3] = np.c_[hl - (u[e3] - length - width), np.full(e3.sum(), hw)]
+    nrm[e3] = (0, 1)
+    pts[e4] = np.c_[np.full(e4.sum(), -hl), hw - (u[e4] - 2 * length - width)]
+    nrm[e4] = (-1, 0)
+    return pts, nrm
+
+
+class _Road:
+    """Centre line sampled every 0.5 m from ``s = -300`` to ``length + 300``; curvature piecewise constant."""
+
+    def __init__(self, rng, length, curvy, lanes_per_dir):
+        ds = 0.5
+        self.s = np.arange(-300.0, length + 300.0, ds)
+        kappa = np.zeros_like(self.s)
+        i = int(rng.uniform(200, 350) / ds)
+        while curvy and i < len(self.s):
+            radius = rng.uniform(60, 300) * rng.choice([-1, 1])
+            n = int(abs(radius) * rng.uniform(0.2, 0.9) / ds)
+            kappa[i:i + n] = 1.0 / radius
+            i += n + int(rng.uniform(60, 250) / ds)
+        h0 = rng.uniform(-np.pi, np.pi)
+        self.h = h0 + np.concatenate([[0], np.cumsum(kappa[:-1]) * ds])
+        self.x = rng.uniform(-500, 500) + np.concatenate([[0], np.cumsum(np.cos(self.h[:-1])) * ds])
+        self.y = rng.uniform(-500, 500) + np.concatenate([[0], np.cumsum(np.sin(self.h[:-1])) * ds])
+        self.lanes = lanes_per_dir
+        self.half_width = LANE * lanes_per_dir
+
+    def frame(self, s):
+        """Centre point (.., 2), heading (..) at arc length ``s`` (any shape)."""
+        s = np.asarray(s, dtype=np.float64)
+        x = np.interp(s, self.s, self.x)
+        y = np.interp(s, self.s, self.y)
+        h = np.interp(s, self.s, self.h)
+        return np.stack([x, y], -1), h
+
+    def point(self, s, d):
+        """Global point at arc length ``s`` and lateral offset ``d`` (left positive); also the heading."""
+        c, h = self.frame(s)
+        d = np.asarray(d, dtype=np.float64)
+        return c + d[..., None] * np.stack([-np.sin(h), np.cos(h)], -1), h
+
+
+# ----------------------------------------------------------------------------
+# one sequence
+# ----------------------------------------------------------------------------
+class _Sequence:
+    def __init__(self, rng: np.random.Generator, number: int, category: str, duration: float, scenario: str):
+        self.rng = rng
+        self.number = number
+        self.category = category
+        self.T = duration
+        self.scenario = scenario
+        urban = scenario != "arterial"
+        self.urban = urban
+        self.lanes = 1 if (urban and rng.random() < 0.7) else 2
+        self._ego_motion()
+        self.road = _Road(rng, self.s_ego[-1] + 50, curvy=rng.random() < 0.7, lanes_per_dir=self.lanes)
+        self._ego_poses()
+        self._static_world()
+        self._moving_objects()
+        self._scan_schedule()
+
+    # -- ego car --------------------------------------------------------------
+    def _ego_motion(self):
+        rng, T = self.rng, self.T
+        self.t_odo = np.arange(0.0, T + 0.3, ODO_DT)
+        v_cruise = rng.uniform(7, 12) if self.urban else rng.uniform(12, 17)
+        # standing interval: junction sequences always stand at the start or in the middle
+        self.stand = None
+        if self.scenario == "junction":
+            dur = rng.uniform(0.35, 0.6) * T
+            t0 = 0.0 if rng.random() < 0.5 else rng.uniform(0.2, 0.35) * T
+            self.stand = (t0, t0 + dur)
+        elif self.urban and rng.random() < 0.35:
+            dur = rng.uniform(3, 7)
+            t0 = rng.uniform(0.3, 0.6) * T
+            self.stand = (t0, t0 + dur)
+        v = np.zeros_like(self.t_odo)
+        s = np.zeros_like(self.t_odo)
+        wobble = rng.uniform(0.5, 1.5) * np.sin(2 * np.pi * self.t_odo / rng.uniform(8, 20) + rng.uniform(0, 6))
+        cur = 0.0 if (self.stand and self.stand[0] == 0.0) else v_cruise
+        for i in range(1, len(self.t_odo)):
+            t = self.t_odo[i]
+            target = v_cruise + wobble[i]
+            if self.stand is not None:
+                a0, a1 = self.stand
+                if a0 - 4.0 <= t < a1:
+                    # brake so as to stop at a0 (or stay stopped)
+                    target = 0.0 if t >= a0 - 0.5 else min(target, cur * 0.97)
+            acc = np.clip(0.9 * (target - cur), -3.0, 1.6)
+            cur = max(0.0, cur + acc * ODO_DT)
+            if cur < 0.05 and target == 0.0:
+                cur = 0.0
+            v[i] = cur
+            s[i] = s[i - 1] + cur * ODO_DT
+        v[0] = v[1] if len(v) > 1 else 0.0
+        self.v_ego = v
+        self.s_ego = s
+        self.d_ego = -LANE / 2
+
+    def _ego_poses(self):
+        p, h = self.road.point(self.s_ego, np.full_like(self.s_ego, self.d_ego))
+        self.odo_xy = p
+        self.odo_yaw = h
+        dp = np.gradient(p, ODO_DT, axis=0)
+        self.odo_vx = np.hypot(dp[:, 0], dp[:, 1])
+        self.odo_yaw_rate = np.gradient(h, ODO_DT)
+        self.odo_yaw_rate[self.odo_vx == 0] = 0.0
+
+    def ego_at(self, t):
+        """Interpolated ego pose ``(x, y, yaw)``, ``vx``, ``yaw_rate`` and road ``s`` at time ``t``."""
+        x = np.interp(t, self.t_odo, self.odo_xy[:, 0])
+        y = np.interp(t, self.t_odo, self.odo_xy[:, 1])
+        yaw = np.interp(t, self.t_odo, self.odo_yaw)
+        return (x, y, yaw, np.interp(t, self.t_odo, self.odo_vx),
+                np.interp(t, self.t_odo, self.odo_yaw_rate), np.interp(t, self.t_odo, self.s_ego))
+
+    # -- static world ---------------------------------------------------------
+    def _static_world(self):
+        rng, road = self.rng, self.road
+        W = road.half_width
+        s_lo, s_hi = self.s_ego[0] - 150, self.s_ego[-1] + 150
+        S, D, R, NS, ND, KIND = [], [], [], [], [], []  # road coords, base rcs, normal in (t, n), kind
+
+        def add(s, d, rcs, ns=0.0, nd=0.0, kind=0):
+            s = np.atleast_1d(np.asarray(s, float))
+            S.append(s)
+            D.append(np.broadcast_to(np.asarray(d, float), s.shape).copy())
+            R.append(np.broadcast_to(np.asarray(rcs, float), s.shape).copy())
+            NS.append(np.broadcast_to(np.asarray(ns, float), s.shape).copy())
+            ND.append(np.broadcast_to(np.asarray(nd, float), s.shape).copy())
+            KIND.append(np.full(s.shape, kind, np.int8))
+
+        # junction of the standing interval: where the ego car stops (+ a leader) lies the stop line
+        self.s_junction = None
+        if self.stand is not None:
+            s_stop = float(np.interp(self.stand[0] + 0.5, self.t_odo, self.s_ego))
+            self.s_junction = s_stop + 3.9 + 4.0 + 9.0 + W  # ego front + leader gap + crosswalk + half road
+        self.sidewalk = (W + 2.4, W + 5.0) if self.urban else (W + 1.5, W + 3.0)
+        for side in (-1, 1):
+            # parked cars in the parking strip (urban), guard rail otherwise
+            park_d = side * (W + 1.1)
+            if self.urban:
+                s = s_lo
+                while s < s_hi:
+                    if rng.random() < 0.75:
+                        self._parked_car(add, s + 2.3, park_d, side)
+                        s += 4.6 + rng.exponential(1.5)
+                    else:
+                        s += rng.uniform(5, 30)
+            else:
+                s = np.arange(s_lo, s_hi, 1.0)
+                keep = rng.random(len(s)) < 0.9
+                add(s[keep], side * (W + 0.8) + rng.normal(0, 0.03, keep.sum()),
+                    rng.normal(2.0, 3.0, keep.sum()), kind=2)
+            # curb stones: weak returns along the road edge
+            s = np.arange(s_lo, s_hi, 1.5) + rng.uniform(0, 1.5)
+            add(s, side * W + rng.normal(0, 0.05, len(s)), rng.normal(-14, 3, len(s)), kind=3)
+            # poles / street lights / signs
+            s = s_lo + np.cumsum(rng.uniform(15, 35, int((s_hi - s_lo) / 15) + 1))
+            s = s[s < s_hi]
+            add(s, side * (self.sidewalk[0] - 0.3) + rng.normal(0, 0.1, len(s)), rng.normal(6, 3, len(s)), kind=4)
+            # building blocks (urban) or sparse houses / trees (arterial)
+            s = s_lo
+            while s < s_hi:
+                length = rng.uniform(12, 45)
+                gap = rng.uniform(0, 6) if rng.random() < 0.7 else rng.uniform(8, 25)
+                if self.s_junction is not None and abs(s + length / 2 - self.s_junction) < length / 2 + 12:
+                    s = self.s_junction + 12  # side street of the junction
+                    continue
+                if self.urban or rng.random() < 0.35:
+                    off = side * (self.sidewalk[1] + rng.uniform(0.2, 5.0 if self.urban else 15.0))
+                    self._facade(add, s, length, off, side)
+                else:
+                    n_tree = rng.poisson(length / 8)
+                    ts = s + rng.uniform(0, length, n_tree)
+                    td = side * (self.sidewalk[1] + rng.uniform(1, 12, n_tree))
+                    for k in range(n_tree):
+                        m = rng.integers(3, 8)
+                        add(ts[k] + rng.normal(0, 0.7, m), td[k] + rng.normal(0, 0.7, m), rng.normal(-5, 4, m), kind=5)
+                s += length + gap
+            # ground / vegetation clutter behind the sidewalk
+            n = rng.poisson((s_hi - s_lo) * 0.5)
+            add(rng.uniform(s_lo, s_hi, n), side * (W + rng.exponential(12.0, n)), rng.normal(-12, 5, n), kind=6)
+        s = np.concatenate(S)
+        d = np.concatenate(D)
+        p, h = road.point(s, d)
+        ns, nd = np.concatenate(NS), np.concatenate(ND)
+        ch, sh = np.cos(h), np.sin(h)
+        normal = np.stack([ns * ch - nd * sh, ns * sh + nd * ch], -1)
+        order = np.argsort(s)
+        self.st_xy = p[order]
+        self.st_s = s[order]
+        self.st_rcs = np.concatenate(R)[order]
+        self.st_normal = normal[order]
+        self.st_kind = np.concatenate(KIND)[order]
+        # reflecting walls for multipath ghosts: lateral offset per side (facade or guard rail)
+        self.wall_d = {-1: -(W + 0.8) if not self.urban else -(self.sidewalk[1] + 2.5),
+                       1: (W + 0.8) if not self.urban else (self.sidewalk[1] + 2.5)}
+
+    def _parked_car(self, add, s_c, d_c, side):
+        rng = self.rng
+        L, Wd = rng.uniform(3.9, 5.0), rng.uniform(1.7, 1.95)
+        pts, nrm = _box_template(L, Wd, 14)
+        pts = pts + rng.normal(0, 0.05, pts.shape)
+        add(s_c + pts[:, 0], d_c + pts[:, 1], rng.normal(4.0, 5.0, len(pts)), nrm[:, 0], nrm[:, 1], kind=1)
+
+    def _facade(self, add, s0, length, d, side):
+        rng = self.rng
+        n = max(2, int(length / rng.uniform(0.5, 0.9)))
+        s = s0 + np.sort(rng.uniform(0, length, n))
+        rough = rng.normal(0, 0.15, n)
+        # facade faces the road: normal = -side in the (t, n) basis
+        add(s, d + rough, rng.normal(3.0, 6.0, n), 0.0, -side, kind=7)
+        # corners: strong omnidirectional reflectors; side walls reaching back from the corners
+        add(np.array([s0, s0 + length]), np.array([d, d]), rng.normal(14.0, 3.0, 2), kind=8)
+        depth = rng.uniform(5, 12)
+        m = max(2, int(depth / 0.8))
+        dd = d + side * np.linspace(0.3, depth, m)
+        add(np.full(m, s0), dd, rng.normal(2, 5, m), -1.0, 0.0, kind=7)
+        add(np.full(m, s0 + length), dd, rng.normal(2, 5, m), 1.0, 0.0, kind=7)
+
+    # -- moving objects --------------------------------------------------------
+    def _moving_objects(self):
+        rng, road, T = self.rng, self.road, self.T
+        W = road.half_width
+        objs = []  # dicts: label, L, W, kind ('road'|'follow'|'line'), params, t0, t1, track
+
+        def road_obj(label, L, Wd, s0, d, v, t0=0.0, t1=None, track=None):
+            objs.append(dict(label=label, L=L, W=Wd, kind="road", s0=s0, d=d, v=v, t0=t0,
+                             t1=T if t1 is None else t1, track=track))
+
+        def car_dims(label):
+            if label == CAR:
+                return rng.uniform(3.9, 5.1), rng.uniform(1.7, 2.0)
+            if label == BUS:
+                return rng.uniform(11, 13.5), 2.55
+            if label == TRUCK:
+                return rng.uniform(7, 12), 2.5
+            return rng.uniform(5.5, 7.5), 2.1  # large vehicle: vans
+
+        def big_label():
+            return rng.choice([LARGE, TRUCK, BUS], p=[0.35, 0.35, 0.3])
+
+        s_end = self.s_ego[-1]
+        # 1. a vehicle ahead that the ego car follows (replays the ego speed profile ahead of time)
+        if rng.random() < 0.7:
+            lab = CAR if rng.random() < 0.6 else big_label()
+            L, Wd = car_dims(lab)
+            objs.append(dict(label=lab, L=L, W=Wd, kind="follow", tau=rng.uniform(1.0, 2.0),
+                             gap=3.9 + 4.0 + L / 2 + rng.uniform(0.5, 1.5), d=self.d_ego, t0=0.0, t1=T, track=None))
+        # 2. oncoming traffic passing the ego car at random times
+        rate = (8.0 if self.urban else 12.0) / 60.0 * self.lanes
+        n = rng.poisson(rate * (T + 10))
+        for _ in range(n):
+            lab = CAR if rng.random() < 0.6 else big_label()
+            L, Wd = car_dims(lab)
+            v = rng.uniform(7, 13) if self.urban else rng.uniform(12, 20)
+            t_pass = rng.uniform(-5, T + 5)
+            s_pass = float(np.interp(t_pass, self.t_odo, self.s_ego))
+            lane = rng.integers(0, self.lanes)
+            d = LANE / 2 + lane * LANE
+            if self.s_junction is not None and self.stand is not None:
+                tj = t_pass + (s_pass - self.s_junction) / v
+                if self.stand[0] - 1 < tj < self.stand[1] + 1:
+                    continue  # would cross the junction while the cross traffic has green
+            road_obj(lab, L, Wd, s_pass + v * t_pass, d, -v)
+        # 3. same-direction traffic in the second lane (overtaking / being overtaken)
+        if self.lanes == 2:
+            for _ in range(rng.poisson(0.15 * T)):
+                lab = CAR if rng.random() < 0.75 else big_label()
+                L, Wd = car_dims(lab)
+                v = max(3.0, float(self.v_ego.mean()) + rng.uniform(-4, 5))
+                t_pass = rng.uniform(0, T)
+                s_pass = float(np.interp(t_pass, self.t_odo, self.s_ego))
+                road_obj(lab, L, Wd, s_pass - v * t_pass, -LANE * 1.5, v)
+        # 4. two-wheelers at the right road edge (cyclists) or in the lane (motorbikes), either direction
+        for _ in range(rng.poisson(0.06 * T)):
+            lab = BICYCLE if rng.random() < 0.65 else MOTO
+            v = rng.uniform(3.5, 7) if lab == BICYCLE else rng.uniform(8, 16)
+            direction = 1 if rng.random() < 0.6 else -1
+            d = direction * (W - 0.8) if lab == BICYCLE else direction * LANE / 2
+            if direction > 0:
+                d = -abs(d)
+            t_pass = rng.uniform(0, T)
+            s_pass = float(np.interp(t_pass, self.t_odo, self.s_ego)) + rng.uniform(5, 25)
+            road_obj(lab, 1.9, 0.7, s_pass - direction * v * t_pass, d if direction > 0 else abs(d),
+                     direction * v)
+        # 5. pedestrians and groups on the sidewalks around the ego car's path
+        span = (self.s_ego[0] - 60, s_end + 80)
+        dens = 0.0065 if self.urban else 0.002
+        walk_lo, walk_hi = self.sidewalk
+        for side in (-1, 1):
+            for _ in range(rng.poisson(dens * (span[1] - span[0]))):
+                s0 = rng.uniform(*span)
+                v = rng.uniform(0.8, 1.7) * rng.choice([-1, 1])
+                d = side * rng.uniform(walk_lo + 0.3, walk_hi - 0.3)
+                r = rng.random()
+                if r < 0.6:
+                    road_obj(PED, 0.5, 0.5, s0, d, v)
+                    if rng.random() < 0.04:  # a dog on a leash
+                        road_obj(ANIMAL, 0.7, 0.3, s0 + 0.8, d + 0.3 * side, v)
+                elif r < 0.97:
+                    m = rng.integers(2, 6)
+                    track = _uuids(rng, 1)[0]
+                    for k in range(m):
+                        road_obj(GROUP, 0.5, 0.5, s0 + rng.uniform(-1.2, 1.2), d + rng.uniform(-0.6, 0.6) * side,
+                                 v * rng.uniform(0.97, 1.03), track=track)
+                else:
+                    road_obj(OTHER, 0.8, 0.6, s0, d, v)  # a pushed cart / scooter
+        # 6. junction: pedestrians crossing in front of the standing ego car and cross traffic
+        if self.s_junction is not None:
+            a0, a1 = self.stand
+            pj, hj = road.frame(self.s_junction)
+            nj = np.array([-np.sin(hj), np.cos(hj)])
+            tj = np.array([np.cos(hj), np.sin(hj)])
+            cross_w = self.s_junction - W - 3.0  # crosswalk centre s
+            pc, hc = road.frame(cross_w)
+            nc = np.array([-np.sin(hc), np.cos(hc)])
+            tc = np.array([np.cos(hc), np.sin(hc)])
+            for _ in range(rng.poisson(0.12 * (a1 - a0))):
+                t0 = rng.uniform(a0, a1 - 3)
+                v = rng.uniform(1.0, 1.6)
+                dirn = rng.choice([-1, 1])
+                start = pc + tc * rng.uniform(-1.5, 1.5) - dirn * nc * (walk_lo + 1)
+                lab = PED if rng.random() < 0.5 else GROUP
+                m = 1 if lab == PED else rng.integers(2, 5)
+                track = _uuids(rng, 1)[0] if m > 1 else None
+                for k in range(m):
+                    off = tc * rng.uniform(-1, 1) + nc * rng.uniform(-0.6, 0.6) if m > 1 else 0
+                    objs.append(dict(label=lab, L=0.5, W=0.5, kind="line", p0=start + off, vel=dirn * nc * v,
+                                     t0=t0, t1=t0 + 2 * (walk_lo + 1) / v, track=track))
+            for _ in range(rng.poisson(0.35 * (a1 - a0))):
+                lab = CAR if rng.random() < 0.75 else big_label()
+                L, Wd = car_dims(lab)
+                v = rng.uniform(6, 13)
+                dirn = rng.choice([-1, 1])
+                lane_off = LANE / 2 * dirn  # drive on the right of the crossing road
+                t_c = rng.uniform(a0 + 1, a1)  # time at the junction centre
+                p_c = pj - tj * lane_off
+                vel = dirn * nj * v
+                objs.append(dict(label=lab, L=L, W=Wd, kind="line", p0=p_c - vel * t_c, vel=vel,
+                                 t0=max(0.0, t_c - 80 / v), t1=min(T, t_c + 80 / v), track=None))
+        self.objects = objs
+
+    def object_states(self, t: np.ndarray):
+        """Positions (S, M, 2), headings (S, M), velocities (S, M, 2), active (S, M) at times ``t`` (S,)."""
+        t = np.asarray(t, np.float64)
+        M = len(self.objects)
+        pos = np.zeros((len(t), M, 2))
+        head = np.zeros((len(t), M))
+        vel = np.zeros((len(t), M, 2))
+        act = np.zeros((len(t), M), bool)
+        for m, o in enumerate(self.objects):
+            if o["kind"] == "line":
+                pos[:, m] = o["p0"] + t[:, None] * o["vel"]
+                vel[:, m] = o["vel"]
+                head[:, m] = np.arctan2(o["vel"][1], o["vel"][0])
+            else:
+                if o["kind"] == "road":
+                    s = o["s0"] + o["v"] * t
+                    v = np.full_like(t, o["v"])
+                else:  # follow: replay the ego car's profile tau seconds ahead, gap metres ahead
+                    s = np.interp(t + o["tau"], self.t_odo, self.s_ego, right=np.nan) + o["gap"]
+                    v = np.interp(t + o["tau"], self.t_odo, self.v_ego, right=np.nan)
+                    last = ~np.isnan(s)
+                    if (~last).any():  # beyond the end of the ego track: keep cruising
+                        t_last = self.t_odo[-1] - o["tau"]
+                        s = np.where(last, s, self.s_ego[-1] + o["gap"] + self.v_ego[-1] * (t - t_last))
+                        v = np.where(last, v, self.v_ego[-1])
+                p, h = self.road.point(s, np.full_like(s, o["d"]))
+                pos[:, m] = p
+                head[:, m] = h + (np.pi if (o["kind"] == "road" and o["v"] < 0) else 0.0)
+                vel[:, m] = np.abs(v)[:, None] * np.stack([np.cos(head[:, m]), np.sin(head[:, m])], -1)
+            act[:, m] = (t >= o["t0"]) & (t <= o["t1"])
+        return pos, head, vel, act
+
+    # -- scans --------------------------------------------------------------------
+    def _scan_schedule(self):
+        rng = self.rng
+        order = rng.permutation([1, 2, 3, 4])
+        offsets = np.arange(4) * SCAN_GAP_S
+        t, times, sensors = rng.uniform(0.0, 0.01), [], []
+        while t < self.T:
+            skip = rng.integers(0, 4) if rng.random() < 0.03 else -1
+            for k in range(4):
+                if k != skip:
+                    times.append(t + offsets[k] + rng.normal(0, 0.0004))
+                    sensors.append(order[k])
+            t += CYCLE_S + rng.normal(0, 0.0005)
+        self.scan_t = np.array(times)
+        self.scan_sensor = np.array(sensors, dtype=np.int64)
+        # odometry starts a little after the first scan: the first scans have no pose (NaN x_seq)
+        self.odo_start = 0.03
+
+    def simulate(self, mountings):
+        rng = self.rng
+        n_scan = len(self.scan_t)
+        pos, head, vel, act = self.object_states(self.scan_t)
+        labels = np.array([o["label"] for o in self.objects], dtype=np.int64)
+        n_obj = len(self.objects)
+        tracks = np.empty(n_obj, dtype="S36")
+        own = _uuids(rng, n_obj)
+        for m, o in enumerate(self.objects):
+            tracks[m] = o["track"] if o["track"] is not None else own[m]
+        templates = [_box_template(o["L"], o["W"], 40) for o in self.objects]
+        tpl_pts = np.stack([tp[0] for tp in templates]) if n_obj else np.zeros((0, 40, 2))
+        tpl_nrm = np.stack([tp[1] for tp in templates]) if n_obj else np.zeros((0, 40, 2))
+        ca = np.array([_COUNT_CURVE[l][0] for l in labels])
+        cb = np.array([_COUNT_CURVE[l][1] for l in labels])
+        rcs_a = np.array([_RCS_CURVE[l][0] for l in labels])
+        rcs_b = np.array([_RCS_CURVE[l][1] for l in labels])
+        rcs_s = np.array([_RCS_CURVE[l][2] for l in labels])
+
+        t_odo_rows = np.arange(self.odo_start, self.t_odo[-1] - 0.2, ODO_DT)
+        out, scans = [], []
+        row = 0
+        for j in range(n_scan):
+            t = self.scan_t[j]
+            sid = int(self.scan_sensor[j])
+            det = self._scan(t, sid, mountings[sid], pos[j], head[j], vel[j], act[j], labels, tracks, tpl_pts,
+                             tpl_nrm, ca, cb, rcs_a, rcs_b, rcs_s, t_odo_rows)
+            k = int(np.clip(np.round((t - self.odo_start) / ODO_DT), 0, len(t_odo_rows) - 1))
+            scans.append((t, sid, row, row + len(det), k))
+            row += len(det)
+            out.append(det)
+        radar = np.concatenate(out) if out else np.zeros(0, RADAR_DTYPE)
+        radar["uuid"] = _uuids(rng, len(radar))
+        odo = np.zeros(len(t_odo_rows), ODOMETRY_DTYPE)
+        odo["x_seq"] = np.interp(t_odo_rows, self.t_odo, self.odo_xy[:, 0])
+        odo["y_seq"] = np.interp(t_odo_rows, self.t_odo, self.odo_xy[:, 1])
+        odo["yaw_seq"] = np.interp(t_odo_rows, self.t_odo, self.odo_yaw)
+        odo["vx"] = np.interp(t_odo_rows, self.t_odo, self.odo_vx)
+        odo["yaw_rate"] = np.interp(t_odo_rows, self.t_odo, self.odo_yaw_rate)
+        return radar, odo, scans, t_odo_rows
+
+    def _scan(self, t, sid, mount, pos, head, vel, act, labels, tracks, tpl_pts, tpl_nrm, ca, cb,
+              rcs_a, rcs_b, rcs_s, t_odo_rows):
+        rng = self.rng
+        ex, ey, eyaw, _, _, s_e = self.ego_at(t)
+        # odometry row of this scan: vx / yaw_rate used for the compensation
+        k = int(np.clip(np.round((t - self.odo_start) / ODO_DT), 0, len(t_odo_rows) - 1))
+        t_row = t_odo_rows[k]
+        vx_o = float(np.interp(t_row, self.t_odo, self.odo_vx))
+        w_o = float(np.interp(t_row, self.t_odo, self.odo_yaw_rate))
+        mx, my, myaw = mount
+        ce, se = np.cos(eyaw), np.sin(eyaw)
+        sp = np.array([ex + ce * mx - se * my, ey + se * mx + ce * my])  # sensor position, global
+        sh = eyaw + myaw  # sensor boresight, global
+        vx_t = float(np.interp(t, self.t_odo, self.odo_vx))
+        w_t = float(np.interp(t, self.t_odo, self.odo_yaw_rate))
+        v_s_car = np.array([vx_t - w_t * my, w_t * mx])  # true sensor velocity, car frame
+        v_s = np.array([ce * v_s_car[0] - se * v_s_car[1], se * v_s_car[0] + ce * v_s_car[1]])
+
+        P, V, RCS, LAB, TRK = [], [], [], [], []
+
+        # --- static scatterers ---
+        a, b = np.searchsorted(self.st_s, [s_e - 140, s_e + 140])
+        xy = self.st_xy[a:b]
+        rel = xy - sp
+        r = np.hypot(rel[:, 0], rel[:, 1])
+        az = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - sh)
+        m = (r > 0.5) & (r < MAX_RANGE) & (np.abs(az) < FOV)
+        nrm = self.st_normal[a:b]
+        cos_inc = -(nrm[:, 0] * rel[:, 0] + nrm[:, 1] * rel[:, 1]) / np.maximum(r, 1e-6)
+        omni = (nrm == 0).all(axis=1)
+        m &= omni | (cos_inc > 0.05)
+        idx = np.flatnonzero(m)
+        r_, az_ = r[idx], az[idx]
+        inc_gain = np.where(omni[idx], 1.0, 0.25 + 0.75 * np.abs(cos_inc[idx]) ** 2)
+        u = rel[idx] / r_[:, None]
+        vr_raw = -(u @ v_s)
+        # clutter-limited zero-Doppler cells: the CFAR threshold is higher where all the static
+        # world piles up (everything, when the ego car stands)
+        snr_db = (self.st_rcs[a:b][idx] + 10 * np.log10(inc_gain) + 20 * np.log10(np.cos(az_) ** 2 + 0.05)
+                  - 40 * np.log10(np.maximum(r_, 1.0)) + 83.0 - 8.0 * (np.abs(vr_raw) < 0.3))
+        snr = 10 ** (snr_db / 10)
+        pd = 1e-4 ** (1.0 / (1.0 + snr))
+        hit = rng.random(len(idx)) < pd
+        idx, r_, snr_db, vr_raw = idx[hit], r_[hit], snr_db[hit], vr_raw[hit]
+        # resolution cells (0.15 m range x 0.1 m/s Doppler): keep the strongest scatterer per cell
+        cell = np.round(r_ / 0.15).astype(np.int64) * 100000 + np.round(vr_raw / 0.1).astype(np.int64)
+        o = np.argsort(-snr_db, kind="stable")
+        _, first = np.unique(cell[o], return_index=True)
+        keep = o[first]
+        n_st = len(keep)
+        P.append(xy[idx[keep]])
+        V.append(np.zeros((n_st, 2)))
+        RCS.append(self.st_rcs[a:b][idx[keep]] + 6.0 * np.log10(np.maximum(r_[keep], 1.0)) + rng.normal(0, 3, n_st))
+        LAB.append(np.full(n_st, STATIC))
+        TRK.append(np.full(n_st, b"", dtype="S36"))
+
+        # --- moving objects ---
+        if len(labels):
+            rel_c = pos - sp
+            rc = np.hypot(rel_c[:, 0], rel_c[:, 1])
+            cand = np.flatnonzero(act & (rc < MAX_RANGE + 8) & (rc > 0.5))
+        else:
+            cand = np.zeros(0, np.int64)
+        if len(cand):
+            ch, shh = np.cos(head[cand]), np.sin(head[cand])
+            R = np.stack([np.stack([ch, -shh], -1), np.stack([shh, ch], -1)], -2)  # (c, 2, 2)
+            gp = np.einsum("cij,ckj->cki", R, tpl_pts[cand]) + pos[cand][:, None, :]
+            gn = np.einsum("cij,ckj->cki", R, tpl_nrm[cand])
+            rel = gp - sp
+            r = np.hypot(rel[..., 0], rel[..., 1])
+            az = _wrap(np.arctan2(rel[..., 1], rel[..., 0]) - sh)
+            facing = (gn * rel).sum(-1) < 0
+            infov = facing & (np.abs(az) < FOV) & (r < MAX_RANGE) & (r > 0.3)
+            n_face = np.maximum(facing.sum(1), 1)
+            n_fov = infov.sum(1)
+            rcen = np.maximum(rc[cand], 1.0)
+            expect = ca[cand] * rcen ** (-cb[cand]) * n_fov / n_face * np.cos(np.minimum(np.abs(az).min(1), FOV)) ** 0.5
+            cnt = np.minimum(rng.poisson(expect), n_fov)
+            # choose which facing scatterers respond: weighted towards specular ones (Gumbel top-k)
+            spec = np.abs((gn * rel).sum(-1)) / np.maximum(r, 1e-6)
+            key = np.where(infov, np.log(0.15 + spec ** 2) + rng.gumbel(size=r.shape), -np.inf)
+            rank = np.argsort(np.argsort(-key, axis=1), axis=1)
+            sel = rank < cnt[:, None]
+            ci, ki = np.nonzero(sel)
+            obj = cand[ci]
+            n_mv = len(obj)
+            P.append(gp[ci, ki])
+            vv = vel[obj].copy()
+            # micro-Doppler: limbs of pedestrians, wheels of vehicles
+            is_ped = np.isin(labels[obj], (PED, GROUP, ANIMAL, OTHER))
+            spd = np.hypot(vv[:, 0], vv[:, 1])
+            jitter = np.where(is_ped, 0.45, 0.08 + 0.02 * spd)
+            u = rel[ci, ki] / r[ci, ki][:, None]
+            vv += u * rng.normal(0, jitter)[:, None]
+            V.append(vv)
+            rr = np.maximum(r[ci, ki], 1.0)
+            RCS.append(rcs_a[obj] + rcs_b[obj] * np.log10(rr) + rng.normal(0, rcs_s[obj]))
+            LAB.append(labels[obj])
+            TRK.append(tracks[obj])
+            # multipath ghosts: the object mirrored in the facade / guard rail on its side -> static
+            g = rng.random(n_mv) < 0.06
+            if g.any():
+                pr, hr = self.road.frame(s_e)
+                nr = np.array([-np.sin(hr), np.cos(hr)])
+                gpnt = gp[ci[g], ki[g]]
+                dt_ = (gpnt - pr) @ nr
+                side = np.where(dt_ >= 0, 1, -1)
+                dw = np.where(side > 0, self.wall_d[1], self.wall_d[-1])
+                ok = np.abs(dt_) < np.abs(dw)
+                gpos = gpnt + (2 * (dw - dt_))[:, None] * nr
+                gvel = vel[obj[g]] - 2 * (vel[obj[g]] @ nr)[:, None] * nr
+                P.append(gpos[ok])
+                V.append(gvel[ok])
+                RCS.append((RCS[-1][g] - rng.uniform(5, 12, g.sum()))[ok])
+                LAB.append(np.full(ok.sum(), STATIC))
+                TRK.append(np.full(ok.sum(), b"", dtype="S36"))
+
+        # --- clutter: random false alarms, some with spurious Doppler ---
+        n_cl = rng.poisson(3.0)
+        rcl = MAX_RANGE * rng.random(n_cl) ** 1.5
+        acl = sh + rng.uniform(-FOV, FOV, n_cl)
+        P.append(sp + rcl[:, None] * np.stack([np.cos(acl), np.sin(acl)], -1))
+        vcl = np.zeros((n_cl, 2))
+        spur = rng.random(n_cl) < 0.3
+        vcl[spur] = np.stack([np.cos(acl[spur]), np.sin(acl[spur])], -1) * rng.uniform(-15, 15, spur.sum())[:, None]
+        V.append(vcl)
+        RCS.append(rng.normal(-20, 5, n_cl))
+        LAB.append(np.full(n_cl, STATIC))
+        TRK.append(np.full(n_cl, b"", dtype="S36"))
+
+        P = np.concatenate(P)
+        V = np.concatenate(V)
+        rel = P - sp
+        r_true = np.hypot(rel[:, 0], rel[:, 1])
+        az_true = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - sh)
+        inside = (r_true > 0.3) & (r_true < MAX_RANGE) & (np.abs(az_true) < FOV)
+        P, V, r_true, az_true = P[inside], V[inside], r_true[inside], az_true[inside]
+        rcs = np.concatenate(RCS)[inside]
+        lab = np.concatenate(LAB)[inside]
+        trk = np.concatenate(TRK)[inside]
+        n = len(P)
+        u = rel[inside] / r_true[:, None]
+        vr_true = ((V - v_s) * u).sum(1)  # radial velocity of target relative to sensor
+        # measurement noise
+        rng_m = r_true + rng.normal(0, 0.04, n)
+        az_m = az_true + rng.normal(0, 1, n) * np.deg2rad(0.25 + 0.9 * (az_true / FOV) ** 2)
+        vr_m = vr_true + rng.normal(0, 0.11, n)
+        phi = az_m + myaw
+        vr_comp = vr_m + (vx_o - w_o * my) * np.cos(phi) + (w_o * mx) * np.sin(phi)
+        x_cc = mx + rng_m * np.cos(phi)
+        y_cc = my + rng_m * np.sin(phi)
+        x_seq = ex + ce * x_cc - se * y_cc
+        y_seq = ey + se * x_cc + ce * y_cc
+        if t < self.odo_start:  # no odometry yet: no global position, no compensation
+            x_seq = np.full(n, np.nan)
+            y_seq = np.full(n, np.nan)
+            vr_comp = np.full(n, np.nan)
+        o = np.argsort(az_m, kind="stable")  # detections listed by azimuth, as a sensor would
+        det = np.zeros(n, RADAR_DTYPE)
+        det["timestamp"] = 0  # filled by the writer
+        det["sensor_id"] = sid
+        det["range_sc"] = rng_m[o]
+        det["azimuth_sc"] = az_m[o]
+        det["rcs"] = np.maximum(rcs, -30.6)[o] if n else rcs
+        det["vr"] = vr_m[o]
+        det["vr_compensated"] = vr_comp[o]
+        det["x_cc"] = x_cc[o]
+        det["y_cc"] = y_cc[o]
+        det["x_seq"] = x_seq[o]
+        det["y_seq"] = y_seq[o]
+        det["track_id"] = trk[o]
+        det["label_id"] = lab[o]
+        return det
+
+
+# ----------------------------------------------------------------------------
+# writing
+# ----------------------------------------------------------------------------
+def sequence_plan(n: int) -> list[tuple[int, str]]:
+    """``(sequence number, category)`` for ``n`` sequences: about 1/6 ``validation``
+    sequences among the paper's val numbers (6, 42, 58, ...), about 1/6 other
+    ``validation`` ones (the test split), the rest ``train``."""
+    if n < 1:
+        raise ValueError(f"sequences must be >= 1, got {n}")
+    n_val = min(len(VAL_SEQUENCES), max(1, round(n / 6))) if n >= 2 else 0
+    n_test = max(1, round(n / 6)) if n >= 3 else 0
+    val = list(VAL_SEQUENCES[:n_val])
+    test_pool = [13, 25, 71, 104, 137, 150, 9, 33, 47, 88, 116, 144, 3, 19, 64, 77, 93, 128, 141, 155]
+    test = [k for k in test_pool if k not in val][:n_test]
+    used = set(val) | set(test)
+    k = 1
+    train = []
+    while len(train) < n - len(val) - len(test):
+        if k not in used and k not in VAL_SEQUENCES:
+            train.append(k)
+        k += 1
+    plan = [(k, "train") for k in train] + [(k, "validation") for k in val + test]
+    return sorted(plan)
+
+
+def _write_sequence(args):
+    out_dir, number, category, seed_seq, duration, scenario = args
+    rng = np.random.default_rng(seed_seq)
+    seq = _Sequence(rng, number, category, duration, scenario)
+    radar, odo, scans, t_odo_rows = seq.simulate(DEFAULT_MOUNTINGS)
+    t0_us = 1_600_000_000_000_000 + number * 10_000_000_000
+    scan_us = t0_us + np.round(np.array([s[0] for s in scans]) * 1e6).astype(np.int64)
+    odo["timestamp"] = t0_us + np.round(t_odo_rows * 1e6).astype(np.int64)
+    lens = np.array([s[3] - s[2] for s in scans], dtype=np.int64)
+    radar["timestamp"] = np.repeat(scan_us, lens)
+    name = f"sequence_{number}"
+    d = Path(out_dir) / name
+    d.mkdir(parents=True, exist_ok=True)
+    import h5py
+
+    tmp = d / "radar_data.h5.tmp"
+    with h5py.File(tmp, "w") as f:
+        f.create_dataset("radar_data", data=radar)
+        f.create_dataset("odometry", data=odo)
+    os.replace(tmp, d / "radar_data.h5")
+    sensors = np.array([s[1] for s in scans])
+    scenes = {}
+    last_of = {}
+    prev_same = [None] * len(scans)
+    for j, s in enumerate(sensors):
+        prev_same[j] = last_of.get(int(s))
+        last_of[int(s)] = j
+    next_same = [None] * len(scans)
+    for j, p in enumerate(prev_same):
+        if p is not None:
+            next_same[p] = j
+    ts = [int(x) for x in scan_us]
+    for j, (t, sid, a, b, k) in enumerate(scans):
+        scenes[str(ts[j])] = {
+            "sensor_id": int(sid),
+            "prev_timestamp": ts[j - 1] if j > 0 else None,
+            "next_timestamp": ts[j + 1] if j + 1 < len(ts) else None,
+            "prev_timestamp_same_sensor": ts[prev_same[j]] if prev_same[j] is not None else None,
+            "next_timestamp_same_sensor": ts[next_same[j]] if next_same[j] is not None else None,
+            "odometry_timestamp": int(odo["timestamp"][k]),
+            "odometry_index": int(k),
+            "image_name": None,
+            "radar_indices": [int(a), int(b)],
+        }
+    with open(d / "scenes.json", "w") as f:
+        json.dump({"sequence_name": name, "category": category, "first_timestamp": ts[0],
+                   "last_timestamp": ts[-1], "scenes": scenes}, f)
+    length = (ts[-1] - ts[0]) / 1e6
+    lab = radar["label_id"]
+    return name, {"category": category, "n_scenes": len(scans), "length": round(length, 3),
+                  "sensors": [1, 2, 3, 4]}, {"rows": len(radar), "scenario": scenario,
+                                             "label_counts": np.bincount(lab, minlength=12).tolist()}
+
+
+def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | None = None,
+             workers: int | None = None, verbose: bool = False) -> Path:
+    """Write a synthetic RadarScenes tree under ``<out_dir>/data`` and return ``Path(out_dir)``.
+
+    Args:
+        out_dir: top folder (created).
+        sequences: number of sequences (split plan: :func:`sequence_plan`).
+        seed: everything is deterministic per seed (and independent of ``workers``).
+        duration: seconds per sequence; default: drawn per sequence in 20-30 s.
+        workers: processes used (default: ``min(2, cpu count)``).
+    """
+    if sequences < 1:
+        raise ValueError(f"sequences must be >= 1, got {sequences}")
+    if duration is not None and not 1.0 <= duration <= 3600:
+        raise ValueError(f"duration must be in [1, 3600] seconds, got {duration}")
+    out = Path(out_dir)
+    data = out / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    plan = sequence_plan(sequences)
+    root = np.random.SeedSequence(seed)
+    children = root.spawn(len(plan))
+    meta_rng = np.random.default_rng([seed, 7919])
+    jobs = []
+    start = {c: int(meta_rng.integers(len(_SCENARIOS))) for c in ("train", "validation")}
+    count = {"train": 0, "validation": 0}
+    for (number, cat), child in zip(plan, children):
+        # scenarios in turn within each category (so that small sets are varied), starting at random
+        scenario = _SCENARIOS[(start[cat] + count[cat]) % len(_SCENARIOS)]
+        count[cat] += 1
+        dur = duration if duration is not None else float(meta_rng.uniform(20, 30))
+        jobs.append((data, number, cat, child, dur, str(scenario)))
+    workers = workers or min(2, os.cpu_count() or 1)
+    t0 = time.time()
+    if workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(workers) as ex:
+            results = list(ex.map(_write_sequence, jobs))
+    else:
+        results = [_write_sequence(j) for j in jobs]
+    seqs = {name: m for name, m, _ in results}
+    with open(data / "sequences.json", "w") as f:
+        json.dump({"n_sequences": len(seqs), "sequences": seqs}, f, indent=1)
+    with open(data / "sensors.json", "w") as f:
+        json.dump({f"radar_{k}": {"id": k, "x": v[0], "y": v[1], "yaw": v[2]} for k, v in DEFAULT_MOUNTINGS.items()},
+                  f, indent=1)
+    if verbose:
+        rows = sum(r["rows"] for _, _, r in results)
+        counts = np.sum([r["label_counts"] for _, _, r in results], axis=0)
+        print(f"wrote {len(seqs)} sequences, {rows} detections to {data} in {time.time() - t0:.1f} s")
+        print("raw label counts:", counts.tolist())
+        print("scenarios:", [(n, r["scenario"]) for n, _, r in results])
+    return out
+
+
+# ----------------------------------------------------------------------------
+# command line
+# ----------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``grt synth`` options to ``parser``."""
+    parser.add_argument("--out", required=True, help="output folder (data/ is written inside)")
+    parser.add_argument("--sequences", type=int, default=12, help="number of sequences (default 12)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="seconds per sequence (default: 20-30 s drawn per sequence)")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default min(2, cores))")
+    parser.add_argument("--plot", action="store_true",
+                        help="also render a bird's-eye view of one cloud to <out>/synth_cloud.png")
+    return parser
+
+
+def run(args) -> Path:
+    """Run ``grt synth`` with parsed ``args`` (see :func:`add_arguments`)."""
+    out = generate(args.out, sequences=args.sequences, seed=args.seed, duration=args.duration,
+                   workers=args.workers, verbose=True)
+    if getattr(args, "plot", False):
+        path = plot_example(out)
+        print(f"plot: {path}")
+    return out
+
+
+def plot_example(root, path=None, index=None) -> Path:
+    """Render one cloud of the data set at ``root`` (default: a busy one of the
+    first sequence) to ``path`` (default ``<root>/synth_cloud.png``)."""
+    from .plot import plot_cloud
+    from .radarscenes import RadarScenes
+    from .labels import STATIC
+
+    ds = RadarScenes(root, split="all", progress=False)
+    if index is None:
+        best, index = -1, 0
+        for i in range(0, min(len(ds), 400), 5):
+            it = ds.load(i)
+            n_mov = int(((it["labels"] != STATIC) & (it["labels"] >= 0)).sum())
+            score = len(np.unique(it["labels"])) * 100 + n_mov
+            if score > best:
+                best, index = score, i
+    it = ds.load(index)
+    path = Path(path) if path is not None else Path(root) / "synth_cloud.png"
+    plot_cloud(it["points"], it["labels"], path, title=f"{it['sequence']} t={it['timestamp']} "
+                                                        f"({len(it['points'])} points)",
+               velocity=it["features"][:, ds.features.index("v")] if "v" in ds.features else None)
+    return path
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m grt.data.synthetic", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()

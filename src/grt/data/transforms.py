@@ -1,0 +1,334 @@
+"""Train-time augmentation of cloud items (dicts as :class:`grt.data.RadarScenes` returns).
+
+Every transform maps an item to a new item (inputs are not modified) and keeps
+``points``, the ``x``/``y`` feature columns, ``labels``, ``uuids`` and
+``track_ids`` row-aligned.
+
+Doppler semantics.  The feature ``v`` is the ego-motion compensated radial
+velocity ``v = v_target . u``, ``u`` the unit line of sight.  The geometric
+augmentations act about the car-frame origin (the rear axle, within ~4 m of
+every sensor, so lines of sight through it are a close stand-in for the
+sensors'):
+
+* rotation by ``theta`` about the origin rotates a target's position and its
+  velocity together, so ``v_target . u`` is unchanged: ``v`` is kept as is and
+  only the points and the x/y feature columns turn.  (Rotating points while
+  also "rotating" ``v`` would be wrong: it is a scalar along the line of
+  sight, not a vector in the plane);
+* scaling by ``s`` moves a target along its line of sight, so ``u`` and hence
+  ``v`` are unchanged (it is a scene with targets slightly nearer/farther);
+* jitter moves points by centimetres, far below any change of ``u`` that
+  would matter for ``v``;
+* instance pasting places an object from another cloud at its own range and
+  a random azimuth (a rotation about the origin), so by the same argument its
+  points keep their ``v``; ``rcs`` is kept too (same range).
+
+Use :func:`train_transform` to build the default pipeline.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .labels import FEATURE_NAMES, IGNORE_INDEX, STATIC
+
+__all__ = ["Compose", "RandomScale", "RandomRotation", "RandomJitter", "InstanceBank", "InstanceAugmentation",
+           "train_transform"]
+
+_ROW_KEYS = ("points", "features", "labels", "uuids", "track_ids")
+
+
+class _Random:
+    """Own numpy generator, reseeded in every process (DataLoader workers draw
+    different numbers: seeded from ``torch.initial_seed()`` unless ``seed``)."""
+
+    def __init__(self, seed=None):
+        self.seed = seed
+        self._rng = None
+        self._pid = None
+
+    @property
+    def rng(self) -> np.random.Generator:
+        if self._rng is None or self._pid != os.getpid():
+            seed = self.seed
+            if seed is None:
+                import torch
+
+                seed = torch.initial_seed()
+            self._rng = np.random.default_rng([int(seed) % 2**63, os.getpid()] if self.seed is None else int(seed))
+            self._pid = os.getpid()
+        return self._rng
+
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        d["_rng"] = None
+        d["_pid"] = None
+        return d
+
+
+def _xy_cols(features: Sequence[str]):
+    features = tuple(features)
+    return (features.index("x") if "x" in features else None, features.index("y") if "y" in features else None)
+
+
+def _copy(item: dict) -> dict:
+    out = dict(item)
+    for k in ("points", "features"):
+        out[k] = np.array(item[k], dtype=np.float32, copy=True)
+    return out
+
+
+class Compose:
+    """Apply ``transforms`` in order."""
+
+    def __init__(self, transforms: Sequence[Callable]):
+        self.transforms = list(transforms)
+
+    def __call__(self, item: dict) -> dict:
+        for t in self.transforms:
+            item = t(item)
+        return item
+
+    def __repr__(self):
+        return "Compose(" + ", ".join(repr(t) for t in self.transforms) + ")"
+
+
+class _Geometric(_Random):
+    def __init__(self, features=FEATURE_NAMES, seed=None):
+        super().__init__(seed)
+        self.features = tuple(features)
+        self.cx, self.cy = _xy_cols(self.features)
+
+    def _apply(self, item, fn):
+        out = _copy(item)
+        out["points"][:, :2] = fn(out["points"][:, :2].astype(np.float64)).astype(np.float32)
+        if self.cx is not None or self.cy is not None:
+            f = out["features"]
+            xy = np.zeros((len(f), 2))
+            if self.cx is not None:
+                xy[:, 0] = f[:, self.cx]
+            if self.cy is not None:
+                xy[:, 1] = f[:, self.cy]
+            new = fn(xy)
+            if self.cx is not None and self.cy is not None:
+                f[:, self.cx], f[:, self.cy] = new[:, 0], new[:, 1]
+            else:  # only one coordinate is a feature: recompute it from the transformed points
+                if self.cx is not None:
+                    f[:, self.cx] = out["points"][:, 0]
+                if self.cy is not None:
+                    f[:, self.cy] = out["points"][:, 1]
+        return out
+
+
+class RandomScale(_Geometric):
+    """Scale points (and the x/y features) by ``s ~ U(low, high)`` about the origin; ``v``, ``rcs`` kept."""
+
+    def __init__(self, low=0.95, high=1.05, features=FEATURE_NAMES, seed=None):
+        if not 0 < low <= high:
+            raise ValueError(f"RandomScale: need 0 < low <= high, got low={low}, high={high}")
+        super().__init__(features, seed)
+        self.low, self.high = low, high
+
+    def __call__(self, item):
+        s = self.rng.uniform(self.low, self.high)
+        return self._apply(item, lambda xy: xy * s)
+
+    def __repr__(self):
+        return f"RandomScale({self.low}, {self.high})"
+
+
+class RandomRotation(_Geometric):
+    """Rotate points and the x/y features by ``theta ~ U(-max_angle, max_angle)`` (radians) about
+    the origin; ``v`` is kept (see the module docstring)."""
+
+    def __init__(self, max_angle=np.pi, features=FEATURE_NAMES, seed=None):
+        if not max_angle >= 0:
+            raise ValueError(f"RandomRotation: max_angle must be >= 0, got {max_angle}")
+        super().__init__(features, seed)
+        self.max_angle = float(max_angle)
+
+    def __call__(self, item):
+        th = self.rng.uniform(-self.max_angle, self.max_angle)
+        c, s = np.cos(th), np.sin(th)
+        rot = np.array([[c, -s], [s, c]])
+        return self._apply(item, lambda xy: xy @ rot.T)
+
+    def __repr__(self):
+        return f"RandomRotation(max_angle={self.max_angle:.3f})"
+
+
+class RandomJitter(_Geometric):
+    """Add ``N(0, sigma)`` noise clipped to ``+-clip`` metres to each point (same noise in the x/y features)."""
+
+    def __init__(self, sigma=0.02, clip=0.1, features=FEATURE_NAMES, seed=None):
+        if sigma < 0 or clip < 0:
+            raise ValueError(f"RandomJitter: sigma and clip must be >= 0, got {sigma}, {clip}")
+        super().__init__(features, seed)
+        self.sigma, self.clip = sigma, clip
+
+    def __call__(self, item):
+        noise = np.clip(self.rng.normal(0, self.sigma, (len(item["points"]), 2)), -self.clip, self.clip)
+        return self._apply(item, lambda xy: xy + noise)
+
+    def __repr__(self):
+        return f"RandomJitter(sigma={self.sigma}, clip={self.clip})"
+
+
+class InstanceBank:
+    """Moving objects cut out of clouds, for pasting into others.
+
+    ``instances`` is a list of dicts ``{points (k, 2), features (k, F), labels (k,),
+    uuids (k,), track_ids (k,), label int}``: the points of one track (one object)
+    in one cloud, with a moving class label (``0..4``).
+    """
+
+    def __init__(self, instances: list, features: Sequence[str] = FEATURE_NAMES):
+        self.instances = list(instances)
+        self.features = tuple(features)
+        self.class_of = np.array([inst["label"] for inst in self.instances], dtype=np.int64)
+
+    @classmethod
+    def from_dataset(cls, dataset, max_items: int | None = 2000, min_points: int = 1) -> "InstanceBank":
+        """Collect instances from up to ``max_items`` clouds spread evenly over
+        ``dataset`` (uses ``dataset.load`` if present, i.e. without augmentation)."""
+        n = len(dataset)
+        ids = np.arange(n) if max_items is None or max_items >= n else \
+            np.unique(np.linspace(0, n - 1, max_items).round().astype(np.int64))
+        get = getattr(dataset, "load", None) or dataset.__getitem__
+        out = []
+        for i in ids:
+            out += cls.instances_of(get(int(i)), min_points)
+        return cls(out, getattr(dataset, "features", FEATURE_NAMES))
+
+    @staticmethod
+    def instances_of(item: dict, min_points: int = 1) -> list:
+        """The moving objects of one item, grouped by ``track_ids``."""
+        lab = np.asarray(item["labels"])
+        if "track_ids" not in item:
+            raise KeyError("instance augmentation needs item['track_ids']")
+        trk = np.asarray(item["track_ids"])
+        moving = (lab != STATIC) & (lab != IGNORE_INDEX)
+        out = []
+        for t in np.unique(trk[moving]):
+            if t == "" or t == b"":
+                continue
+            m = moving & (trk == t)
+            if m.sum() < min_points:
+                continue
+            cls_ = np.bincount(lab[m]).argmax()
+            m &= lab == cls_
+            out.append({k: np.asarray(item[k])[m].copy() for k in _ROW_KEYS if k in item} | {"label": int(cls_)})
+        return out
+
+    def __len__(self):
+        return len(self.instances)
+
+
+class InstanceAugmentation(_Random):
+    """Paste up to ``max_instances`` objects from ``bank`` into a cloud with probability ``prob``.
+
+    Each pasted object keeps its range and is rotated about the origin to a
+    random azimuth (``v``/``rcs`` kept, see the module docstring).  Objects are
+    drawn class-balanced (``balance=True``: uniform over classes, then over the
+    bank's instances of that class).  Existing static points inside the
+    object's footprint (its bounding box + ``margin``) are removed -- the object
+    now hides them; an object whose footprint holds a non-static point of the
+    cloud is not pasted.
+    """
+
+    def __init__(self, bank: InstanceBank, prob=0.5, max_instances=3, balance=True, margin=0.3, seed=None):
+        if not 0 <= prob <= 1:
+            raise ValueError(f"InstanceAugmentation: prob must be in [0, 1], got {prob}")
+        if max_instances < 1:
+            raise ValueError(f"InstanceAugmentation: max_instances must be >= 1, got {max_instances}")
+        super().__init__(seed)
+        self.bank = bank
+        self.prob, self.max_instances, self.balance, self.margin = prob, max_instances, balance, margin
+        self.cx, self.cy = _xy_cols(bank.features)
+
+    def _pick(self):
+        rng = self.rng
+        if self.balance:
+            classes = np.unique(self.bank.class_of)
+            c = rng.choice(classes)
+            return int(rng.choice(np.flatnonzero(self.bank.class_of == c)))
+        return int(rng.integers(len(self.bank)))
+
+    def __call__(self, item):
+        rng = self.rng
+        if len(self.bank) == 0 or rng.random() >= self.prob:
+            return item
+        out = _copy(item)
+        for k in ("labels", "uuids", "track_ids"):
+            if k in out:
+                out[k] = np.asarray(out[k]).copy()
+        for _ in range(int(rng.integers(1, self.max_instances + 1))):
+            inst = self.bank.instances[self._pick()]
+            th = rng.uniform(-np.pi, np.pi)
+            c, s = np.cos(th), np.sin(th)
+            p = inst["points"].astype(np.float64) @ np.array([[c, -s], [s, c]]).T
+            lo, hi = p.min(0) - self.margin, p.max(0) + self.margin
+            pts = out["points"][:, :2]
+            inside = ((pts >= lo) & (pts <= hi)).all(1)
+            if (inside & (out["labels"] != STATIC)).any():
+                continue  # would overlap another object
+            keep = ~inside
+            f = inst["features"].astype(np.float32).copy()
+            if self.cx is not None:
+                f[:, self.cx] = p[:, 0]
+            if self.cy is not None:
+                f[:, self.cy] = p[:, 1]
+            add = {"points": p.astype(np.float32), "features": f, "labels": inst["labels"],
+                   "uuids": inst.get("uuids"), "track_ids": inst.get("track_ids")}
+            if out["features"].shape[1] != f.shape[1]:
+                raise ValueError(f"InstanceAugmentation: bank has {f.shape[1]} feature columns, item "
+                                 f"{out['features'].shape[1]}")
+            for k in _ROW_KEYS:
+                if k in out and add[k] is not None:
+                    out[k] = np.concatenate([np.asarray(out[k])[keep], add[k]])
+        return out
+
+    def __repr__(self):
+        return (f"InstanceAugmentation(bank={len(self.bank)} objects, prob={self.prob}, "
+                f"max_instances={self.max_instances}, balance={self.balance})")
+
+
+def train_transform(dataset_or_bank=None, *, scale=(0.95, 1.05), rotation=np.pi, jitter=0.02, jitter_clip=0.1,
+                    instance_prob=0.5, max_instances=3, balance=True, bank_items=2000, features=None,
+                    seed=None) -> Compose:
+    """The training augmentation: instance pasting (if a dataset or an
+    :class:`InstanceBank` is given), then scaling, rotation and jitter.
+
+    Args:
+        dataset_or_bank: a dataset (its moving objects form the bank, from up to
+            ``bank_items`` clouds) or an ``InstanceBank``; ``None`` = no pasting.
+        scale: ``(low, high)`` of the scale factor, or ``None`` to skip.
+        rotation: maximum rotation angle in radians (``None``/0 to skip).
+        jitter: sigma of the coordinate jitter in metres (``None``/0 to skip);
+            clipped at ``jitter_clip``.
+        instance_prob / max_instances / balance: see :class:`InstanceAugmentation`.
+        features: feature names of the items (default: the dataset's, else
+            ``FEATURE_NAMES``) -- to find the x/y columns.
+        seed: fixed seed (tests); default: from ``torch.initial_seed()`` per process.
+    """
+    ts = []
+    bank = None
+    if isinstance(dataset_or_bank, InstanceBank):
+        bank = dataset_or_bank
+    elif dataset_or_bank is not None:
+        bank = InstanceBank.from_dataset(dataset_or_bank, max_items=bank_items)
+    if features is None:
+        features = bank.features if bank is not None else getattr(dataset_or_bank, "features", FEATURE_NAMES)
+    sub = (lambda k: None) if seed is None else (lambda k: seed * 7 + k)  # noqa: E731
+    if bank is not None and instance_prob > 0:
+        ts.append(InstanceAugmentation(bank, instance_prob, max_instances, balance, seed=sub(1)))
+    if scale is not None:
+        ts.append(RandomScale(scale[0], scale[1], features, seed=sub(2)))
+    if rotation:
+        ts.append(RandomRotation(rotation, features, seed=sub(3)))
+    if jitter:
+        ts.append(RandomJitter(jitter, jitter_clip, features, seed=sub(4)))
+    return Compose(ts)

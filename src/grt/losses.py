@@ -1,0 +1,171 @@
+"""Training losses: Lovász-softmax and class-weighted cross-entropy.
+
+The GRT recipe (DESIGN.md §5, after Schumann et al.) is
+
+    loss = lovasz_softmax(softmax(logits), labels) + CE(logits, labels, weight=w)
+
+with ``w = 8.0`` for the five moving classes and ``0.5`` for static.  Points
+whose label equals the ignore index (``grt.data.IGNORE_INDEX`` = -100: the
+RadarScenes "animal" and "other" detections) take no part in either term.
+
+Shapes: ``logits`` ``(N, C)`` float, one row per point of the packed batch;
+``labels`` ``(N,)`` int64 in ``[0, C)`` or the ignore index.
+
+The Lovász-softmax loss (Berman et al., CVPR 2018) is the Lovász extension of
+the per-class Jaccard loss, evaluated on the vector of per-point errors
+``m_i = |[y_i == c] - p_i(c)|``: with the errors sorted in decreasing order,
+``loss_c = sum_i m_(i) * g_i`` where ``g`` is the discrete derivative of the
+Jaccard loss of the growing prefix sets.  Here the whole packed batch is one
+"image" (all points of all clouds), the variant the paper's loss reduces to
+when the batch is flattened.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+
+__all__ = [
+    "IGNORE_INDEX",
+    "lovasz_grad",
+    "lovasz_softmax",
+    "class_weights",
+    "GRTLoss",
+]
+
+IGNORE_INDEX = -100  # mirrors grt.data.IGNORE_INDEX (kept here so losses import alone)
+
+
+def lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
+    """Gradient of the Lovász extension of the Jaccard loss w.r.t. sorted errors.
+
+    Args:
+        gt_sorted: ``(P,)`` float/bool, 1 where the point belongs to the class,
+            ordered by decreasing error.
+
+    Returns:
+        ``(P,)`` float: ``g_i = J(prefix_i) - J(prefix_{i-1})`` where
+        ``J(S) = 1 - |gt \\ S| / |gt ∪ S|`` is the Jaccard loss when the points
+        of the prefix ``S`` are mispredicted.
+    """
+    gt_sorted = gt_sorted.to(torch.float64 if gt_sorted.dtype == torch.float64 else torch.float32)
+    p = gt_sorted.numel()
+    gts = gt_sorted.sum()
+    intersection = gts - gt_sorted.cumsum(0)
+    union = gts + (1.0 - gt_sorted).cumsum(0)
+    jaccard = 1.0 - intersection / union
+    if p > 1:
+        jaccard = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+    return jaccard
+
+
+def lovasz_softmax(
+    probs: torch.Tensor,
+    labels: torch.Tensor,
+    *,
+    classes: str | Sequence[int] = "present",
+    ignore_index: int = IGNORE_INDEX,
+) -> torch.Tensor:
+    """Lovász-softmax loss over all points of a packed batch.
+
+    Args:
+        probs: ``(N, C)`` class probabilities (softmax of the logits).
+        labels: ``(N,)`` int64 labels in ``[0, C)``; ``ignore_index`` rows are
+            dropped.
+        classes: ``"present"`` averages over the classes that occur in the
+            (non-ignored) labels, ``"all"`` over all ``C`` classes, or an
+            explicit list of class indices.
+        ignore_index: label value that takes no part.
+
+    Returns:
+        Scalar tensor (0 with a gradient path when no point is left).
+    """
+    if probs.dim() != 2:
+        raise ValueError(f"lovasz_softmax: probs must be (N, C), got shape {tuple(probs.shape)}")
+    if labels.dim() != 1 or labels.shape[0] != probs.shape[0]:
+        raise ValueError(
+            f"lovasz_softmax: labels must be (N,) with N={probs.shape[0]}, got shape {tuple(labels.shape)}"
+        )
+    valid = labels != ignore_index
+    probs = probs[valid]
+    labels = labels[valid]
+    num_classes = probs.shape[1]
+    if probs.shape[0] == 0:
+        return probs.sum() * 0.0
+    if classes == "present":
+        class_list = torch.unique(labels).tolist()
+    elif classes == "all":
+        class_list = list(range(num_classes))
+    else:
+        class_list = [int(c) for c in classes]
+    losses = []
+    for c in class_list:
+        fg = (labels == c).to(probs.dtype)
+        errors = (fg - probs[:, c]).abs()
+        errors_sorted, perm = torch.sort(errors, descending=True)
+        losses.append(torch.dot(errors_sorted, lovasz_grad(fg[perm]).to(probs.dtype)))
+    if not losses:
+        return probs.sum() * 0.0
+    return torch.stack(losses).mean()
+
+
+def class_weights(
+    num_classes: int = 6, static_index: int = 5, moving: float = 8.0, static: float = 0.5
+) -> torch.Tensor:
+    """Cross-entropy class weights of the paper: ``moving`` for every class but
+    ``static_index``, which gets ``static``.  Returns ``(num_classes,)`` float32."""
+    if not 0 <= static_index < num_classes:
+        raise ValueError(f"class_weights: static_index={static_index} not in [0, {num_classes})")
+    w = torch.full((num_classes,), float(moving))
+    w[static_index] = float(static)
+    return w
+
+
+class GRTLoss(torch.nn.Module):
+    """``lovasz_weight * Lovász-softmax + ce_weight * weighted cross-entropy``.
+
+    Args:
+        weight: ``(C,)`` cross-entropy class weights (see :func:`class_weights`),
+            or ``None`` for unweighted.
+        ignore_index: label value excluded from both terms.
+        lovasz_weight, ce_weight: multipliers of the two terms.
+
+    ``forward(logits (N, C), labels (N,)) -> (loss, parts)`` where ``parts`` is a
+    dict of detached scalar tensors ``{"lovasz", "ce"}`` for logging (tensors,
+    so logging does not force a device sync every step).  Logits are cast
+    to float32 first, so the loss is computed in full precision under autocast.
+    """
+
+    def __init__(
+        self,
+        weight: Optional[torch.Tensor] = None,
+        ignore_index: int = IGNORE_INDEX,
+        lovasz_weight: float = 1.0,
+        ce_weight: float = 1.0,
+    ):
+        super().__init__()
+        if weight is not None:
+            self.register_buffer("weight", torch.as_tensor(weight, dtype=torch.float32).clone())
+        else:
+            self.weight = None
+        self.ignore_index = int(ignore_index)
+        self.lovasz_weight = float(lovasz_weight)
+        self.ce_weight = float(ce_weight)
+
+    def forward(self, logits: torch.Tensor, labels: torch.Tensor):
+        logits = logits.float()
+        labels = labels.long()
+        if self.weight is not None and self.weight.numel() != logits.shape[1]:
+            raise ValueError(
+                f"GRTLoss: {self.weight.numel()} class weights for logits with {logits.shape[1]} classes"
+            )
+        valid = labels != self.ignore_index
+        if bool(valid.any()):
+            ce = F.cross_entropy(logits, labels, weight=self.weight, ignore_index=self.ignore_index)
+        else:  # cross_entropy returns NaN when every target is ignored
+            ce = logits.sum() * 0.0
+        lov = lovasz_softmax(F.softmax(logits, dim=1), labels, ignore_index=self.ignore_index)
+        loss = self.lovasz_weight * lov + self.ce_weight * ce
+        return loss, {"lovasz": lov.detach(), "ce": ce.detach()}

@@ -1,0 +1,189 @@
+"""Attentive downsampling (ADS) and upsampling (AUS), paper Sec. III-D/E, with
+their ablation substitutes (Point Transformer's kNN max pooling and
+inverse-distance interpolation).
+
+All modules work on packed clouds: ``points (N, D)`` float, ``features (N, C)``,
+``offset (B,)`` int32/int64 cumulative end rows (DESIGN.md §1).  Padding
+neighbours (knn's ``-1``, when a cloud has fewer points than ``k``) take no
+part in any sum, softmax or maximum.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from .. import ops
+from .attention import check_packed, gather_rows, relative_positions
+from .segment import cloud_ids, segment_softmax
+
+__all__ = ["AttentiveDownsampling", "AttentiveUpsampling"]
+
+
+def _fc_norm_gelu(in_dim: int, out_dim: int) -> nn.Sequential:
+    # The FC before a LayerNorm carries no bias (the norm's shift replaces it);
+    # this also makes the block invariant to the scale of its input, which
+    # matters after sums of cloud-normalised attention weights.
+    return nn.Sequential(nn.Linear(in_dim, out_dim, bias=False), nn.LayerNorm(out_dim), nn.GELU())
+
+
+class AttentiveDownsampling(nn.Module):
+    """Attentive downsampling: FPS centres, each gathering its kNN with cloud-normalised attention.
+
+    ``mode="attentive"`` (the paper's ADS):
+        ``s_j = W_f [x_j, p_j]`` per input point (``W_f: (C + D) -> C``);
+        ``a_j = softmax`` of ``s_j`` over all points of ``j``'s cloud, per channel;
+        ``y_i = sum_{j in kNN(i)} a_j * x_j`` for every FPS centre ``i``;
+        output ``GELU(LN(FC(y_i)))`` with ``FC: C -> out_dim``.
+    ``mode="maxpool"`` (Point Transformer's TransitionDown, the ablation):
+        ``y_i = max_{j in kNN(i)} GELU(LN(FC([p_j - p_i, x_j])))``.
+
+    Args:
+        in_dim: input channels ``C``.
+        out_dim: output channels.
+        num_neighbors: ``k`` of the kNN around each centre (paper: ``N_d = 9``).
+        ratio: fraction of each cloud's points kept (``ceil(n * ratio)``, at
+            least 1 for a non-empty cloud; see ``grt.ops.sample_offsets``).
+        mode: ``"attentive"`` or ``"maxpool"``.
+        point_dim: ``D``.
+
+    ``forward(points (N, D), features (N, in_dim), offset (B,), *, new_offset=None, num_samples=None)
+    -> (points (M, D), features (M, out_dim), offset (B,))`` of the sampled centres,
+    ``M = new_offset[-1]``.  ``new_offset`` (from ``grt.ops.sample_offsets``)
+    and the int ``num_samples`` may be passed in when known; otherwise ``M`` is
+    read back from the device once (the one host sync of this module).
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, num_neighbors: int = 9, ratio: float = 0.5,
+                 mode: str = "attentive", *, point_dim: int = 2):
+        super().__init__()
+        if mode not in ("attentive", "maxpool"):
+            raise ValueError(f"AttentiveDownsampling: mode must be 'attentive' or 'maxpool', got {mode!r}")
+        if not 0.0 < ratio <= 1.0:
+            raise ValueError(f"AttentiveDownsampling: ratio must be in (0, 1], got {ratio}")
+        if num_neighbors <= 0 or point_dim < 2:
+            raise ValueError(f"AttentiveDownsampling: need num_neighbors > 0 and point_dim >= 2, got "
+                             f"num_neighbors={num_neighbors}, point_dim={point_dim}")
+        self.in_dim, self.out_dim, self.num_neighbors = in_dim, out_dim, num_neighbors
+        self.ratio, self.mode, self.point_dim = ratio, mode, point_dim
+        if mode == "attentive":
+            self.score = nn.Linear(in_dim + point_dim, in_dim)
+            self.proj = _fc_norm_gelu(in_dim, out_dim)
+        else:
+            self.proj = _fc_norm_gelu(point_dim + in_dim, out_dim)
+
+    def extra_repr(self) -> str:
+        return (f"in_dim={self.in_dim}, out_dim={self.out_dim}, num_neighbors={self.num_neighbors}, "
+                f"ratio={self.ratio}, mode={self.mode!r}, point_dim={self.point_dim}")
+
+    def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
+                new_offset: torch.Tensor | None = None, num_samples: int | None = None):
+        check_packed("AttentiveDownsampling", points, features, offset, self.point_dim, self.in_dim)
+        # farthest point sampling picks the centres of each cloud
+        if new_offset is None:
+            new_offset = ops.sample_offsets(offset, self.ratio)
+        centre_idx = ops.fps(points, offset, new_offset, num_samples)
+        centres = points.index_select(0, centre_idx)
+        # local areas: the k nearest input points of every centre, same cloud
+        idx, _ = ops.knn(centres, new_offset, points, offset, self.num_neighbors)
+        valid = (idx >= 0).unsqueeze(-1)
+
+        if self.mode == "attentive":
+            # attention weights from [x_j, p_j], one FC layer, normalised over the whole cloud
+            scores = self.score(torch.cat([features, points.to(features.dtype)], dim=-1))
+            weights = segment_softmax(scores, cloud_ids(offset, points.shape[0]), offset.shape[0])
+            weighted = (weights * features).to(features.dtype)
+            # y_i = sum over the centre's kNN of a_j * x_j
+            y = gather_rows(weighted, idx).masked_fill(~valid, 0.0).sum(dim=1)
+            out = self.proj(y)
+        else:
+            # grouped [p_j - p_i, x_j] -> FC - Norm - GELU, max over the kNN
+            rel = -relative_positions(centres, points, idx)
+            grouped = torch.cat([rel.to(features.dtype), gather_rows(features, idx)], dim=-1)
+            out = self.proj(grouped).masked_fill(~valid, float("-inf")).amax(dim=1)
+        return centres, out, new_offset
+
+
+class AttentiveUpsampling(nn.Module):
+    """Attentive upsampling: coarse features spread to the fine points with cloud-normalised attention.
+
+    Skip (fine) and coarse features each pass ``GELU(LN(FC(.)))`` to ``out_dim``
+    (``s`` and ``f``).  ``mode="attentive"`` (the paper's AUS): for every fine
+    point ``i`` and each of its ``k`` nearest coarse points ``j``,
+    ``s_ij = W [f_j, p_i - p_j]``; ``a_ij`` = softmax of ``s_ij`` over all
+    pairs of the cloud, per channel; output
+    ``s_i + GELU(LN(FC(sum_j a_ij * f_j)))``.
+    ``mode="interpolate"`` (Point Transformer's TransitionUp, the ablation):
+    output ``s_i + sum_j w_ij f_j`` over the 3 nearest coarse points with
+    normalised inverse-distance weights ``w_ij ~ 1 / (|p_i - p_j| + 1e-8)``.
+
+    Args:
+        coarse_dim: channels of the coarse features.
+        skip_dim: channels of the fine (skip-connection) features.
+        out_dim: output channels.
+        num_neighbors: ``k`` coarse neighbours per fine point (paper: 9;
+            ``mode="interpolate"`` always uses 3).
+        mode: ``"attentive"`` or ``"interpolate"``.
+        point_dim: ``D``.
+
+    ``forward(coarse_points (M, D), coarse_features (M, coarse_dim), coarse_offset (B,),
+    fine_points (N, D), fine_features (N, skip_dim), fine_offset (B,)) -> (N, out_dim)``.
+    Both sets hold the same ``B`` clouds; a non-empty fine cloud needs a
+    non-empty coarse cloud.
+    """
+
+    def __init__(self, coarse_dim: int, skip_dim: int, out_dim: int, num_neighbors: int = 9,
+                 mode: str = "attentive", *, point_dim: int = 2):
+        super().__init__()
+        if mode not in ("attentive", "interpolate"):
+            raise ValueError(f"AttentiveUpsampling: mode must be 'attentive' or 'interpolate', got {mode!r}")
+        if num_neighbors <= 0 or point_dim < 2:
+            raise ValueError(f"AttentiveUpsampling: need num_neighbors > 0 and point_dim >= 2, got "
+                             f"num_neighbors={num_neighbors}, point_dim={point_dim}")
+        self.coarse_dim, self.skip_dim, self.out_dim = coarse_dim, skip_dim, out_dim
+        self.mode, self.point_dim = mode, point_dim
+        self.num_neighbors = num_neighbors if mode == "attentive" else 3
+        self.skip_proj = _fc_norm_gelu(skip_dim, out_dim)
+        self.coarse_proj = _fc_norm_gelu(coarse_dim, out_dim)
+        if mode == "attentive":
+            # W [f_j, r_ij] = W_f f_j + W_r r_ij: the feature part is computed once per coarse point.
+            self.score_feat = nn.Linear(out_dim, out_dim)
+            self.score_pos = nn.Linear(point_dim, out_dim, bias=False)
+            self.out_proj = _fc_norm_gelu(out_dim, out_dim)
+
+    def extra_repr(self) -> str:
+        return (f"coarse_dim={self.coarse_dim}, skip_dim={self.skip_dim}, out_dim={self.out_dim}, "
+                f"num_neighbors={self.num_neighbors}, mode={self.mode!r}, point_dim={self.point_dim}")
+
+    def forward(self, coarse_points: torch.Tensor, coarse_features: torch.Tensor, coarse_offset: torch.Tensor,
+                fine_points: torch.Tensor, fine_features: torch.Tensor, fine_offset: torch.Tensor) -> torch.Tensor:
+        check_packed("AttentiveUpsampling (coarse)", coarse_points, coarse_features, coarse_offset,
+                     self.point_dim, self.coarse_dim)
+        check_packed("AttentiveUpsampling (fine)", fine_points, fine_features, fine_offset,
+                     self.point_dim, self.skip_dim)
+        if coarse_offset.shape != fine_offset.shape:
+            raise ValueError(f"AttentiveUpsampling: coarse_offset {tuple(coarse_offset.shape)} and fine_offset "
+                             f"{tuple(fine_offset.shape)} must describe the same number of clouds")
+        # separate FC - Norm - GELU for the skip connection and the coarse features
+        skip = self.skip_proj(fine_features)
+        f = self.coarse_proj(coarse_features)
+        # the k nearest coarse points of every fine point, same cloud
+        idx, dist2 = ops.knn(fine_points, fine_offset, coarse_points, coarse_offset, self.num_neighbors)
+        valid = idx >= 0
+        f_j = gather_rows(f, idx)  # (N, k, out_dim)
+
+        if self.mode == "attentive":
+            # attention weights from [f_j, p_i - p_j], normalised over all pairs of the cloud
+            rel = relative_positions(fine_points, coarse_points, idx).to(f.dtype)
+            scores = gather_rows(self.score_feat(f), idx) + self.score_pos(rel)
+            weights = segment_softmax(scores, cloud_ids(fine_offset, fine_points.shape[0]),
+                                      fine_offset.shape[0], mask=valid)
+            # y_i = sum_j a_ij * f_j, then FC - Norm - GELU, added to the skip features
+            y = (weights * f_j).sum(dim=1).to(f.dtype)
+            return skip + self.out_proj(y)
+
+        # inverse-distance weighted average of the 3 nearest coarse features
+        inv = torch.where(valid, 1.0 / (dist2.clamp_min(0).sqrt() + 1e-8), torch.zeros_like(dist2))
+        w = inv / inv.sum(dim=1, keepdim=True).clamp_min(torch.finfo(inv.dtype).tiny)
+        return skip + (w.unsqueeze(-1).to(f.dtype) * f_j).sum(dim=1)

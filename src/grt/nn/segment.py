@@ -1,0 +1,96 @@
+"""Reductions over the clouds of a packed batch, without Python loops over clouds.
+
+A packed batch holds ``B`` clouds in ``N`` rows; ``offset`` ``(B,)`` is the
+cumulative END row of each cloud (no leading zero, ``offset[-1] == N``, empty
+clouds allowed).  Every function here works on the per-row cloud id
+``cloud_ids(offset, N)`` with scatter / index-add kernels, so it costs a fixed
+number of kernel launches whatever ``B`` is and never reads a device tensor
+back to the host.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["cloud_ids", "segment_softmax", "segment_sum"]
+
+
+def cloud_ids(offset: torch.Tensor, num_rows: int) -> torch.Tensor:
+    """Cloud index of every row of a packed batch.
+
+    Args:
+        offset: ``(B,)`` int32/int64 cumulative end rows (``offset[-1] == num_rows``).
+        num_rows: ``N``, the number of rows.
+
+    Returns:
+        ``(N,)`` int64: ``ids[r] = b`` where ``offset[b-1] <= r < offset[b]``
+        (``offset[-1]`` read as 0).  Empty clouds own no row.
+    """
+    rows = torch.arange(num_rows, device=offset.device, dtype=offset.dtype)
+    # Number of cloud ends <= r, i.e. the first cloud whose end lies beyond r.
+    return torch.searchsorted(offset, rows, right=True)
+
+
+def segment_sum(src: torch.Tensor, ids: torch.Tensor, num_segments: int) -> torch.Tensor:
+    """Sum of the rows of ``src`` ``(N, ...)`` per segment: ``(num_segments, ...)``."""
+    out = src.new_zeros((num_segments,) + tuple(src.shape[1:]))
+    return out.index_add(0, ids, src)
+
+
+def segment_softmax(
+    scores: torch.Tensor,
+    ids: torch.Tensor,
+    num_segments: int,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Softmax over all entries of the same segment (cloud), per channel.
+
+    Args:
+        scores: ``(N, C)`` (one score per row) or ``(N, K, C)`` (``K`` scores per
+            row, e.g. one per neighbour pair); the softmax runs over every
+            entry of rows ``r`` with ``ids[r] == b`` (all ``K`` of each row),
+            separately for each channel ``c``.
+        ids: ``(N,)`` int64 segment of each row (see :func:`cloud_ids`).
+        num_segments: ``B``.
+        mask: optional ``(N, K)`` bool for 3-D ``scores``: ``False`` entries
+            (padding neighbours) take no part and get weight 0.
+
+    Returns:
+        Weights of the shape of ``scores``, float32 (or float64 for float64
+        input): they sum to 1 over each non-empty segment and channel.  A
+        segment whose entries are all masked gets all-zero weights.
+    """
+    if scores.dim() not in (2, 3):
+        raise ValueError(f"segment_softmax: scores must be (N, C) or (N, K, C), got shape {tuple(scores.shape)}")
+    if ids.shape != scores.shape[:1]:
+        raise ValueError(f"segment_softmax: ids must be ({scores.shape[0]},), got {tuple(ids.shape)}")
+    # Accumulate in at least float32 (sums run over whole clouds).
+    x = scores.float() if scores.dtype in (torch.float16, torch.bfloat16) else scores
+    channels = x.shape[-1]
+    if x.dim() == 3:
+        if mask is not None:
+            x = x.masked_fill(~mask.unsqueeze(-1), float("-inf"))
+        row_max = x.amax(dim=1)
+    else:
+        if mask is not None:
+            raise ValueError("segment_softmax: mask is only for (N, K, C) scores")
+        row_max = x
+
+    # 1. per-segment maximum (for a stable exp; the softmax is shift invariant,
+    #    so no gradient needs to flow through it).
+    with torch.no_grad():
+        seg_max = x.new_full((num_segments, channels), float("-inf"))
+        seg_max = seg_max.scatter_reduce(0, ids.unsqueeze(-1).expand(-1, channels), row_max, "amax", include_self=True)
+        seg_max = torch.where(torch.isfinite(seg_max), seg_max, torch.zeros_like(seg_max))
+    shift = seg_max.index_select(0, ids)
+    if x.dim() == 3:
+        shift = shift.unsqueeze(1)
+
+    # 2. exponentials (masked entries: exp(-inf) = 0) and per-segment sums.
+    e = torch.exp(x - shift)
+    row_sum = e.sum(dim=1) if x.dim() == 3 else e
+    seg_sum = segment_sum(row_sum, ids, num_segments)
+    denom = seg_sum.clamp_min(torch.finfo(x.dtype).tiny).index_select(0, ids)
+    if x.dim() == 3:
+        denom = denom.unsqueeze(1)
+    return e / denom

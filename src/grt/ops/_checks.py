@@ -1,0 +1,217 @@
+"""Input validation shared by every ``grt.ops`` wrapper.
+
+Each helper raises a Python exception whose message starts with the argument's
+name: :class:`TypeError` for a wrong Python type or tensor dtype,
+:class:`ValueError` for a wrong rank, shape, device or value.  All helpers
+return their (unchanged) input so they can be chained.
+
+Offset values and other data-dependent checks
+--------------------------------------------
+Checking the *values* of an offset tensor (non-decreasing, ending at ``N``)
+needs them on the host.  The helpers therefore check values only where that is
+free:
+
+* CPU tensors: always checked (an O(B) pass over memory the caller owns).
+* CUDA tensors: NOT checked by default, because reading them back would be a
+  hidden device-to-host synchronisation.  The CUDA kernels are written to be
+  memory safe for any offset values (every segment is clamped into ``[0, N]``),
+  so a bad CUDA offset can give a wrong answer but never an out-of-range
+  access.  Pass ``check_values=True``, or set the environment variable
+  ``GRT_CHECK_DEVICE_VALUES=1`` (or call :func:`set_check_device_values`),
+  to validate CUDA offsets too, at the cost of one synchronisation per check.
+* Under ``torch.compile`` tracing (fake tensors) value checks are skipped.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Iterable, Optional, Sequence
+
+import torch
+
+__all__ = [
+    "check_tensor",
+    "check_offset",
+    "check_same_batch",
+    "check_int",
+    "check_same_device",
+    "values_checkable",
+    "set_check_device_values",
+    "is_tracing",
+]
+
+INDEX_DTYPES = (torch.int32, torch.int64)
+
+_check_device_values = os.environ.get("GRT_CHECK_DEVICE_VALUES", "0") == "1"
+
+
+def set_check_device_values(enabled: bool) -> bool:
+    """Globally enable (``True``) value checks on CUDA tensors; returns the previous setting."""
+    global _check_device_values
+    previous = _check_device_values
+    _check_device_values = bool(enabled)
+    return previous
+
+
+def is_tracing() -> bool:
+    """True while ``torch.compile`` / ``torch.export`` / a fake-tensor mode is tracing."""
+    try:
+        if torch.compiler.is_compiling():
+            return True
+    except AttributeError:  # pragma: no cover - old torch
+        pass
+    try:
+        from torch._guards import detect_fake_mode
+
+        return detect_fake_mode() is not None
+    except Exception:  # pragma: no cover - private API moved
+        return False
+
+
+def _is_fake(t: torch.Tensor) -> bool:
+    try:
+        from torch._subclasses.fake_tensor import FakeTensor
+
+        return isinstance(t, FakeTensor) or t.device.type == "meta"
+    except Exception:  # pragma: no cover
+        return t.device.type == "meta"
+
+
+def values_checkable(t: torch.Tensor, check_values: Optional[bool] = None) -> bool:
+    """Whether the values of ``t`` may be read on the host here.
+
+    ``check_values=None`` means: yes for CPU tensors, for CUDA tensors only when
+    :func:`set_check_device_values` / ``GRT_CHECK_DEVICE_VALUES=1`` asks for it;
+    never while tracing.  ``True`` forces, ``False`` forbids it.
+    """
+    if check_values is False or _is_fake(t) or is_tracing():
+        return False
+    if check_values:
+        return True
+    return t.device.type == "cpu" or _check_device_values
+
+
+def _same_device(a: torch.device, b: torch.device) -> bool:
+    if a.type != b.type:
+        return False
+    if a.index is None or b.index is None:
+        if a.index == b.index:
+            return True
+        current = torch.cuda.current_device() if a.type == "cuda" else 0
+        return (a.index if a.index is not None else current) == (b.index if b.index is not None else current)
+    return a.index == b.index
+
+
+def _device_str(d) -> str:
+    return str(torch.device(d))
+
+
+def check_tensor(
+    name: str,
+    t,
+    ndim: Optional[int] = None,
+    dtypes: Optional[Iterable[torch.dtype]] = None,
+    device=None,
+    shape: Optional[Sequence[Optional[int]]] = None,
+) -> torch.Tensor:
+    """Check that ``t`` is a tensor of rank ``ndim``, one of ``dtypes``, on ``device``.
+
+    ``shape`` (same length as the rank) gives the required size of each
+    dimension, ``None`` for any size.  ``device`` may be a ``torch.device``,
+    a string or a tensor (whose device is used).
+    """
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if ndim is not None and t.dim() != ndim:
+        raise ValueError(f"{name} must be a {ndim}-D tensor, got shape {tuple(t.shape)}")
+    if dtypes is not None:
+        dtypes = tuple(dtypes)
+        if t.dtype not in dtypes:
+            allowed = ", ".join(str(d).replace("torch.", "") for d in dtypes)
+            raise TypeError(f"{name} must have dtype {allowed}; got {str(t.dtype).replace('torch.', '')}")
+    if device is not None:
+        want = device.device if isinstance(device, torch.Tensor) else torch.device(device)
+        if not _same_device(t.device, want):
+            raise ValueError(f"{name} is on {t.device} but must be on {_device_str(want)} (same device as the other inputs)")
+    if shape is not None:
+        if len(shape) != t.dim():
+            raise ValueError(f"{name} must have {len(shape)} dimensions, got shape {tuple(t.shape)}")
+        for i, s in enumerate(shape):
+            if s is not None and t.shape[i] != s:
+                want = tuple("*" if x is None else x for x in shape)
+                raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)} (dimension {i} differs)")
+    return t
+
+
+def check_same_device(*named: tuple) -> None:
+    """``check_same_device(("a", a), ("b", b), ...)``: all tensors on the device of the first."""
+    first_name, first = named[0]
+    for name, t in named[1:]:
+        if not _same_device(t.device, first.device):
+            raise ValueError(f"{name} is on {t.device} but {first_name} is on {first.device}; they must be on the same device")
+
+
+def check_int(name: str, value, minimum: Optional[int] = None, maximum: Optional[int] = None) -> int:
+    """Check that ``value`` is a Python int (or SymInt / 0-d integer tensor is refused) within bounds."""
+    if isinstance(value, bool) or not isinstance(value, (int, torch.SymInt)):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if isinstance(value, int):
+        if minimum is not None and value < minimum:
+            raise ValueError(f"{name} must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise ValueError(f"{name} must be <= {maximum}, got {value}")
+    return value
+
+
+def check_offset(
+    name: str,
+    offset,
+    n: Optional[int] = None,
+    device=None,
+    batch: Optional[int] = None,
+    check_values: Optional[bool] = None,
+) -> torch.Tensor:
+    """Check a packed-cloud ``offset``: ``(B,)`` int32/int64 cumulative end indices.
+
+    * ``n``: the number of rows the offsets index (``offset[-1] == n``);
+      ``None`` skips that test.
+    * ``device``: required device (tensor, string or ``torch.device``).
+    * ``batch``: required ``B`` (e.g. the length of a companion offset).
+    * ``check_values``: see the module docstring (default: on the host only,
+      i.e. for CPU tensors).
+
+    Value checks: ``offset[0] >= 0``, non-decreasing, ``offset[-1] == n``.
+    ``B = 0`` is legal only when ``n == 0``.
+    """
+    check_tensor(name, offset, ndim=1, dtypes=INDEX_DTYPES, device=device)
+    b = offset.shape[0]
+    if batch is not None and isinstance(b, int) and b != batch:
+        raise ValueError(f"{name} has {b} clouds but must have {batch} (batch sizes of the offsets disagree)")
+    if isinstance(b, int) and b == 0:
+        if n is not None and isinstance(n, int) and n != 0:
+            raise ValueError(f"{name} is empty (no clouds) but the data has {n} rows")
+        return offset
+    if values_checkable(offset, check_values):
+        host = offset.detach().to("cpu", torch.int64)
+        first = int(host[0])
+        if first < 0:
+            raise ValueError(f"{name} must be non-negative; {name}[0] = {first}")
+        if b > 1:
+            steps = host[1:] - host[:-1]
+            if bool((steps < 0).any()):
+                bad = int(torch.nonzero(steps < 0)[0, 0]) + 1
+                raise ValueError(
+                    f"{name} must be non-decreasing (cumulative end index per cloud); "
+                    f"{name}[{bad}] = {int(host[bad])} < {name}[{bad - 1}] = {int(host[bad - 1])}"
+                )
+        if n is not None and isinstance(n, int) and int(host[-1]) != n:
+            raise ValueError(f"{name}[-1] must equal the number of rows ({n}), got {int(host[-1])}")
+    return offset
+
+
+def check_same_batch(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor) -> None:
+    """Both offsets describe the same number of clouds."""
+    if a.shape[0] != b.shape[0]:
+        raise ValueError(
+            f"{name_a} has {a.shape[0]} clouds but {name_b} has {b.shape[0]}; the offsets must describe the same batch"
+        )

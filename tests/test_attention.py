@@ -1,0 +1,336 @@
+"""Tests of the fused Gaussian / softmax vector attention (grt.ops.gaussian_vector_attention).
+
+CPU tests run everywhere; the CUDA tests run only where a CUDA device and the
+CUDA kernels exist (the device machine).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import grt
+from grt.ops import gaussian_vector_attention as gva
+from grt.ops import reference
+
+ref_gva = reference.gaussian_vector_attention
+
+HAS_CUDA = torch.cuda.is_available() and grt.ops._extension.has_kernel("gaussian_vector_attention", "CUDA")
+cuda_only = pytest.mark.skipif(not HAS_CUDA, reason="needs a CUDA device and the CUDA kernels")
+MODES = ("gaussian", "softmax")
+
+
+def make_inputs(n, m, kk, c, dtype=torch.float64, device="cpu", p_missing=0.2, empty_rows=0, seed=0, scale=1.0):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(n, c, generator=g, dtype=torch.float64) * scale
+    k = torch.randn(m, c, generator=g, dtype=torch.float64) * scale
+    v = torch.randn(m, c, generator=g, dtype=torch.float64)
+    pe = torch.randn(n, kk, c, generator=g, dtype=torch.float64) * scale
+    if m > 0:
+        idx = torch.randint(0, m, (n, kk), generator=g)
+        idx[torch.rand(n, kk, generator=g) < p_missing] = -1
+    else:
+        idx = torch.full((n, kk), -1, dtype=torch.int64)
+    if empty_rows and n:
+        idx[torch.randperm(n, generator=g)[:empty_rows]] = -1
+    cast = lambda t: t.to(device=device, dtype=dtype)  # noqa: E731
+    return cast(q), cast(k), cast(v), cast(pe), idx.to(device)
+
+
+def grads_of(fn, inputs, grad_out):
+    leaves = [t.detach().clone().requires_grad_(True) for t in inputs[:4]]
+    out = fn(*leaves, inputs[4])
+    grads = torch.autograd.grad(out, leaves, grad_out, allow_unused=True)
+    return out.detach(), [g if g is not None else torch.zeros_like(l) for g, l in zip(grads, leaves)]
+
+
+def rel_err(a, b, scale=None):
+    """||a - b|| / ||b|| (or / ||scale|| where the true value b is ~0)."""
+    a, b = a.double().cpu(), b.double().cpu()
+    den = (b if scale is None else scale.double().cpu()).norm().item()
+    return (a - b).norm().item() / max(den, 1e-30)
+
+
+def grad_errs(grads, rgrads, mode):
+    # softmax is invariant to a shift of q, so grad_q is exactly 0 in exact
+    # arithmetic: measure its error against the scale of grad_k instead.
+    errs = {}
+    for name, a, b in zip("q k v pe".split(), grads, rgrads):
+        scale = rgrads[1] if (name == "q" and mode == "softmax") else None
+        errs[name] = rel_err(a, b, scale)
+    return errs
+
+
+# --------------------------------------------------------------------------- CPU, float64 vs reference
+
+
+SHAPES = [
+    # n, m, K, C, p_missing, empty_rows
+    (37, 37, 16, 32, 0.2, 3),
+    (41, 23, 5, 7, 0.3, 2),  # M != N, odd C
+    (19, 50, 1, 3, 0.0, 0),  # K = 1
+    (9, 30, 64, 5, 0.5, 1),  # K = 64
+    (12, 40, 9, 130, 0.1, 0),  # C > 128, not a multiple of 4
+]
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("pe_in_value", [True, False])
+@pytest.mark.parametrize("shape", SHAPES, ids=lambda s: "n{}m{}K{}C{}".format(*s[:4]))
+def test_cpu_matches_reference_float64(mode, pe_in_value, shape):
+    n, m, kk, c, p, e = shape
+    inp = make_inputs(n, m, kk, c, p_missing=p, empty_rows=e, seed=n * 7 + kk)
+    g = torch.randn(n, c, dtype=torch.float64)
+    fn = lambda *a: gva(*a, mode=mode, pe_in_value=pe_in_value)  # noqa: E731
+    rfn = lambda *a: ref_gva(*a, mode=mode, pe_in_value=pe_in_value)  # noqa: E731
+    out, grads = grads_of(fn, inp, g)
+    rout, rgrads = grads_of(rfn, inp, g)
+    torch.testing.assert_close(out, rout, rtol=1e-10, atol=1e-12)
+    for name, a, b in zip(("q", "k", "v", "pe"), grads, rgrads):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=lambda s: f"grad_{name}: {s}")
+    if e:  # rows without neighbours give exactly 0, and zero grads for q
+        empty = (inp[4] < 0).all(dim=1)
+        assert empty.any()
+        assert torch.all(out[empty] == 0)
+        assert torch.all(grads[0][empty] == 0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_cpu_float32_close_to_float64_reference(mode):
+    inp64 = make_inputs(200, 150, 16, 32, seed=3)
+    inp32 = [t.float() if t.is_floating_point() else t for t in inp64]
+    g = torch.randn(200, 32, dtype=torch.float64)
+    out, grads = grads_of(lambda *a: gva(*a, mode=mode), inp32, g.float())
+    rout, rgrads = grads_of(lambda *a: ref_gva(*a, mode=mode), inp64, g)
+    assert out.dtype == torch.float32
+    assert rel_err(out, rout) < 1e-5
+    errs = grad_errs(grads, rgrads, mode)
+    assert max(errs.values()) < 1e-5, errs
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_empty_inputs(mode):
+    # N = 0
+    q, k, v, pe, idx = make_inputs(0, 5, 4, 3)
+    out = gva(q, k, v, pe, idx, mode)
+    assert out.shape == (0, 3)
+    # M = 0: every neighbour must be -1; output and all grads are zeros
+    q, k, v, pe, idx = make_inputs(6, 0, 4, 3)
+    _, grads = grads_of(lambda *a: gva(*a, mode=mode), (q, k, v, pe, idx), torch.ones(6, 3, dtype=torch.float64))
+    assert torch.all(gva(q, k, v, pe, idx, mode) == 0)
+    assert grads[1].shape == (0, 3) and torch.all(grads[3] == 0)
+    # K = 0
+    q, k, v, pe, idx = make_inputs(6, 4, 0, 3)
+    assert torch.all(gva(q, k, v, pe, idx, mode) == 0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("pe_in_value", [True, False])
+def test_gradcheck(mode, pe_in_value):
+    q, k, v, pe, idx = make_inputs(7, 5, 4, 3, p_missing=0.3, empty_rows=1, seed=11)
+    args = [t.requires_grad_(True) for t in (q, k, v, pe)]
+    assert torch.autograd.gradcheck(
+        lambda q, k, v, pe: gva(q, k, v, pe, idx, mode, pe_in_value), args, eps=1e-6, atol=1e-7
+    )
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_opcheck(mode):
+    q, k, v, pe, idx = make_inputs(10, 8, 4, 5, seed=5)
+    for t in (q, k, v, pe):
+        t.requires_grad_(True)
+    torch.library.opcheck(torch.ops.grt.gaussian_vector_attention.default, (q, k, v, pe, idx, mode, True))
+    g = torch.randn(10, 5, dtype=torch.float64)
+    with torch.no_grad():
+        out, lse = torch.ops.grt.gaussian_vector_attention(q, k, v, pe, idx, mode, True)
+    torch.library.opcheck(
+        torch.ops.grt.gaussian_vector_attention_backward.default,
+        (g, q.detach(), k.detach(), v.detach(), pe.detach(), idx, out, lse, mode, True, False),
+    )
+
+
+def _compiled_step_matches_eager(inputs, backend, rtol=None, atol=None):
+    """torch.compile(fullgraph=True) of forward + loss; backward through the compiled graph."""
+
+    def fwd(q, k, v, pe, idx):
+        out = gva(q, k, v, pe, idx, "gaussian") + gva(q, k, v, pe, idx, "softmax", False)
+        return out, (out * out).sum()
+
+    torch._dynamo.reset()
+    compiled = torch.compile(fwd, fullgraph=True, backend=backend)
+    results = []
+    for f in (compiled, fwd):
+        leaves = [t.detach().clone().requires_grad_(True) for t in inputs[:4]]
+        out, loss = f(*leaves, inputs[4])
+        loss.backward()
+        results.append((out, [t.grad for t in leaves]))
+    (out_c, grads_c), (out_e, grads_e) = results
+    torch.testing.assert_close(out_c, out_e, rtol=rtol, atol=atol)
+    for a, b in zip(grads_c, grads_e):
+        torch.testing.assert_close(a, b, rtol=rtol, atol=atol)
+
+
+def test_torch_compile_forward_backward_fullgraph():
+    _compiled_step_matches_eager(make_inputs(30, 20, 6, 8, dtype=torch.float32, seed=2), "aot_eager")
+
+
+def test_deterministic_backward_bit_identical_cpu():
+    inp = make_inputs(300, 300, 16, 32, dtype=torch.float32, p_missing=0.1, seed=4)
+    g = torch.randn(300, 32)
+    prev = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        _, g1 = grads_of(gva, inp, g)
+        _, g2 = grads_of(gva, inp, g)
+    finally:
+        torch.use_deterministic_algorithms(prev)
+    for a, b in zip(g1, g2):
+        assert torch.equal(a, b)
+
+
+def test_non_contiguous_inputs():
+    n, m, kk, c = 25, 25, 8, 6
+    qkv = torch.randn(n, 3 * c, dtype=torch.float64)
+    q, k, v = qkv[:, :c], qkv[:, c : 2 * c], qkv[:, 2 * c :]
+    pe = torch.randn(n, c, kk, dtype=torch.float64).transpose(1, 2)
+    idx = torch.randint(-1, m, (kk, n)).t()
+    assert not (q.is_contiguous() or pe.is_contiguous() or idx.is_contiguous())
+    for mode in MODES:
+        torch.testing.assert_close(gva(q, k, v, pe, idx, mode), ref_gva(q, k, v, pe, idx, mode))
+
+
+def test_large_finite_inputs_stay_finite():
+    q, k, v, pe, idx = make_inputs(20, 20, 8, 4, seed=9, scale=1e18)
+    for mode in MODES:
+        out, grads = grads_of(lambda *a: gva(*a, mode=mode), (q, k, v, pe, idx), torch.ones(20, 4, dtype=torch.float64))
+        assert torch.isfinite(out).all()
+        assert all(torch.isfinite(g).all() for g in grads)
+    # softmax is max-subtracted: shifting z by a huge constant changes nothing
+    q, k, v, pe, idx = make_inputs(20, 20, 8, 4, seed=9)
+    base = gva(q, k, v, pe, idx, "softmax")
+    torch.testing.assert_close(gva(q + 1e4, k, v, pe, idx, "softmax"), base, rtol=1e-9, atol=1e-9)
+
+
+def test_use_reference_dispatches_to_twin():
+    q, k, v, pe, idx = make_inputs(10, 10, 4, 3, seed=1)
+    bad_idx = idx.clone()
+    bad_idx[0, 0] = 10  # out of range: the kernel path raises; the twin path raises differently
+    with grt.ops.use_reference():
+        out = gva(q, k, v, pe, idx)
+        with pytest.raises(IndexError, match="index 10"):
+            gva(q, k, v, pe, bad_idx)
+    torch.testing.assert_close(out, ref_gva(q, k, v, pe, idx))
+
+
+def test_cpu_autocast_runs_float32():
+    q, k, v, pe, idx = make_inputs(10, 10, 4, 3, dtype=torch.float32, seed=1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = gva(q.bfloat16(), k, v, pe, idx)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, gva(q.bfloat16().float(), k, v, pe, idx))
+
+
+def test_bad_inputs_raise_clear_errors():
+    q, k, v, pe, idx = make_inputs(6, 5, 4, 3)
+    with pytest.raises(ValueError, match="mode"):
+        gva(q, k, v, pe, idx, "relu")
+    with pytest.raises(ValueError, match="q must be"):
+        gva(q[0], k, v, pe, idx)
+    with pytest.raises(ValueError, match="k must be"):
+        gva(q, k[:, :2], v, pe, idx)
+    with pytest.raises(ValueError, match="v must"):
+        gva(q, k, v[:4], pe, idx)
+    with pytest.raises(ValueError, match="pe must"):
+        gva(q, k, v, pe[:, :3], idx)
+    with pytest.raises(ValueError, match="idx must"):
+        gva(q, k, v, pe, idx[:5])
+    with pytest.raises(TypeError, match="idx must be int64"):
+        gva(q, k, v, pe, idx.int())
+    with pytest.raises(TypeError, match="k has dtype"):
+        gva(q, k.float(), v, pe, idx)
+    with pytest.raises(TypeError, match="not supported on cpu"):
+        gva(q.half(), k.half(), v.half(), pe.half(), idx)
+    with pytest.raises(TypeError, match="pe must be a torch.Tensor"):
+        gva(q, k, v, None, idx)
+    with pytest.raises(ValueError, match="on meta"):
+        gva(q, k.to("meta"), v, pe, idx)
+    for bad in (5, -2):
+        b = idx.clone()
+        b[2, 1] = bad
+        with pytest.raises(IndexError, match="idx must be -1 or in"):
+            gva(q, k, v, pe, b)
+    # the raw op checks too (no crash when called directly)
+    with pytest.raises(RuntimeError, match="mode"):
+        torch.ops.grt.gaussian_vector_attention(q, k, v, pe, idx, "nope", True)
+
+
+# --------------------------------------------------------------------------- CUDA
+
+
+CUDA_TOL = {torch.float32: 1e-5, torch.float16: 1e-2, torch.bfloat16: 1e-2}
+
+
+@cuda_only
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("pe_in_value", [True, False])
+@pytest.mark.parametrize("deterministic", [False, True])
+@pytest.mark.parametrize(
+    "shape", [(500, 500, 16, 32), (300, 170, 7, 13), (64, 90, 64, 8), (40, 40, 3, 520), (1000, 900, 16, 64)],
+    ids=lambda s: "n{}m{}K{}C{}".format(*s),
+)
+def test_cuda_matches_float64_reference(dtype, mode, pe_in_value, deterministic, shape):
+    n, m, kk, c = shape
+    inp64 = make_inputs(n, m, kk, c, p_missing=0.15, empty_rows=2, seed=n + c)
+    g64 = torch.randn(n, c, dtype=torch.float64)
+    # the reference sees the inputs rounded to `dtype`, so only kernel error is measured
+    inp64 = [t.to(dtype).double() if t.is_floating_point() else t for t in inp64]
+    g64 = g64.to(dtype).double()
+    inp = [t.to("cuda", dtype) if t.is_floating_point() else t.cuda() for t in inp64]
+    fn = lambda *a: gva(*a, mode=mode, pe_in_value=pe_in_value)  # noqa: E731
+    prev = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(deterministic)
+    try:
+        out, grads = grads_of(fn, inp, g64.to("cuda", dtype))
+    finally:
+        torch.use_deterministic_algorithms(prev)
+    rout, rgrads = grads_of(lambda *a: ref_gva(*a, mode=mode, pe_in_value=pe_in_value), inp64, g64)
+    tol = CUDA_TOL[dtype]
+    assert out.dtype == dtype and all(x.dtype == dtype for x in grads)
+    assert rel_err(out, rout) <= tol, rel_err(out, rout)
+    assert all(torch.isfinite(a).all() for a in grads)
+    errs = grad_errs(grads, rgrads, mode)
+    assert max(errs.values()) <= tol, errs
+
+
+@cuda_only
+@pytest.mark.parametrize("mode", MODES)
+def test_cuda_deterministic_bit_identical(mode):
+    inp = make_inputs(4000, 4000, 16, 32, dtype=torch.float32, device="cuda", seed=8)
+    inp[4][:] = torch.randint(0, 64, inp[4].shape, device="cuda")  # many pairs hit few keys
+    g = torch.randn(4000, 32, device="cuda")
+    torch.use_deterministic_algorithms(True)
+    try:
+        runs = [grads_of(lambda *a: gva(*a, mode=mode), inp, g)[1] for _ in range(3)]
+    finally:
+        torch.use_deterministic_algorithms(False)
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other):
+            assert torch.equal(a, b)
+    _, atomic = grads_of(lambda *a: gva(*a, mode=mode), inp, g)
+    errs = grad_errs(atomic, runs[0], mode)
+    assert max(errs.values()) < 1e-5, errs
+
+
+@cuda_only
+def test_cuda_empty_and_autocast_and_compile():
+    q, k, v, pe, idx = make_inputs(0, 7, 4, 8, dtype=torch.float32, device="cuda")
+    assert gva(q, k, v, pe, idx).shape == (0, 8)
+    q, k, v, pe, idx = make_inputs(50, 0, 4, 8, dtype=torch.float32, device="cuda")
+    assert torch.all(gva(q, k, v, pe, idx) == 0)
+    q, k, v, pe, idx = make_inputs(64, 64, 8, 16, dtype=torch.float32, device="cuda")
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        out = gva(q, k, v, pe, idx)
+    assert out.dtype == torch.bfloat16
+    assert rel_err(out, gva(q, k, v, pe, idx)) < 1e-2
+    _compiled_step_matches_eager((q, k, v, pe, idx), "inductor", rtol=1e-4, atol=1e-5)

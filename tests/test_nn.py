@@ -1,0 +1,440 @@
+"""Tests of grt.nn: GTL, GTB, ADS, AUS and the Gaussian Radar Transformer.
+
+Runs on the CPU kernels (fused ops) and checks them against the same network
+under ``grt.ops.use_reference()``; the per-module oracles below loop over
+clouds in Python on purpose (the modules themselves must not).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+import grt
+from grt import ops
+from grt.nn import (
+    TABLE_II,
+    AttentiveDownsampling,
+    AttentiveUpsampling,
+    GaussianRadarTransformer,
+    GaussianTransformerBlock,
+    GaussianTransformerLayer,
+    cloud_ids,
+    segment_softmax,
+)
+
+SMALL = (8, 16, 16, 24, 32)  # narrow widths: same topology, faster tests
+
+
+def make_batch(sizes, point_dim=2, channels=4, seed=0, dtype=torch.float32, offset_dtype=torch.int64):
+    """Packed random clouds of the given sizes (radar-like spread: tens of metres)."""
+    g = torch.Generator().manual_seed(seed)
+    n = sum(sizes)
+    points = (torch.rand(n, point_dim, generator=g, dtype=torch.float64) * 80 - 40).to(dtype)
+    features = torch.randn(n, channels, generator=g, dtype=torch.float64).to(dtype)
+    offset = torch.cumsum(torch.tensor(sizes, dtype=torch.int64), 0).to(offset_dtype)
+    return points, features, offset
+
+
+def bounds(offset):
+    starts = [0] + offset.tolist()[:-1]
+    return list(zip(starts, offset.tolist()))
+
+
+def seeded(module_fn, seed=0):
+    torch.manual_seed(seed)
+    return module_fn()
+
+
+# ----------------------------------------------------------------------------- segment ops
+
+
+@pytest.mark.parametrize("offset_dtype", [torch.int32, torch.int64])
+def test_cloud_ids(offset_dtype):
+    offset = torch.tensor([3, 3, 5, 9], dtype=offset_dtype)
+    assert cloud_ids(offset, 9).tolist() == [0, 0, 0, 2, 2, 3, 3, 3, 3]
+
+
+@pytest.mark.parametrize("three_d", [False, True])
+def test_segment_softmax_matches_per_cloud_softmax(three_d):
+    sizes = [4, 0, 1, 7]
+    offset = torch.cumsum(torch.tensor(sizes), 0)
+    n, k, c = sum(sizes), 3, 5
+    g = torch.Generator().manual_seed(1)
+    scores = torch.randn((n, k, c) if three_d else (n, c), generator=g, dtype=torch.float64) * 30
+    mask = torch.rand(n, k, generator=g) > 0.3 if three_d else None
+    if three_d:
+        mask[:, 0] = True
+    out = segment_softmax(scores, cloud_ids(offset, n), len(sizes), mask=mask)
+    assert out.shape == scores.shape
+    for lo, hi in bounds(offset):
+        if lo == hi:
+            continue
+        s = scores[lo:hi]
+        if three_d:
+            s = s.masked_fill(~mask[lo:hi, :, None], float("-inf")).reshape(-1, c)
+        ref = torch.softmax(s, dim=0)
+        got = out[lo:hi].reshape(-1, c)
+        torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(got.sum(0), torch.ones(c, dtype=torch.float64))
+
+
+def test_segment_softmax_gradient():
+    offset = torch.tensor([3, 5])
+    scores = torch.randn(5, 2, 3, dtype=torch.float64, requires_grad=True)
+    mask = torch.tensor([[True, False], [True, True], [True, False], [True, True], [True, False]])
+    fn = lambda s: segment_softmax(s, cloud_ids(offset, 5), 2, mask=mask)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (scores,))
+
+
+# ----------------------------------------------------------------------------- GTL / GTB
+
+
+@pytest.mark.parametrize("point_dim", [2, 3])
+@pytest.mark.parametrize("mode", ["gaussian", "softmax"])
+def test_gtl_matches_formula(point_dim, mode):
+    """GTL == the paper's formula written out per point, over the kNN of its own cloud."""
+    points, features, offset = make_batch([9, 4, 13], point_dim=point_dim, channels=6, seed=2)
+    layer = seeded(lambda: GaussianTransformerLayer(6, num_neighbors=5, mode=mode, point_dim=point_dim))
+    out = layer(points, features, offset)
+    assert out.shape == (26, 6)
+    q, k, v = layer.to_qkv(features).chunk(3, dim=-1)
+    for lo, hi in bounds(offset):
+        for i in range(lo, hi):
+            d2 = ((points[lo:hi] - points[i]) ** 2).sum(-1)
+            nb = lo + torch.argsort(d2, stable=True)[: min(5, hi - lo)]
+            pe = layer.pos_enc(points[i] - points[nb])
+            z = q[i] - k[nb] + pe
+            a = torch.exp(-z * z / 2) if mode == "gaussian" else torch.softmax(z, dim=0)
+            ref = (a * (v[nb] + pe)).sum(0)
+            torch.testing.assert_close(out[i], ref, rtol=1e-4, atol=1e-5)
+
+
+def test_gtl_padding_neighbours_take_no_part():
+    """A cloud smaller than k: the -1 padded neighbours change nothing."""
+    points, features, offset = make_batch([5], channels=8, seed=3)
+    big = seeded(lambda: GaussianTransformerLayer(8, num_neighbors=16))
+    small = GaussianTransformerLayer(8, num_neighbors=5)
+    small.load_state_dict(big.state_dict())
+    assert (big.neighbors(points, offset) == -1).any()
+    torch.testing.assert_close(big(points, features, offset), small(points, features, offset))
+
+
+def test_gtl_rejects_bad_input():
+    layer = GaussianTransformerLayer(8)
+    points, features, offset = make_batch([5], channels=8)
+    with pytest.raises(ValueError, match="point_dim"):
+        layer(torch.cat([points, points[:, :1]], 1), features, offset)
+    with pytest.raises(ValueError, match="channels"):
+        layer(points, features[:, :4], offset)
+    with pytest.raises(ValueError, match="offset"):
+        layer(points, features, offset.float())
+    with pytest.raises(ValueError, match="D >= 2"):
+        layer(points[:, :1], features, offset)
+    with pytest.raises(ValueError, match="mode"):
+        GaussianTransformerLayer(8, mode="cosine")
+    with pytest.raises(ValueError, match="neighbors"):
+        layer(points, features, offset, neighbors=torch.zeros(5, 3, dtype=torch.int32))
+
+
+@pytest.mark.parametrize("point_dim", [2, 3])
+def test_gtb_residual_shape_and_grad(point_dim):
+    points, features, offset = make_batch([30, 0, 7], point_dim=point_dim, channels=16)
+    block = seeded(lambda: GaussianTransformerBlock(16, point_dim=point_dim))
+    features.requires_grad_(True)
+    out = block(points, features, offset)
+    assert out.shape == features.shape
+    out.square().sum().backward()
+    assert torch.isfinite(features.grad).all()
+    for name, p in block.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    # the residual branch is not the identity
+    assert not torch.allclose(out, features)
+
+
+# ----------------------------------------------------------------------------- ADS
+
+
+@pytest.mark.parametrize("point_dim", [2, 3])
+def test_ads_matches_formula(point_dim):
+    sizes = [12, 0, 5, 20]
+    points, features, offset = make_batch(sizes, point_dim=point_dim, channels=6, seed=4)
+    ads = seeded(lambda: AttentiveDownsampling(6, 10, num_neighbors=9, point_dim=point_dim))
+    new_points, out, new_offset = ads(points, features, offset)
+    assert new_offset.tolist() == [6, 6, 9, 19]
+    assert new_points.shape == (19, point_dim) and out.shape == (19, 10)
+    scores = ads.score(torch.cat([features, points], -1))
+    new_bounds = bounds(new_offset)
+    for (lo, hi), (nlo, nhi) in zip(bounds(offset), new_bounds):
+        if lo == hi:
+            assert nlo == nhi
+            continue
+        a = torch.softmax(scores[lo:hi], dim=0)  # over the whole cloud, per channel
+        for i in range(nlo, nhi):
+            # the centre is a point of the same cloud
+            assert ((points[lo:hi] - new_points[i]).abs().sum(-1) == 0).any()
+            d2 = ((points[lo:hi] - new_points[i]) ** 2).sum(-1)
+            nb = torch.argsort(d2, stable=True)[: min(9, hi - lo)]
+            y = (a[nb] * features[lo:hi][nb]).sum(0)
+            torch.testing.assert_close(out[i], ads.proj(y), rtol=1e-4, atol=1e-5)
+
+
+def test_ads_maxpool_matches_formula():
+    points, features, offset = make_batch([7, 11], channels=5, seed=5)
+    ads = seeded(lambda: AttentiveDownsampling(5, 8, num_neighbors=4, mode="maxpool"))
+    new_points, out, new_offset = ads(points, features, offset)
+    for (lo, hi), (nlo, nhi) in zip(bounds(offset), bounds(new_offset)):
+        for i in range(nlo, nhi):
+            d2 = ((points[lo:hi] - new_points[i]) ** 2).sum(-1)
+            nb = lo + torch.argsort(d2, stable=True)[:4]
+            h = ads.proj(torch.cat([points[nb] - new_points[i], features[nb]], -1))
+            torch.testing.assert_close(out[i], h.amax(0), rtol=1e-4, atol=1e-5)
+
+
+def test_ads_known_sample_count_and_errors():
+    points, features, offset = make_batch([9, 3], channels=4)
+    ads = seeded(lambda: AttentiveDownsampling(4, 8))
+    p1, x1, o1 = ads(points, features, offset)
+    p2, x2, o2 = ads(points, features, offset, new_offset=ops.sample_offsets(offset, 0.5), num_samples=7)
+    assert o1.tolist() == o2.tolist() == [5, 7]
+    torch.testing.assert_close(x1, x2)
+    with pytest.raises(ValueError, match="ratio"):
+        AttentiveDownsampling(4, 8, ratio=0.0)
+    with pytest.raises(ValueError, match="mode"):
+        AttentiveDownsampling(4, 8, mode="avgpool")
+
+
+# ----------------------------------------------------------------------------- AUS
+
+
+def _coarse_of(points, features, offset, ratio=0.5, seed=0):
+    new_offset = ops.sample_offsets(offset, ratio)
+    idx = ops.fps(points, offset, new_offset)
+    g = torch.Generator().manual_seed(seed)
+    return points[idx], torch.randn(idx.shape[0], 12, generator=g), new_offset
+
+
+@pytest.mark.parametrize("point_dim", [2, 3])
+def test_aus_matches_formula(point_dim):
+    points, features, offset = make_batch([10, 0, 3, 17], point_dim=point_dim, channels=6, seed=6)
+    cp, cf, co = _coarse_of(points, features, offset)
+    aus = seeded(lambda: AttentiveUpsampling(12, 6, 7, num_neighbors=9, point_dim=point_dim))
+    out = aus(cp, cf, co, points, features, offset)
+    assert out.shape == (30, 7)
+    skip, f = aus.skip_proj(features), aus.coarse_proj(cf)
+    for (lo, hi), (clo, chi) in zip(bounds(offset), bounds(co)):
+        if lo == hi:
+            continue
+        k = min(9, chi - clo)
+        nbs, scores = [], []
+        for i in range(lo, hi):
+            d2 = ((cp[clo:chi] - points[i]) ** 2).sum(-1)
+            nb = clo + torch.argsort(d2, stable=True)[:k]
+            nbs.append(nb)
+            # s_ij = W [f_j, p_i - p_j] as one FC layer on the concatenation
+            w = torch.cat([aus.score_feat.weight, aus.score_pos.weight], 1)
+            scores.append(torch.cat([f[nb], points[i] - cp[nb]], -1) @ w.T + aus.score_feat.bias)
+        a = torch.softmax(torch.stack(scores).reshape(-1, 7), dim=0).reshape(hi - lo, k, 7)  # over all pairs
+        for r, i in enumerate(range(lo, hi)):
+            ref = skip[i] + aus.out_proj((a[r] * f[nbs[r]]).sum(0))
+            torch.testing.assert_close(out[i], ref, rtol=1e-4, atol=1e-5)
+
+
+def test_aus_interpolate_matches_formula():
+    points, features, offset = make_batch([10, 6], channels=6, seed=7)
+    cp, cf, co = _coarse_of(points, features, offset)
+    aus = seeded(lambda: AttentiveUpsampling(12, 6, 5, mode="interpolate"))
+    assert aus.num_neighbors == 3
+    out = aus(cp, cf, co, points, features, offset)
+    skip, f = aus.skip_proj(features), aus.coarse_proj(cf)
+    for (lo, hi), (clo, chi) in zip(bounds(offset), bounds(co)):
+        for i in range(lo, hi):
+            d = ((cp[clo:chi] - points[i]) ** 2).sum(-1).sqrt()
+            order = torch.argsort(d, stable=True)[:3]
+            w = 1 / (d[order] + 1e-8)
+            ref = skip[i] + (w[:, None] / w.sum() * f[clo + order]).sum(0)
+            torch.testing.assert_close(out[i], ref, rtol=1e-4, atol=1e-5)
+
+
+def test_aus_padding_neighbours_take_no_part():
+    """Only 2 coarse points but k = 9: same as k = 2."""
+    points, features, offset = make_batch([4], channels=6, seed=8)
+    cp, cf, co = _coarse_of(points, features, offset)
+    assert co.tolist() == [2]
+    big = seeded(lambda: AttentiveUpsampling(12, 6, 5, num_neighbors=9))
+    small = AttentiveUpsampling(12, 6, 5, num_neighbors=2)
+    small.load_state_dict(big.state_dict())
+    torch.testing.assert_close(big(cp, cf, co, points, features, offset), small(cp, cf, co, points, features, offset))
+
+
+def test_aus_rejects_mismatched_clouds():
+    points, features, offset = make_batch([10, 6], channels=6)
+    cp, cf, co = _coarse_of(points, features, offset)
+    aus = AttentiveUpsampling(12, 6, 5)
+    with pytest.raises(ValueError, match="same number of clouds"):
+        aus(cp, cf, co[:1], points, features, offset)
+    with pytest.raises(ValueError, match="channels"):
+        aus(cp, cf[:, :5], co, points, features, offset)
+
+
+# ----------------------------------------------------------------------------- the network
+
+
+@pytest.mark.parametrize("point_dim", [2, 3])
+def test_model_shapes(point_dim):
+    points, features, offset = make_batch([40, 12, 1, 0, 25], point_dim=point_dim)
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, point_dim=point_dim))
+    logits = model(points, features, offset)
+    assert logits.shape == (78, 6) and logits.dtype == torch.float32
+    assert torch.isfinite(logits).all()
+    assert model.sample_counts(offset) == [40, 21, 12, 7]  # ceil halving per cloud, >= 1 when non-empty
+
+
+@pytest.mark.parametrize("config", sorted(TABLE_II))
+def test_table_ii_configurations_forward_backward(config):
+    """Every Table II configuration, default widths, runs forward and backward; every parameter
+    gets a finite gradient, and the configuration switches the modules it names."""
+    points, features, offset = make_batch([60, 12, 0, 33], seed=9)
+    model = seeded(lambda: GaussianRadarTransformer(**TABLE_II[config]))
+    logits = model(points, features, offset)
+    assert logits.shape == (105, 6)
+    labels = torch.randint(0, 6, (105,), generator=torch.Generator().manual_seed(0))
+    F.cross_entropy(logits, labels).backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None, f"{config}: {name} got no gradient"
+        assert torch.isfinite(p.grad).all(), f"{config}: {name} has a non-finite gradient"
+    assert sum(p.grad.abs().sum() > 0 for p in model.parameters()) >= 0.9 * len(list(model.parameters()))
+    cfg = TABLE_II[config]
+    assert all(d.mode == ("attentive" if cfg["ads"] else "maxpool") for d in model.down)
+    assert all(u.mode == ("attentive" if cfg["aus"] else "interpolate") for u in model.up)
+    assert model.stem_block.attn.mode == cfg["attention"]
+
+
+def test_table_ii_is_the_papers():
+    assert TABLE_II == {
+        "A": dict(ads=False, aus=False, attention="softmax"),
+        "B": dict(ads=True, aus=False, attention="softmax"),
+        "C": dict(ads=False, aus=True, attention="softmax"),
+        "D": dict(ads=True, aus=True, attention="softmax"),
+        "E": dict(ads=True, aus=True, attention="gaussian"),
+    }
+
+
+def test_config_rebuilds_the_model():
+    model = GaussianRadarTransformer(in_channels=3, num_classes=4, widths=(8, 16, 32), ads=False,
+                                     attention="softmax", num_neighbors=8, point_dim=3)
+    cfg = model.config()
+    assert cfg["in_channels"] == 3 and cfg["widths"] == (8, 16, 32) and cfg["ads"] is False
+    clone = GaussianRadarTransformer(**cfg)
+    clone.load_state_dict(model.state_dict())  # same parameter names and shapes
+    assert clone.config() == cfg
+    points, features, offset = make_batch([20, 9], point_dim=3, channels=3)
+    torch.testing.assert_close(clone(points, features, offset), model(points, features, offset))
+
+
+def test_default_model_is_the_papers():
+    model = GaussianRadarTransformer()
+    cfg = model.config()
+    assert (cfg["in_channels"], cfg["num_classes"], cfg["widths"]) == (4, 6, (32, 64, 128, 256, 512))
+    assert (cfg["ads"], cfg["aus"], cfg["attention"], cfg["num_neighbors"]) == (True, True, "gaussian", 16)
+    assert all(d.num_neighbors == 9 for d in model.down) and all(u.num_neighbors == 9 for u in model.up)
+    assert [b.attn.dim for b in model.encoder] == [64, 128, 256, 512]
+    assert [b.attn.dim for b in model.decoder] == [256, 128, 64, 32]
+    assert model.head[-1].out_features == 6
+
+
+@pytest.mark.parametrize("config", ["A", "E"])
+def test_no_cross_cloud_leakage(config):
+    """A cloud's logits are the same alone and inside a ragged batch (with an empty cloud)."""
+    sizes = [300, 12, 0, 57, 1]
+    points, features, offset = make_batch(sizes, seed=10)
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, **TABLE_II[config])).eval()
+    batched = model(points, features, offset)
+    for lo, hi in bounds(offset):
+        if lo == hi:
+            continue
+        alone = model(points[lo:hi], features[lo:hi], torch.tensor([hi - lo]))
+        torch.testing.assert_close(batched[lo:hi], alone, rtol=1e-4, atol=1e-5)
+
+
+def test_tiny_clouds():
+    """A 12-point cloud reaches 1 point at N/16 (fewer than every k), alone and with a 1-point
+    cloud; an all-empty batch gives empty logits."""
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL))
+    for sizes in ([12], [1], [1, 12], [0, 12, 0]):
+        points, features, offset = make_batch(sizes, offset_dtype=torch.int32)
+        logits = model(points, features, offset)
+        assert logits.shape == (sum(sizes), 6) and torch.isfinite(logits).all()
+        logits.sum().backward()
+    points, features, offset = make_batch([0, 0])
+    assert model(points, features, offset).shape == (0, 6)
+
+
+@pytest.mark.parametrize("config", ["A", "E"])
+def test_fused_matches_reference_ops(config):
+    points, features, offset = make_batch([200, 12, 0, 90], seed=11, dtype=torch.float64)
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, **TABLE_II[config])).double()
+    fused = model(points, features, offset)
+    grads = torch.autograd.grad(fused.square().sum(), list(model.parameters()))
+    with ops.use_reference():
+        ref = model(points, features, offset)
+        ref_grads = torch.autograd.grad(ref.square().sum(), list(model.parameters()))
+    torch.testing.assert_close(fused, ref, rtol=1e-4, atol=1e-4)
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-4)
+    # and in float32, the dtype of training
+    model = model.float()
+    points, features = points.float(), features.float()
+    fused = model(points, features, offset)
+    with ops.use_reference():
+        ref = model(points, features, offset)
+    torch.testing.assert_close(fused, ref, rtol=1e-4, atol=1e-4)
+
+
+def test_torch_compile_agrees_with_eager():
+    points, features, offset = make_batch([50, 12, 0, 31], seed=12)
+    model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16, 24)))
+    eager = model(points, features, offset)
+    compiled = torch.compile(model)
+    out = compiled(points, features, offset)
+    torch.testing.assert_close(out, eager, rtol=1e-4, atol=1e-5)
+    out.sum().backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+
+
+def test_gtl_drops_into_a_3d_point_model_and_trains():
+    """A small 3-D segmentation model around one GTB learns a task that needs the neighbourhood:
+    each point's label is whether the majority of its 8 nearest neighbours has a positive feature."""
+    torch.manual_seed(0)
+    sizes = [64, 48, 80]
+    points, features, offset = make_batch(sizes, point_dim=3, channels=1, seed=13)
+    idx, _ = ops.knn(points, offset, points, offset, 8)
+    labels = ((features[idx.clamp_min(0), 0] > 0) & (idx >= 0)).sum(1).gt(4).long()
+
+    class PointModel(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.embed = nn.Linear(1, 16)
+            self.block = GaussianTransformerBlock(16, num_neighbors=8, point_dim=3)
+            self.out = nn.Linear(16, 2)
+
+        def forward(self, p, x, o):
+            return self.out(self.block(p, self.embed(x), o))
+
+    model = PointModel()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(40):
+        loss = F.cross_entropy(model(points, features, offset), labels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert all(math.isfinite(v) for v in losses)
+    assert losses[-1] < 0.7 * losses[0], losses
+    acc = (model(points, features, offset).argmax(1) == labels).float().mean()
+    assert acc > 0.75

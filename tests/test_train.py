@@ -1,0 +1,403 @@
+"""Tests of the main job: losses, metrics, checkpoints, training loop, resume,
+DDP (2 CPU processes, gloo), viewer JSON and the CLI's error handling."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from grt.checkpoint import CheckpointError, check_config_matches, clean_state_dict, load_checkpoint, save_checkpoint
+from grt.evaluate import ConfusionMatrix, confusion_matrix, format_table, majority_baseline, metrics_from_confusion
+from grt.losses import GRTLoss, class_weights, lovasz_grad, lovasz_softmax
+
+IGN = -100
+
+
+# --------------------------------------------------------------------------- Lovász vs brute force
+
+
+def _jaccard_loss_of_set(S, fg):
+    """Berman et al.: Delta_J(M) = |M| / |F u M| for the set M of mispredicted points."""
+    S = set(S)
+    if not S:
+        return 0.0
+    return len(S) / len(fg | S)
+
+
+def _lovasz_bruteforce(errors, fg):
+    """Lovász extension of the (submodular) Jaccard loss evaluated at ``errors``,
+    as the max over ALL orderings of the greedy sum (valid for submodular set
+    functions); no sorting involved."""
+    p = len(errors)
+    best = -math.inf
+    for perm in itertools.permutations(range(p)):
+        total, prev, S = 0.0, 0.0, []
+        for i in perm:
+            S.append(i)
+            cur = _jaccard_loss_of_set(S, fg)
+            total += errors[i] * (cur - prev)
+            prev = cur
+        best = max(best, total)
+    return best
+
+
+def _lovasz_softmax_reference(probs, labels, ignore_index=IGN):
+    keep = [i for i in range(len(labels)) if labels[i] != ignore_index]
+    present = sorted({int(labels[i]) for i in keep})
+    vals = []
+    for c in present:
+        fg = {j for j, i in enumerate(keep) if labels[i] == c}
+        errs = [abs((1.0 if labels[i] == c else 0.0) - float(probs[i, c])) for i in keep]
+        vals.append(_lovasz_bruteforce(errs, fg))
+    return sum(vals) / len(vals)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lovasz_softmax_matches_bruteforce(seed):
+    g = torch.Generator().manual_seed(seed)
+    n = 6
+    logits = torch.randn(n, 3, generator=g, dtype=torch.float64) * 2
+    labels = torch.randint(0, 3, (n,), generator=g)
+    if seed % 2 == 0:  # some ignored points
+        labels[torch.randperm(n, generator=g)[:2]] = IGN
+    probs = logits.softmax(1)
+    got = lovasz_softmax(probs, labels, ignore_index=IGN)
+    ref = _lovasz_softmax_reference(probs.numpy(), labels.numpy())
+    assert got.item() == pytest.approx(ref, abs=1e-12)
+
+
+def test_lovasz_ties_and_perfect_prediction():
+    labels = torch.tensor([0, 0, 1, 1, 2])
+    perfect = torch.nn.functional.one_hot(labels, 3).double()
+    assert lovasz_softmax(perfect, labels).item() == pytest.approx(0.0, abs=1e-12)
+    uniform = torch.full((5, 3), 1.0 / 3, dtype=torch.float64)  # all errors tie
+    ref = _lovasz_softmax_reference(uniform.numpy(), labels.numpy())
+    assert lovasz_softmax(uniform, labels).item() == pytest.approx(ref, abs=1e-12)
+
+
+def test_lovasz_grad_is_jaccard_increment():
+    gt = torch.tensor([1.0, 0.0, 1.0, 0.0])
+    g = lovasz_grad(gt)
+    fg = {0, 2}
+    expect, prev = [], 0.0
+    for k in range(1, 5):
+        cur = _jaccard_loss_of_set(range(k), fg)
+        expect.append(cur - prev)
+        prev = cur
+    assert torch.allclose(g, torch.tensor(expect), atol=1e-7)
+
+
+def test_grt_loss_ignore_and_weights():
+    torch.manual_seed(0)
+    logits = torch.randn(10, 6, requires_grad=True)
+    labels = torch.tensor([0, 5, 5, 1, IGN, 2, 5, 3, 4, IGN])
+    w = class_weights(6, static_index=5)
+    assert w.tolist() == [8.0, 8.0, 8.0, 8.0, 8.0, 0.5]
+    loss, parts = GRTLoss(w)(logits, labels)
+    keep = labels != IGN
+    ce = torch.nn.functional.cross_entropy(logits[keep], labels[keep], weight=w)
+    lov = lovasz_softmax(logits[keep].softmax(1), labels[keep])
+    assert loss.item() == pytest.approx((ce + lov).item(), rel=1e-6)
+    assert parts["ce"].item() == pytest.approx(ce.item(), rel=1e-6)
+    loss.backward()
+    assert logits.grad[~keep].abs().max().item() == 0.0  # ignored rows get no gradient
+    assert logits.grad[keep].abs().sum().item() > 0
+    # all points ignored: finite zero loss, still differentiable
+    loss0, _ = GRTLoss(w)(logits, torch.full((10,), IGN))
+    assert loss0.item() == 0.0 and loss0.requires_grad
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def test_metrics_against_hand_computed_confusion():
+    target = torch.tensor([0, 0, 0, 1, 1, IGN, IGN, 0, 1])
+    pred = torch.tensor([0, 0, 1, 1, 2, 3, 0, 0, 1])
+    cm = confusion_matrix(pred, target, 4, IGN)
+    expect = torch.tensor([[3, 1, 0, 0], [0, 2, 1, 0], [0, 0, 0, 0], [0, 0, 0, 0]])
+    assert torch.equal(cm, expect)
+    m = metrics_from_confusion(cm, ["a", "b", "c", "d"])
+    pc = m["per_class"]
+    assert pc["a"]["iou"] == pytest.approx(3 / 4) and pc["a"]["f1"] == pytest.approx(6 / 7)
+    assert pc["b"]["iou"] == pytest.approx(2 / 4) and pc["b"]["f1"] == pytest.approx(4 / 6)
+    # absent from the ground truth but predicted: scores 0 and counts
+    assert pc["c"]["iou"] == 0.0 and pc["c"]["f1"] == 0.0 and pc["c"]["support"] == 0
+    # absent and never predicted (its only prediction is on an ignored point): undefined, excluded
+    assert pc["d"]["iou"] is None and pc["d"]["f1"] is None
+    assert m["miou"] == pytest.approx((3 / 4 + 1 / 2 + 0) / 3)
+    assert m["f1"] == pytest.approx((6 / 7 + 4 / 6 + 0) / 3)
+    assert m["num_points"] == 7 and m["accuracy"] == pytest.approx(5 / 7)
+    json.dumps(m)  # JSON-ready
+
+
+def test_confusion_accumulates_over_batches_and_table():
+    acc = ConfusionMatrix(3, IGN)
+    g = torch.Generator().manual_seed(1)
+    t = torch.randint(0, 3, (200,), generator=g)
+    p = torch.randint(0, 3, (200,), generator=g)
+    t[::7] = IGN
+    for s in range(0, 200, 37):
+        acc.update(p[s:s + 37], t[s:s + 37])
+    assert torch.equal(acc.matrix, confusion_matrix(p, t, 3, IGN))
+    with pytest.raises(ValueError, match="target"):
+        confusion_matrix(torch.tensor([0]), torch.tensor([5]), 3)
+    names = ["car", "pedestrian", "static"]
+    m = metrics_from_confusion(acc.matrix, names)
+    base = majority_baseline(acc.matrix, names)
+    assert sum(v["iou"] is not None and v["iou"] > 0 for v in base["per_class"].values()) == 1
+    table = format_table({"model": m, "majority": base})
+    assert "mIoU" in table and "static" in table and "ped." in table
+    assert f"{100 * m['miou']:.1f}" in table
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def test_checkpoint_atomic_roundtrip_and_errors(tmp_path):
+    lin = torch.nn.Linear(3, 2)
+    state = {"model": {"module._orig_mod." + k: v for k, v in lin.state_dict().items()},
+             "model_config": {"widths": [8, 16]}, "epoch": 3, "class_names": ["a", "b"]}
+    path = save_checkpoint(tmp_path / "c.pt", state)
+    assert sorted(os.listdir(tmp_path)) == ["c.pt"]  # no temp file left behind
+    got = load_checkpoint(path)
+    assert set(got["model"]) == {"weight", "bias"}
+    assert torch.equal(got["model"]["weight"], lin.weight.detach())
+    check_config_matches(got, {"widths": (8, 16)})
+    with pytest.raises(CheckpointError, match="widths"):
+        check_config_matches(got, {"widths": [8, 32]})
+    # truncated file
+    raw = path.read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_checkpoint(tmp_path / "trunc.pt")
+    # a torch file that is not a grt checkpoint
+    torch.save({"weight": lin.weight}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a grt checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+    assert clean_state_dict({"_orig_mod.module.a": 1}) == {"a": 1}
+
+
+# --------------------------------------------------------------------------- training loop (tiny model, in-memory data)
+
+TINY = (8, 16, 16, 16, 16)
+
+
+class _Clouds(torch.utils.data.Dataset):
+    """Small learnable clouds in the ``grt.data.RadarScenes`` item format:
+    static clutter (v ~ 0, class 5) plus one moving object (v ~ 6 m/s, class 0)
+    and one ignored (label -100) point per cloud."""
+
+    def __init__(self, n, seed, points=48):
+        rng = np.random.default_rng(seed)
+        self.items = []
+        for c in range(n):
+            k = points + int(rng.integers(-8, 8))
+            pts = rng.uniform(-30, 30, size=(k, 2)).astype(np.float32)
+            v = rng.normal(0, 0.2, size=k).astype(np.float32)
+            labels = np.full(k, 5, dtype=np.int64)
+            m = int(rng.integers(4, 9))
+            centre = rng.uniform(-20, 20, size=2)
+            pts[:m] = (centre + rng.normal(0, 1.0, size=(m, 2))).astype(np.float32)
+            v[:m] = rng.normal(6, 1, size=m)
+            labels[:m] = 0
+            labels[m] = -100
+            rcs = rng.normal(0, 5, size=k).astype(np.float32)
+            feats = np.stack([pts[:, 0], pts[:, 1], v, rcs], 1).astype(np.float32)
+            self.items.append({
+                "points": pts, "features": feats, "labels": labels,
+                "uuids": np.array([f"s{seed}c{c}p{i}" for i in range(k)]),
+                "sequence": f"sequence_{seed}", "timestamp": 1000 * c,
+            })
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+def _cfg(tmp_path, name, **kw):
+    from grt.train import TrainConfig
+
+    base = dict(data="", out=str(tmp_path / name), epochs=2, batch_size=4, lr=0.02, device="cpu", workers=0,
+                seed=3, widths=TINY, num_neighbors=8, progress=False, quiet=True, augment=False)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_few_steps_lower_the_loss():
+    from grt.data import collate
+    from grt.train import build_model
+
+    torch.manual_seed(0)
+    model = build_model(dict(in_channels=4, num_classes=6, widths=TINY, num_neighbors=8))
+    batch = collate(_Clouds(4, seed=0).items)
+    feats = batch["features"] / torch.tensor([30.0, 30.0, 3.0, 5.0])
+    crit = GRTLoss(class_weights(6, 5))
+    opt = torch.optim.SGD(model.parameters(), lr=0.02, momentum=0.9)
+    losses = []
+    for _ in range(8):
+        loss, _ = crit(model(batch["points"], feats, batch["offset"]), batch["labels"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert all(math.isfinite(x) for x in losses)
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def _weights(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def test_resume_after_interruption_equals_uninterrupted(tmp_path):
+    from grt.train import train
+
+    tr, va = _Clouds(10, seed=1), _Clouds(4, seed=2)  # 10 clouds / batch 4 -> 3 steps per epoch
+    full = train(_cfg(tmp_path, "full", augment=True), train_set=tr, val_set=va)
+    assert full.epochs_done == 2 and full.global_step == 6 and not full.interrupted
+    log = [json.loads(line) for line in (tmp_path / "full" / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2] and all("val_miou" in r and "lr" in r for r in log)
+    assert log[-1]["lr"] == pytest.approx(0.0, abs=1e-9)  # cosine annealed to 0 at the end
+
+    part = train(_cfg(tmp_path, "part", augment=True, max_steps=4), train_set=tr, val_set=va)
+    assert part.interrupted and part.global_step == 4
+    ck = load_checkpoint(tmp_path / "part" / "last.pt")
+    assert (ck["epoch"], ck["step_in_epoch"]) == (1, 1)  # mid-epoch
+    assert not any(torch.equal(a, b) for a, b in zip(_weights(part.model).values(), _weights(full.model).values())
+                   if a.dtype.is_floating_point and a.numel() > 1)
+    resumed = train(_cfg(tmp_path, "part", augment=True, resume=True), train_set=tr, val_set=va)
+    assert resumed.global_step == 6 and resumed.epochs_done == 2
+    wf, wr = _weights(full.model), _weights(resumed.model)
+    assert wf.keys() == wr.keys()
+    for k in wf:
+        assert torch.equal(wf[k], wr[k]), k
+    # best.pt / last.pt hold unwrapped weights and everything needed to continue
+    last = load_checkpoint(tmp_path / "part" / "last.pt")
+    for key in ("optimizer", "scheduler", "normalizer", "class_names", "model_config", "train_config"):
+        assert last[key] is not None, key
+    assert (tmp_path / "part" / "best.pt").is_file()
+
+    # a run that defines another schedule cannot be resumed from this checkpoint
+    with pytest.raises(CheckpointError, match="lr"):
+        train(_cfg(tmp_path, "part", augment=True, resume=True, lr=0.5), train_set=tr, val_set=va)
+    # a finished run is not overwritten silently
+    with pytest.raises(CheckpointError, match="--resume"):
+        train(_cfg(tmp_path, "full", augment=True), train_set=tr, val_set=va)
+
+
+def test_checkpoint_of_another_config_is_rejected(tmp_path):
+    from grt.predict import load_model
+    from grt.train import train
+
+    train(_cfg(tmp_path, "run", epochs=1), train_set=_Clouds(4, seed=1), val_set=_Clouds(2, seed=2))
+    state = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    model, norm, st = load_model(tmp_path / "run" / "last.pt", "cpu")
+    assert st["class_names"][5] == "static" and norm is not None
+    state["model_config"]["widths"] = [8, 16, 16, 16, 32]
+    torch.save(state, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_model(tmp_path / "other.pt", "cpu")
+
+
+# --------------------------------------------------------------------------- DDP: 2 CPU processes, gloo
+
+
+def _ddp_worker(rank, world, init_file, tmp):
+    import torch.distributed as dist
+
+    import grt  # noqa: F401
+    from grt.distributed import ShardSampler
+    from grt.evaluate import evaluate_model
+    from grt.train import make_loader, train
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    tmp = Path(tmp)
+    tr, va = _Clouds(8, seed=1), _Clouds(5, seed=2)
+    res = train(_cfg(tmp, "ddp", epochs=1, batch_size=4), train_set=tr, val_set=va)
+    torch.save(_weights(res.model), tmp / f"w{rank}.pt")
+    loader = make_loader(va, 2, shuffle=False, workers=0, sampler=ShardSampler(len(va), rank, world))
+    from grt.data import FeatureNormalizer
+
+    norm = FeatureNormalizer().fit(tr)
+    cm = evaluate_model(res.model, loader, num_classes=6, device="cpu", normalizer=norm)
+    torch.save(cm.matrix, tmp / f"cm{rank}.pt")
+    dist.destroy_process_group()
+
+
+def test_ddp_two_cpu_processes(tmp_path):
+    import torch.multiprocessing as mp
+
+    from grt.data import FeatureNormalizer
+    from grt.evaluate import evaluate_model
+    from grt.train import build_model, make_loader
+
+    mp.spawn(_ddp_worker, args=(2, str(tmp_path / "store"), str(tmp_path)), nprocs=2, join=True)
+    w0, w1 = torch.load(tmp_path / "w0.pt"), torch.load(tmp_path / "w1.pt")
+    for k in w0:
+        assert torch.equal(w0[k], w1[k]), k
+    ck = load_checkpoint(tmp_path / "ddp" / "last.pt")  # written by rank 0, unwrapped
+    assert set(ck["model"]) == set(w0) and ck["global_step"] == 2  # 8 clouds / global batch 4
+    # distributed evaluation (confusion matrices all-reduced) == single-process evaluation
+    cm0, cm1 = torch.load(tmp_path / "cm0.pt"), torch.load(tmp_path / "cm1.pt")
+    assert torch.equal(cm0, cm1)
+    model = build_model(ck["model_config"])
+    model.load_state_dict(w0)
+    tr, va = _Clouds(8, seed=1), _Clouds(5, seed=2)
+    single = evaluate_model(model, make_loader(va, 3, shuffle=False, workers=0), num_classes=6, device="cpu",
+                            normalizer=FeatureNormalizer().fit(tr))
+    assert torch.equal(single.matrix, cm0)
+    assert int(cm0.sum()) == sum(int((it["labels"] != IGN).sum()) for it in va.items)
+
+
+# --------------------------------------------------------------------------- viewer JSON, CLI
+
+
+def test_viewer_json_roundtrip(tmp_path):
+    from grt.data import CLASS_NAMES
+    from grt.predict import read_viewer_predictions, write_viewer_predictions
+
+    preds = {"3f1c-aa": 0, b"77-bytes-uuid": 5, np.str_("np-uuid"): 3}
+    path = write_viewer_predictions(tmp_path / "p.json", preds, CLASS_NAMES)
+    raw = json.loads(path.read_text())
+    assert raw["schema"] == 1 and set(raw) == {"schema", "label_mapping", "new_label_names", "predictions"}
+    got, mapping, names = read_viewer_predictions(path)
+    assert got == {"3f1c-aa": 0, "77-bytes-uuid": 5, "np-uuid": 3}
+    assert names == dict(enumerate(CLASS_NAMES))
+    # raw RadarScenes label ids: car 0 -> 0, bus 3 -> large_vehicle, bicycle 5 -> two_wheeler, animal -> None
+    assert mapping[0] == 0 and mapping[3] == 4 and mapping[5] == 3 and mapping[9] is None and mapping[11] == 5
+    (tmp_path / "bad.json").write_text(json.dumps({"predictions": {}}))
+    with pytest.raises(ValueError, match="schema"):
+        read_viewer_predictions(tmp_path / "bad.json")
+
+
+def _grt(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "grt", *args], capture_output=True, text=True, timeout=120, cwd=cwd)
+
+
+def test_cli_bad_data_is_one_line_error(tmp_path):
+    (tmp_path / "empty").mkdir()
+    for args in (
+        ["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "run")],
+        ["eval", "--data", str(tmp_path / "empty"), "--checkpoint", str(tmp_path / "x.pt")],
+        ["predict", "--data", str(tmp_path / "empty"), "--checkpoint", str(tmp_path / "x.pt"), "--out", str(tmp_path)],
+    ):
+        r = _grt(*args)
+        assert r.returncode == 2, r
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith(f"grt {args[0]}: error: --data"), r.stderr
+        assert "Traceback" not in r.stderr
+    r = _grt("--help")
+    assert r.returncode == 0 and all(c in r.stdout for c in ("train", "eval", "predict", "demo", "synth"))
