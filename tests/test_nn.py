@@ -8,6 +8,7 @@ clouds in Python on purpose (the modules themselves must not).
 from __future__ import annotations
 
 import math
+import os
 
 import pytest
 import torch
@@ -26,6 +27,8 @@ from grt.nn import (
     cloud_ids,
     segment_softmax,
 )
+
+from conftest import DEVICES, requires_cuda
 
 SMALL = (8, 16, 16, 24, 32)  # narrow widths: same topology, faster tests
 
@@ -347,17 +350,18 @@ def test_default_model_is_the_papers():
     assert model.head[-1].out_features == 6
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("config", ["A", "E"])
-def test_no_cross_cloud_leakage(config):
+def test_no_cross_cloud_leakage(config, device):
     """A cloud's logits are the same alone and inside a ragged batch (with an empty cloud)."""
     sizes = [300, 12, 0, 57, 1]
-    points, features, offset = make_batch(sizes, seed=10)
-    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, **TABLE_II[config])).eval()
+    points, features, offset = [t.to(device) for t in make_batch(sizes, seed=10)]
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, **TABLE_II[config])).eval().to(device)
     batched = model(points, features, offset)
     for lo, hi in bounds(offset):
         if lo == hi:
             continue
-        alone = model(points[lo:hi], features[lo:hi], torch.tensor([hi - lo]))
+        alone = model(points[lo:hi], features[lo:hi], torch.tensor([hi - lo], device=device))
         torch.testing.assert_close(batched[lo:hi], alone, rtol=1e-4, atol=1e-5)
 
 
@@ -374,36 +378,87 @@ def test_tiny_clouds():
     assert model(points, features, offset).shape == (0, 6)
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("config", ["A", "E"])
-def test_fused_matches_reference_ops(config):
-    points, features, offset = make_batch([200, 12, 0, 90], seed=11, dtype=torch.float64)
-    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, **TABLE_II[config])).double()
+def test_fused_matches_reference_ops(config, device):
+    """Same network, fused kernels vs grt.ops.use_reference(): logits (float32, the training dtype)
+    and every parameter gradient (float64 on the CPU; float32 on CUDA, which has no float64 attention)."""
+    points, features, offset = [t.to(device) for t in make_batch([200, 12, 0, 90], seed=11)]
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, **TABLE_II[config])).to(device)
+    fused = model(points, features, offset)
+    with ops.use_reference():
+        ref = model(points, features, offset)
+    torch.testing.assert_close(fused, ref, rtol=1e-4, atol=1e-4)
+
+    if device == "cpu":
+        model, points, features = model.double(), points.double(), features.double()
     fused = model(points, features, offset)
     grads = torch.autograd.grad(fused.square().sum(), list(model.parameters()))
     with ops.use_reference():
         ref = model(points, features, offset)
         ref_grads = torch.autograd.grad(ref.square().sum(), list(model.parameters()))
+    tol = 1e-4 if device == "cpu" else 1e-3
     torch.testing.assert_close(fused, ref, rtol=1e-4, atol=1e-4)
-    for g, r in zip(grads, ref_grads):
-        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-4)
-    # and in float32, the dtype of training
-    model = model.float()
-    points, features = points.float(), features.float()
-    fused = model(points, features, offset)
-    with ops.use_reference():
-        ref = model(points, features, offset)
-    torch.testing.assert_close(fused, ref, rtol=1e-4, atol=1e-4)
+    for (name, _), g, r in zip(model.named_parameters(), grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=tol, atol=tol, msg=lambda m: f"{name}: {m}")
 
 
-def test_torch_compile_agrees_with_eager():
-    points, features, offset = make_batch([50, 12, 0, 31], seed=12)
-    model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16, 24)))
+def _compile_matches_eager(model, batch, **compile_kwargs):
+    """torch.compile(model) forward + backward == eager, both through the default path (one graph
+    break at the host read of the sample totals) and fullgraph with ``num_samples`` given."""
+    points, features, offset = batch
+    counts = model.sample_counts(offset)
     eager = model(points, features, offset)
-    compiled = torch.compile(model)
-    out = compiled(points, features, offset)
-    torch.testing.assert_close(out, eager, rtol=1e-4, atol=1e-5)
-    out.sum().backward()
-    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+    eager_grads = torch.autograd.grad(eager.square().sum(), list(model.parameters()))
+    torch._dynamo.reset()
+    for kwargs in (dict(), dict(fullgraph=True)):
+        compiled = torch.compile(model, **kwargs, **compile_kwargs)
+        call_kw = dict(num_samples=counts) if kwargs else {}
+        out = compiled(points, features, offset, **call_kw)
+        torch.testing.assert_close(out, eager, rtol=1e-4, atol=1e-5)
+        grads = torch.autograd.grad(out.square().sum(), list(model.parameters()))
+        for g, e in zip(grads, eager_grads):
+            torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_torch_compile_agrees_with_eager(device):
+    """CPU: the aot_eager backend (dynamo + AOT autograd over the ops' fake kernels and autograd);
+    CUDA: inductor.  Inductor on the CPU is ``test_torch_compile_inductor_cpu`` (slow)."""
+    model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16, 24))).to(device)
+    batch = [t.to(device) for t in make_batch([50, 12, 0, 31], seed=12)]
+    _compile_matches_eager(model, batch, backend="aot_eager" if device == "cpu" else "inductor")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("GRT_SLOW_TESTS") != "1",
+                    reason="cold inductor C++ compile takes ~100 s on a 2-core machine; set GRT_SLOW_TESTS=1")
+def test_torch_compile_inductor_cpu():
+    model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16)))
+    _compile_matches_eager(model, make_batch([50, 12, 0, 31], seed=12))
+
+
+@requires_cuda
+def test_cuda_graph_capture_matches_eager():
+    """With ``num_samples`` given the forward has no host sync, so it can be captured in a CUDA graph."""
+    model = seeded(lambda: GaussianRadarTransformer()).cuda().eval()
+    points, features, offset = [t.cuda() for t in make_batch([300, 12, 0, 90], seed=14)]
+    counts = model.sample_counts(offset)
+    with torch.no_grad():
+        eager = model(points, features, offset)
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            model(points, features, offset, num_samples=counts)
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            static = model(points, features, offset, num_samples=counts)
+        features.mul_(0.5)  # new input in the captured buffer
+        graph.replay()
+        expected = model(points, features, offset)
+    torch.testing.assert_close(static, expected, rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(static, eager)
 
 
 def test_gtl_drops_into_a_3d_point_model_and_trains():

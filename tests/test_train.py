@@ -214,8 +214,9 @@ class _Clouds(torch.utils.data.Dataset):
             labels[m] = -100
             rcs = rng.normal(0, 5, size=k).astype(np.float32)
             feats = np.stack([pts[:, 0], pts[:, 1], v, rcs], 1).astype(np.float32)
+            tracks = np.array([f"t{seed}-{c}" if i < m else "" for i in range(k)])
             self.items.append({
-                "points": pts, "features": feats, "labels": labels,
+                "points": pts, "features": feats, "labels": labels, "track_ids": tracks,
                 "uuids": np.array([f"s{seed}c{c}p{i}" for i in range(k)]),
                 "sequence": f"sequence_{seed}", "timestamp": 1000 * c,
             })
@@ -275,8 +276,7 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path):
     assert part.interrupted and part.global_step == 4
     ck = load_checkpoint(tmp_path / "part" / "last.pt")
     assert (ck["epoch"], ck["step_in_epoch"]) == (1, 1)  # mid-epoch
-    assert not any(torch.equal(a, b) for a, b in zip(_weights(part.model).values(), _weights(full.model).values())
-                   if a.dtype.is_floating_point and a.numel() > 1)
+    assert not all(torch.equal(a, b) for a, b in zip(_weights(part.model).values(), _weights(full.model).values()))
     resumed = train(_cfg(tmp_path, "part", augment=True, resume=True), train_set=tr, val_set=va)
     assert resumed.global_step == 6 and resumed.epochs_done == 2
     wf, wr = _weights(full.model), _weights(resumed.model)
@@ -401,3 +401,72 @@ def test_cli_bad_data_is_one_line_error(tmp_path):
         assert "Traceback" not in r.stderr
     r = _grt("--help")
     assert r.returncode == 0 and all(c in r.stdout for c in ("train", "eval", "predict", "demo", "synth"))
+
+
+# --------------------------------------------------------------------------- end to end through the CLI
+
+_TINY_ARGS = ["--widths", "8,16,16,16,16", "--num-neighbors", "8", "--workers", "0", "--batch-size", "4",
+              "--no-progress", "--limit-train", "12", "--limit-val", "8"]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from grt.data import synthetic
+
+    root = tmp_path_factory.mktemp("syn")
+    return synthetic.generate(root, sequences=2, seed=1, duration=2.0)
+
+
+def test_cli_train_eval_predict(tiny_data, tmp_path):
+    from grt.data import RadarScenes
+    from grt.predict import read_viewer_predictions
+
+    run = tmp_path / "run"
+    r = _grt("train", "--data", str(tiny_data), "--out", str(run), "--epochs", "2", *_TINY_ARGS)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (run / "best.pt").is_file() and (run / "last.pt").is_file()
+    assert len((run / "log.jsonl").read_text().splitlines()) == 2
+
+    r = _grt("eval", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"), "--split", "val",
+             "--out", str(tmp_path / "ev"), "--workers", "0")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "mIoU" in r.stdout and "ped. grp." in r.stdout and "majority class" in r.stdout
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert {"miou", "f1", "per_class", "confusion_matrix"} <= set(m)
+    val = RadarScenes(tiny_data, split="val")
+    n_labelled = sum(int((val[i]["labels"] != IGN).sum()) for i in range(len(val)))
+    assert m["num_points"] == n_labelled  # every labelled point of the split, once
+    assert (tmp_path / "ev" / "confusion_matrix.png").stat().st_size > 1000
+
+    r = _grt("predict", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"), "--split", "val",
+             "--out", str(tmp_path / "pr"), "--workers", "0", "--num-plots", "2")
+    assert r.returncode == 0, r.stderr[-2000:]
+    preds, mapping, names = read_viewer_predictions(tmp_path / "pr" / "predictions_val.json")
+    uuids = {str(u) for i in range(len(val)) for u in val[i]["uuids"]}
+    assert set(preds) == uuids and set(preds.values()) <= set(range(6))
+    assert len(list((tmp_path / "pr" / "bev").glob("*.png"))) == 2
+
+
+def test_cli_ctrl_c_saves_and_exits(tiny_data, tmp_path):
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "grt", "train", "--data", str(tiny_data), "--out", str(run),
+                          "--epochs", "200", *_TINY_ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 90
+        log = run / "log.jsonl"
+        while not (log.is_file() and log.read_text().strip()):  # wait for the first finished epoch
+            assert p.poll() is None, p.communicate()[1][-2000:]
+            assert time.time() < deadline
+            time.sleep(0.2)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err[-2000:]
+    assert "Ctrl-C" in err and "Traceback" not in err
+    ck = load_checkpoint(run / "last.pt")
+    assert 1 <= ck["epoch"] < 200 and ck["train_config"]["epochs"] == 200

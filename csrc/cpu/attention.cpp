@@ -20,6 +20,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <limits>
 #include <type_traits>
 #include <vector>
@@ -38,6 +40,29 @@ inline T clampz(T z) {
 }
 
 inline bool valid_index(int64_t m, int64_t M) { return m >= 0 && m < M; }
+
+// exp for the channel loops.  float: a branch-free Cephes-style exp (range
+// reduction by ln 2, degree-5 polynomial, 2^n assembled in the exponent
+// bits; ~2 ulp) that the compiler vectorises, unlike std::exp; exact 0
+// below -87.  double: std::exp (float64 is the accuracy path).
+inline float gexp(float x) {
+  const float xc = std::min(std::max(x, -87.0f), 88.0f);
+  const float t = xc * 1.44269504088896341f + 12582912.0f;  // round(x / ln2) via 1.5 * 2^23
+  const float fn = t - 12582912.0f;
+  const float r = (xc - fn * 0.693359375f) + fn * 2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  const float y = p * r * r + r + 1.0f;
+  const int32_t bits = (static_cast<int32_t>(fn) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  return x < -87.0f ? 0.0f : y * scale;
+}
+inline double gexp(double x) { return std::exp(x); }
 
 // ----------------------------------------------------------------- forward
 
@@ -76,15 +101,17 @@ void forward_rows(const T* __restrict q, const T* __restrict k, const T* __restr
         const T* __restrict vm = v + m * C;
         const T* __restrict pj = pe + (n * K + j) * C;
         if (SOFTMAX) {
-          for (int64_t c = 0; c < C; ++c) {
-            const T e = std::exp(qn[c] - km[c] + pj[c] - mx[c]);
+  #pragma omp simd
+        for (int64_t c = 0; c < C; ++c) {
+            const T e = gexp(qn[c] - km[c] + pj[c] - mx[c]);
             s[c] += e;
             acc[c] += e * (PIV ? vm[c] + pj[c] : vm[c]);
           }
         } else {
-          for (int64_t c = 0; c < C; ++c) {
+  #pragma omp simd
+        for (int64_t c = 0; c < C; ++c) {
             const T z = clampz(qn[c] - km[c] + pj[c]);
-            acc[c] += std::exp(T(-0.5) * z * z) * (PIV ? vm[c] + pj[c] : vm[c]);
+            acc[c] += gexp(T(-0.5) * z * z) * (PIV ? vm[c] + pj[c] : vm[c]);
           }
         }
       }
@@ -92,7 +119,8 @@ void forward_rows(const T* __restrict q, const T* __restrict k, const T* __restr
       if (SOFTMAX) {
         T* __restrict ln = lse + n * C;
         if (any) {
-          for (int64_t c = 0; c < C; ++c) {
+  #pragma omp simd
+        for (int64_t c = 0; c < C; ++c) {
             on[c] = acc[c] / s[c];
             ln[c] = mx[c] + std::log(s[c]);
           }
@@ -113,12 +141,12 @@ template <typename T, bool SOFTMAX, bool PIV>
 inline void pair_grads(T qc, T kc, T vc, T pc, T gc, T oc, T lc, T& dz, T& ga) {
   const T val = PIV ? vc + pc : vc;
   if (SOFTMAX) {
-    const T a = std::exp(qc - kc + pc - lc);
+    const T a = gexp(qc - kc + pc - lc);
     ga = gc * a;
     dz = ga * (val - oc);
   } else {
     const T z = clampz(qc - kc + pc);
-    const T a = std::exp(T(-0.5) * z * z);
+    const T a = gexp(T(-0.5) * z * z);
     ga = gc * a;
     dz = -z * ga * val;
   }
@@ -151,6 +179,7 @@ void backward_impl(const T* __restrict go, const T* __restrict q, const T* __res
         const T* __restrict km = k + m * C;
         const T* __restrict vm = v + m * C;
         const T* __restrict pj = pe + (n * K + j) * C;
+#pragma omp simd
         for (int64_t c = 0; c < C; ++c) {
           T dz, ga;
           pair_grads<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),
@@ -198,6 +227,7 @@ void backward_impl(const T* __restrict go, const T* __restrict q, const T* __res
         const T* __restrict on = SOFTMAX ? out + n * C : nullptr;
         const T* __restrict ln = SOFTMAX ? lse + n * C : nullptr;
         const T* __restrict pj = pe + p * C;
+#pragma omp simd
         for (int64_t c = 0; c < C; ++c) {
           T dz, ga;
           pair_grads<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),

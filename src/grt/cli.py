@@ -156,8 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=0.05, help="initial learning rate (default: %(default)s)")
     p.add_argument("--widths", type=_int_list, default="16,32,48,64,96",
                    help="model widths, smaller than the paper's for speed (default: %(default)s)")
-    p.add_argument("--limit-train", type=int, default=None, help="use only N training clouds (default: all)")
-    p.add_argument("--limit-val", type=int, default=None, help="validate on only N clouds (default: all)")
+    p.add_argument("--num-neighbors", type=int, default=8,
+                   help="kNN size of the transformer layers, half the paper's 16 for speed (default: %(default)s)")
+    p.add_argument("--limit-train", type=int, default=600, help="use only N training clouds, evenly spread (default: %(default)s)")
+    p.add_argument("--limit-val", type=int, default=160, help="validate on only N clouds, evenly spread (default: %(default)s)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="(default: %(default)s)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of data generation and training (default: %(default)s)")
@@ -309,6 +311,7 @@ def cmd_demo(args) -> int:
           flush=True)
     cfg = TrainConfig(data=str(data_root), out=str(out / "run"), epochs=args.epochs, batch_size=args.batch_size,
                       lr=args.lr, device=args.device, workers=args.workers, seed=args.seed, widths=args.widths,
+                      num_neighbors=args.num_neighbors,
                       limit_train=args.limit_train, limit_val=args.limit_val, overwrite=True,
                       progress=args.progress)
     res = train(cfg)

@@ -41,6 +41,7 @@ import random
 import signal
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -178,8 +179,52 @@ def _worker_init(_worker_id: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+class _Augmented(torch.utils.data.Dataset):
+    """``dataset`` with the training augmentation of ``grt.data.transforms``.
+
+    The augmentation of item ``i`` in epoch ``epoch`` is drawn from its own
+    generator seeded by ``(seed, epoch, i)``, so it does not depend on the
+    number of DataLoader workers, their pids or the order items are loaded in:
+    an interrupted-and-resumed run sees exactly the augmented clouds of an
+    uninterrupted one.  The instance bank (moving objects to paste) is built
+    once from the un-augmented dataset.  Set ``epoch`` before each epoch's
+    DataLoader is created (workers get a copy of the dataset).
+    """
+
+    def __init__(self, dataset, features, seed: int):
+        from .data import transforms as T
+
+        self.dataset, self.features, self.seed, self.epoch = dataset, tuple(features), int(seed), 0
+        self.bank = None
+        self._fallback = None
+        if hasattr(T, "InstanceBank"):
+            try:
+                n = len(dataset)
+                ids = np.unique(np.linspace(0, n - 1, min(n, 2000)).round().astype(np.int64)) if n else []
+                get = getattr(dataset, "load", None) or dataset.__getitem__
+                inst = [x for i in ids for x in T.InstanceBank.instances_of(get(int(i)))]
+                self.bank = T.InstanceBank(inst, self.features)
+            except KeyError as exc:  # items without track ids: no instance pasting
+                warnings.warn(f"instance augmentation disabled: {exc}")
+                self.bank = None
+        else:  # pragma: no cover - older grt.data without InstanceBank: unseeded pipeline
+            self._fallback = T.train_transform(dataset)
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, i):
+        item = self.dataset[i]
+        if self._fallback is not None:
+            return self._fallback(item)
+        from .data.transforms import train_transform
+
+        item_seed = ((self.seed % 100_003) * 1_000_003 + self.epoch * 100_019 + int(i)) * 10
+        return train_transform(self.bank, features=self.features, seed=item_seed)(item)
+
+
 class _Mapped(torch.utils.data.Dataset):
-    """``dataset`` with ``fn`` applied to every item (training augmentation)."""
+    """``dataset`` with ``fn`` applied to every item."""
 
     def __init__(self, dataset, fn):
         self.dataset, self.fn = dataset, fn
@@ -200,6 +245,14 @@ class _Limited(torch.utils.data.Dataset):
         self.dataset = dataset
         self.index = np.linspace(0, total - 1, n).round().astype(np.int64) if (spread and n > 0) else np.arange(n)
         self.index = np.unique(self.index)
+
+    @property
+    def features(self):
+        return getattr(self.dataset, "features", None)
+
+    def load(self, i):
+        get = getattr(self.dataset, "load", None) or self.dataset.__getitem__
+        return get(int(self.index[i]))
 
     def __len__(self):
         return len(self.index)
@@ -391,12 +444,7 @@ def _train(cfg, info, device, out, quiet, CLASS_NAMES, IGNORE_INDEX, FeatureNorm
             state = FeatureNormalizer().fit(train_set, max_items=cfg.normalizer_items).state_dict()
         normalizer = FeatureNormalizer.from_state_dict(gdist.broadcast_object(state))
 
-    if cfg.augment:
-        from .data.transforms import train_transform
-
-        train_data = _Mapped(train_set, train_transform(train_set))
-    else:
-        train_data = train_set
+    train_data = _Augmented(train_set, cfg.features, cfg.seed) if cfg.augment else train_set
     sampler = torch.utils.data.DistributedSampler(
         train_data, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=False
     )
@@ -496,6 +544,8 @@ def _train(cfg, info, device, out, quiet, CLASS_NAMES, IGNORE_INDEX, FeatureNorm
         for epoch in range(start_epoch, cfg.epochs):
             seed_everything(_epoch_seed(cfg.seed, epoch, rank))
             sampler.set_epoch(epoch)
+            if isinstance(train_data, _Augmented):
+                train_data.epoch = epoch
             loader = make_loader(train_data, per_rank_batch, shuffle=False, workers=cfg.workers,
                                  seed=_epoch_seed(cfg.seed, epoch, rank), sampler=sampler,
                                  pin=device.type == "cuda")

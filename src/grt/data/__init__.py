@@ -12,7 +12,17 @@ from .labels import CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, RAW_TO_CLASS, map_
 from .radarscenes import RadarScenes, RadarScenesError, build_clouds, split_of
 from .collate import FeatureNormalizer, collate, offset2batch, batch2offset
 from .plot import plot_cloud
-from . import synthetic, transforms  # noqa: F401
+from . import transforms  # noqa: F401
+
+
+def __getattr__(name):
+    # grt.data.synthetic is imported on first use, so that `python -m grt.data.synthetic`
+    # does not find it already imported
+    if name == "synthetic":
+        import importlib
+
+        return importlib.import_module(".synthetic", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "CLASS_NAMES", "FEATURE_NAMES", "IGNORE_INDEX", "RAW_TO_CLASS", "map_labels",

@@ -85,10 +85,11 @@ def split_of(name: str, category: str) -> str:
     ``train`` category -> ``"train"``; ``validation`` category -> ``"val"`` for
     sequences 6, 42, 58, 85, 99, 122 and ``"test"`` for the others.
     """
+    number = sequence_number(name)
     if category == "train":
         return "train"
     if category == "validation":
-        return "val" if sequence_number(name) in VAL_SEQUENCES else "test"
+        return "val" if number in VAL_SEQUENCES else "test"
     raise ValueError(f"{name}: category {category!r} is neither 'train' nor 'validation'")
 
 
@@ -365,8 +366,11 @@ class RadarScenes(torch.utils.data.Dataset):
                           "with NaN in a used field (x_seq/y_seq/pose"
                           + (", vr_compensated" if "v" in features else "")
                           + (", rcs" if "rcs" in features else "") + ")")
-        self._handles: dict = {}
+        self._handles: dict = {}  # sequence name -> open h5py.File, least recently used first
         self._pid = None
+
+    #: at most this many HDF5 files are open at once per process
+    max_open_files = 32
 
     # -- pickling: never carry open HDF5 handles into workers -----------------
     def __getstate__(self):
@@ -381,14 +385,17 @@ class RadarScenes(torch.utils.data.Dataset):
         if self._pid != os.getpid():  # new process (forked worker): own handles
             self._handles = {}
             self._pid = os.getpid()
-        f = self._handles.get(name)
+        f = self._handles.pop(name, None)
         if f is None:
+            while len(self._handles) >= self.max_open_files:  # bounded: close the least recently used
+                old = self._handles.pop(next(iter(self._handles)))
+                old.close()
             path = self.data_dir / name / "radar_data.h5"
             try:
                 f = h5py.File(path, "r")
             except OSError as e:
                 raise RadarScenesError(f"{name}: cannot open {path}: {e}") from e
-            self._handles[name] = f
+        self._handles[name] = f  # (re)insert as the most recently used
         return f
 
     def close(self) -> None:

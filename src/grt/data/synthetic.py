@@ -45,10 +45,23 @@ What is simulated, per sequence (deterministic per ``seed``):
   real sequences).
 
 Choices for learnability (stated, within plausible statistics): sequences are
-short (about 20-30 s) and traffic is kept near the ego car, so moving
-detections are ~3-5 % of all (RadarScenes: 3-4 %); the mix among moving
-classes targets the data set's (car ~43 %, pedestrian group ~22 %, large
-vehicle ~21 %, pedestrian ~9.5 %, two-wheeler ~4.7 %).
+short (20-30 s, drawn per sequence) and traffic is kept near the ego car (a
+followed vehicle in 70 % of the sequences, oncoming traffic every ~6 s per
+lane, sidewalk pedestrians around the ego car's path), so moving detections
+are ~4-5 % of all (RadarScenes: 3-4 %).  Scenarios rotate through urban (1 or
+2 lanes, facades, parked cars), junction (the ego car stands 35-60 % of the
+time; crossing pedestrians and cross traffic) and arterial (guard rails,
+faster traffic).
+
+Measured on the default set (``generate(out, 12, seed=0)``: 12 sequences, 2.97 M
+detections, 3906 clouds, ~35 s on 2 busy cores, 360 MB): static 95.3 %;
+moving mix car 41.5 %, pedestrian group 18.1 %, large vehicle 26.7 %,
+pedestrian 9.4 %, two-wheeler 4.4 %; detections per scan 101 +- 43 standing,
+202 +- 102 driving; 758 +- 152 points per cloud; static mean ``|v|`` 0.145 m/s;
+car RCS -3 / +5 / +12 dBsm at 1-3 / 8-12 / 35-45 m, pedestrians -13 / -5 / +1.5.
+A per-point MLP on ``(x, y, v, rcs)`` alone reaches 42 % mIoU on the
+validation/test sequences (majority class: 16 %), so the data is learnable
+but not trivially: the context of neighbouring points matters.
 """
 
 from __future__ import annotations
@@ -318,7 +331,7 @@ class _Sequence:
                         add(ts[k] + rng.normal(0, 0.7, m), td[k] + rng.normal(0, 0.7, m), rng.normal(-5, 4, m), kind=5)
                 s += length + gap
             # ground / vegetation clutter behind the sidewalk
-            n = rng.poisson((s_hi - s_lo) * 0.5)
+            n = rng.poisson((s_hi - s_lo) * 0.8)
             add(rng.uniform(s_lo, s_hi, n), side * (W + rng.exponential(12.0, n)), rng.normal(-12, 5, n), kind=6)
         s = np.concatenate(S)
         d = np.concatenate(D)
@@ -345,7 +358,7 @@ class _Sequence:
 
     def _facade(self, add, s0, length, d, side):
         rng = self.rng
-        n = max(2, int(length / rng.uniform(0.5, 0.9)))
+        n = max(2, int(length / rng.uniform(0.35, 0.7)))
         s = s0 + np.sort(rng.uniform(0, length, n))
         rough = rng.normal(0, 0.15, n)
         # facade faces the road: normal = -side in the (t, n) basis
@@ -383,15 +396,15 @@ class _Sequence:
         s_end = self.s_ego[-1]
         # 1. a vehicle ahead that the ego car follows (replays the ego speed profile ahead of time)
         if rng.random() < 0.7:
-            lab = CAR if rng.random() < 0.6 else big_label()
+            lab = CAR if rng.random() < 0.55 else big_label()
             L, Wd = car_dims(lab)
             objs.append(dict(label=lab, L=L, W=Wd, kind="follow", tau=rng.uniform(1.0, 2.0),
                              gap=3.9 + 4.0 + L / 2 + rng.uniform(0.5, 1.5), d=self.d_ego, t0=0.0, t1=T, track=None))
         # 2. oncoming traffic passing the ego car at random times
-        rate = (8.0 if self.urban else 12.0) / 60.0 * self.lanes
+        rate = (9.5 if self.urban else 13.0) / 60.0 * self.lanes
         n = rng.poisson(rate * (T + 10))
         for _ in range(n):
-            lab = CAR if rng.random() < 0.6 else big_label()
+            lab = CAR if rng.random() < 0.5 else big_label()
             L, Wd = car_dims(lab)
             v = rng.uniform(7, 13) if self.urban else rng.uniform(12, 20)
             t_pass = rng.uniform(-5, T + 5)
@@ -426,7 +439,7 @@ class _Sequence:
                      direction * v)
         # 5. pedestrians and groups on the sidewalks around the ego car's path
         span = (self.s_ego[0] - 60, s_end + 80)
-        dens = 0.0065 if self.urban else 0.002
+        dens = 0.01 if self.urban else 0.003
         walk_lo, walk_hi = self.sidewalk
         for side in (-1, 1):
             for _ in range(rng.poisson(dens * (span[1] - span[0]))):
@@ -611,7 +624,7 @@ class _Sequence:
         # clutter-limited zero-Doppler cells: the CFAR threshold is higher where all the static
         # world piles up (everything, when the ego car stands)
         snr_db = (self.st_rcs[a:b][idx] + 10 * np.log10(inc_gain) + 20 * np.log10(np.cos(az_) ** 2 + 0.05)
-                  - 40 * np.log10(np.maximum(r_, 1.0)) + 83.0 - 8.0 * (np.abs(vr_raw) < 0.3))
+                  - 40 * np.log10(np.maximum(r_, 1.0)) + 86.0 - 8.0 * (np.abs(vr_raw) < 0.3))
         snr = 10 ** (snr_db / 10)
         pd = 1e-4 ** (1.0 / (1.0 + snr))
         hit = rng.random(len(idx)) < pd
@@ -719,6 +732,9 @@ class _Sequence:
         rng_m = r_true + rng.normal(0, 0.04, n)
         az_m = az_true + rng.normal(0, 1, n) * np.deg2rad(0.25 + 0.9 * (az_true / FOV) ** 2)
         vr_m = vr_true + rng.normal(0, 0.11, n)
+        seen = (np.abs(az_m) < FOV) & (rng_m > 0.3) & (rng_m < MAX_RANGE)  # the sensor reports its FoV only
+        rng_m, az_m, vr_m, rcs, lab, trk = rng_m[seen], az_m[seen], vr_m[seen], rcs[seen], lab[seen], trk[seen]
+        n = len(rng_m)
         phi = az_m + myaw
         vr_comp = vr_m + (vx_o - w_o * my) * np.cos(phi) + (w_o * mx) * np.sin(phi)
         x_cc = mx + rng_m * np.cos(phi)

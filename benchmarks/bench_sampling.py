@@ -1,0 +1,193 @@
+"""Benchmark of the sampling ops: grt.ops.fps / grt.ops.knn against the
+pure-PyTorch reference, ``cdist + topk`` (kNN, per cloud) and ``torch_cluster``
+where it is importable.
+
+Run::
+
+    python benchmarks/bench_sampling.py                 # every size, on CUDA if present
+    python benchmarks/bench_sampling.py --device cpu --sizes radar
+    GRT_TORCH_CLUSTER_SRC=.tc/torch_cluster-1.6.3 python benchmarks/bench_sampling.py
+
+``torch_cluster`` is not a dependency.  If it is not installed, the script
+JIT-compiles only its fps and knn sources from an unpacked source
+distribution named by ``GRT_TORCH_CLUSTER_SRC`` (``pip download --no-deps
+--no-binary :all: --no-build-isolation torch-cluster``), with ninja.
+
+FPS samples ``ratio`` of every cloud; kNN takes the FPS samples as queries and
+all points of the same cloud as refs.  Prints the device, the median time of
+every method and its ratio to grt (``x`` = how many times slower than grt).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import copy_bandwidth, device_name, median, print_table, time_cpu, time_cuda, write_json  # noqa: E402
+
+import grt  # noqa: E402
+from grt.ops import reference  # noqa: E402
+
+SIZES = {
+    # name: (clouds, points per cloud, FPS ratio)
+    "radar": (32, 700, 0.5),
+    "32x1000": (32, 1000, 0.25),
+    "8x16384": (8, 16384, 0.25),
+    "1x100000": (1, 100_000, 0.25),
+}
+
+
+# ----------------------------------------------------------------- torch_cluster
+
+
+def load_torch_cluster(device: torch.device):
+    """(fps, knn) callables in grt's conventions, or None."""
+    try:
+        import torch_cluster  # noqa: F401
+
+        ns = torch.ops.torch_cluster
+    except Exception:
+        src = os.environ.get("GRT_TORCH_CLUSTER_SRC")
+        if not src:
+            return None
+        from torch.utils.cpp_extension import load
+
+        csrc = os.path.join(os.path.abspath(src), "csrc")
+        sources = [os.path.join(csrc, f) for f in ("fps.cpp", "knn.cpp", "cpu/fps_cpu.cpp", "cpu/knn_cpu.cpp")]
+        cflags = ["-O2", "-fopenmp", "-DAT_PARALLEL_OPENMP", "-Wno-sign-compare"]
+        cuda = device.type == "cuda"
+        if cuda:
+            sources += [os.path.join(csrc, f) for f in ("cuda/fps_cuda.cu", "cuda/knn_cuda.cu")]
+            cflags.append("-DWITH_CUDA")
+        build = os.path.join(os.path.abspath(src), "build-" + ("cuda" if cuda else "cpu"))
+        os.makedirs(build, exist_ok=True)
+        load(
+            name="tc_fps_knn_" + ("cuda" if cuda else "cpu"),
+            sources=sources,
+            extra_include_paths=[csrc],
+            extra_cflags=cflags,
+            extra_cuda_cflags=["-O3", "-DWITH_CUDA", "--expt-relaxed-constexpr"],
+            extra_ldflags=["-fopenmp"],
+            build_directory=build,
+            is_python_module=False,
+            verbose=False,
+        )
+        ns = torch.ops.torch_cluster
+
+    def tc_fps(points, ptr, ratio):
+        return ns.fps(points, ptr, torch.tensor([ratio], dtype=points.dtype, device=points.device), False)
+
+    def tc_knn(query, qptr, points, ptr, k):
+        return ns.knn(points, query, ptr, qptr, k, False, torch.get_num_threads())
+
+    return tc_fps, tc_knn
+
+
+# ----------------------------------------------------------------- baselines
+
+
+def cdist_topk(query, qoff, points, off, k):
+    """Per cloud: dense ``torch.cdist`` then ``topk`` (padding like grt)."""
+    m = query.shape[0]
+    idx = torch.full((m, k), -1, dtype=torch.int64, device=query.device)
+    dist = torch.full((m, k), math.inf, dtype=query.dtype, device=query.device)
+    qe, pe = qoff.tolist(), off.tolist()
+    qs = ps = 0
+    for q1, p1 in zip(qe, pe):
+        if q1 > qs and p1 > ps:
+            kk = min(k, p1 - ps)
+            d = torch.cdist(query[qs:q1], points[ps:p1])
+            val, j = torch.topk(d, kk, dim=1, largest=False)
+            idx[qs:q1, :kk] = j + ps
+            dist[qs:q1, :kk] = val * val
+        qs, ps = q1, p1
+    return idx, dist
+
+
+# ----------------------------------------------------------------- main
+
+
+def make_batch(clouds, n, ratio, device, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    points = ((torch.rand(clouds * n, 2, generator=g) * 2 - 1) * 150).to(device)
+    off = torch.full((clouds,), n, dtype=torch.int64).cumsum(0)
+    new = grt.ops.sample_offsets(off, ratio)
+    return points, off.to(device), new.to(device), off, new
+
+
+def run(args):
+    device = torch.device(args.device)
+    timer = (lambda fn, reps: median(time_cuda(fn, warmup=2, reps=reps))) if device.type == "cuda" else (
+        lambda fn, reps: median(time_cpu(fn, warmup=1, reps=reps))
+    )
+    tc = load_torch_cluster(device) if not args.no_torch_cluster else None
+    meta = {"device": device_name(device), "torch": torch.__version__, "torch_cluster": tc is not None}
+    if device.type == "cuda":
+        meta["copy_bandwidth_TBps"] = round(copy_bandwidth(device) / 1e12, 2)
+    print(f"# device: {meta['device']}" + (f", copy bandwidth {meta['copy_bandwidth_TBps']} TB/s" if "copy_bandwidth_TBps" in meta else ""))
+    print(f"# torch {torch.__version__}; torch_cluster: {'yes' if tc else 'not available'}")
+    rows = []
+    for name in args.sizes:
+        clouds, n, ratio = SIZES[name]
+        big = clouds * n > 50_000
+        reps = 3 if big else args.reps
+        points, off, new, off_cpu, new_cpu = make_batch(clouds, n, ratio, device)
+        m = int(new_cpu[-1])
+        ptr = torch.cat([off.new_zeros(1), off])
+
+        # ---- FPS
+        res = {"grt": timer(lambda: grt.ops.fps(points, off, new, num_samples=m), reps)}
+        if not big or args.slow:
+            res["reference"] = timer(lambda: reference.fps(points, off, new, m), 1 if big else 3)
+        if tc is not None:
+            res["torch_cluster"] = timer(lambda: tc[0](points, ptr, ratio), reps)
+        for method, ms in res.items():
+            rows.append(dict(op="fps", size=name, k="", method=method, ms=ms, x=ms / res["grt"]))
+
+        # ---- kNN with the FPS samples as queries
+        sample = grt.ops.fps(points, off, new, num_samples=m)
+        query = points[sample]
+        qptr = torch.cat([new.new_zeros(1), new])
+        if device.type == "cuda":
+            # check against the CPU kernel once (distances to 1e-5)
+            cd = grt.ops.knn(query.cpu(), new_cpu, points.cpu(), off_cpu, 16)[1] if not big else None
+        for k in args.k:
+            res = {"grt": timer(lambda: grt.ops.knn(query, new, points, off, k), reps)}
+            if device.type == "cuda" and cd is not None and k == 16:
+                gd = grt.ops.knn(query, new, points, off, k)[1].cpu()
+                torch.testing.assert_close(gd, cd, rtol=1e-5, atol=0)
+            if not big:
+                res["reference"] = timer(lambda: reference.knn(query, new, points, off, k), 3)
+            if not (device.type == "cpu" and big):
+                res["cdist+topk"] = timer(lambda: cdist_topk(query, new, points, off, k), reps)
+            if tc is not None:
+                res["torch_cluster"] = timer(lambda: tc[1](query, qptr, points, ptr, k), reps)
+            for method, ms in res.items():
+                rows.append(dict(op="knn", size=name, k=k, method=method, ms=ms, x=ms / res["grt"]))
+        print_table([r for r in rows if r["size"] == name], ["op", "size", "k", "method", "ms", "x"])
+        sys.stdout.flush()
+    print("\n# summary (x = time / grt time)")
+    print_table(rows, ["op", "size", "k", "method", "ms", "x"])
+    if args.json:
+        write_json(args.json, rows, meta)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
+    p.add_argument("--k", nargs="+", type=int, default=[9, 16])
+    p.add_argument("--reps", type=int, default=20)
+    p.add_argument("--slow", action="store_true", help="also time the reference FPS on the large sizes")
+    p.add_argument("--no-torch-cluster", action="store_true")
+    p.add_argument("--json", default=None, help="write the rows to this JSON file")
+    run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()

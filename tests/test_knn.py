@@ -1,0 +1,251 @@
+"""grt.ops.knn: against the pure-PyTorch twin, scipy's cKDTree, the padding and
+tie rules of DESIGN.md §2, torch.compile, and every bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+import grt
+from grt.ops import reference as ref
+
+from conftest import DEVICES, RAGGED_SIZES, make_offset, make_ragged, requires_cuda
+
+DTYPES = [torch.float32, torch.float64]
+
+
+def _batch(device, dtype=torch.float32, dim=2, sizes=RAGGED_SIZES, ratio=0.5, seed=0, offset_dtype=torch.int64):
+    points, offset = make_ragged(sizes, dim, dtype, device, seed=seed, offset_dtype=offset_dtype)
+    g = torch.Generator().manual_seed(seed + 1)
+    q_sizes = [math.ceil(n * ratio) for n in sizes]
+    query = ((torch.rand(sum(q_sizes), dim, generator=g, dtype=torch.float64) * 2 - 1) * 300).to(dtype=dtype, device=device)
+    return query, make_offset(q_sizes, offset_dtype, device), points, offset
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("k", [1, 9, 16])
+def test_knn_matches_reference(device, dtype, dim, k):
+    query, qoff, points, off = _batch(device, dtype, dim, seed=k + dim)
+    idx, dist2 = grt.ops.knn(query, qoff, points, off, k)
+    ridx, rdist2 = ref.knn(query, qoff, points, off, k)
+    assert idx.shape == (query.shape[0], k) and idx.dtype == torch.int64 and dist2.dtype == dtype
+    assert torch.equal(idx, ridx)
+    torch.testing.assert_close(dist2, rdist2, rtol=1e-6, atol=0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_knn_against_ckdtree(device, dtype):
+    sizes = [0, 1, 5, 300, 40, 0, 700]
+    k = 16
+    query, qoff, points, off = _batch(device, dtype, 2, sizes=sizes, seed=11)
+    idx, dist2 = grt.ops.knn(query, qoff, points, off, k)
+    idx, dist2 = idx.cpu().numpy(), dist2.cpu().numpy()
+    q, p = query.cpu().double().numpy(), points.cpu().double().numpy()
+    qe, pe = qoff.cpu().tolist(), off.cpu().tolist()
+    for b in range(len(sizes)):
+        qs, rs = (qe[b - 1] if b else 0), (pe[b - 1] if b else 0)
+        n = pe[b] - rs
+        if qe[b] == qs:
+            continue
+        if n == 0:
+            assert (idx[qs : qe[b]] == -1).all() and np.isinf(dist2[qs : qe[b]]).all()
+            continue
+        kk = min(k, n)
+        d, j = cKDTree(p[rs : pe[b]]).query(q[qs : qe[b]], k=kk)
+        d, j = d.reshape(-1, kk), j.reshape(-1, kk)
+        np.testing.assert_allclose(dist2[qs : qe[b], :kk], d**2, rtol=1e-5, atol=1e-6)
+        # the returned rows really are at the returned distances
+        got = ((q[qs : qe[b], None, :] - p[idx[qs : qe[b], :kk]]) ** 2).sum(-1)
+        np.testing.assert_allclose(got, d**2, rtol=1e-5, atol=1e-6)
+        assert (idx[qs : qe[b], kk:] == -1).all() and np.isinf(dist2[qs : qe[b], kk:]).all()
+        assert ((idx[qs : qe[b], :kk] >= rs) & (idx[qs : qe[b], :kk] < pe[b])).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_knn_ties_and_padding(device):
+    refs = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [7.0, 7.0]], device=device)
+    query = torch.tensor([[0.0, 0.0], [0.5, 0.0], [3.0, 3.0]], device=device)
+    qoff, roff = make_offset([2, 1], device=device), make_offset([5, 1], device=device)
+    idx, dist2 = grt.ops.knn(query, qoff, refs, roff, 7)
+    idx, dist2 = idx.cpu(), dist2.cpu()
+    assert idx[0].tolist() == [0, 2, 1, 3, 4, -1, -1]
+    assert dist2[0].tolist() == [0.0, 0.0, 1.0, 1.0, 4.0, math.inf, math.inf]
+    assert idx[1].tolist() == [0, 1, 2, 3, 4, -1, -1]  # four ties at 0.25: index order
+    assert idx[2].tolist() == [5, -1, -1, -1, -1, -1, -1]
+    assert dist2[2, 0] == 32.0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_knn_empty_clouds(device):
+    query = torch.rand(4, 2, device=device)
+    refs = torch.rand(3, 2, device=device)
+    qoff, roff = make_offset([0, 2, 2, 0], device=device), make_offset([3, 0, 0, 0], device=device)
+    idx, dist2 = grt.ops.knn(query, qoff, refs, roff, 2)
+    assert (idx == -1).all() and torch.isinf(dist2).all()
+    idx, dist2 = grt.ops.knn(query[:0], make_offset([0, 0], device=device), refs[:0], make_offset([0, 0], device=device), 3)
+    assert idx.shape == (0, 3) and dist2.shape == (0, 3)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("k", [33, 64, 128])
+def test_knn_large_k(device, k):
+    query, qoff, points, off = _batch(device, torch.float32, 2, sizes=[150, 0, 90, 3], seed=k)
+    idx, dist2 = grt.ops.knn(query, qoff, points, off, k)
+    ridx, rdist2 = ref.knn(query, qoff, points, off, k)
+    assert torch.equal(idx, ridx) and torch.equal(dist2, rdist2)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_knn_nan(device):
+    query, qoff, points, off = _batch(device, torch.float32, 2, sizes=[20, 8], seed=4)
+    query[1] = float("nan")
+    points[[2, 5, 23]] = float("nan")
+    idx, dist2 = grt.ops.knn(query, qoff, points, off, 8)
+    assert (idx[1] == -1).all() and torch.isinf(dist2[1]).all()
+    for bad in (2, 5, 23):
+        assert not (idx == bad).any()
+    assert ((idx >= -1) & (idx < points.shape[0])).all()
+    assert (idx[10:, 7] == -1).all() and (idx[10:, :7] >= 20).all()  # cloud 2: 8 refs, one NaN
+    ridx, rdist2 = ref.knn(query, qoff, points, off, 8)
+    assert torch.equal(idx, ridx) and torch.equal(dist2, rdist2)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_knn_mixed_offsets_non_contiguous(device):
+    query, qoff, points, off = _batch(device, torch.float32, 4, sizes=[30, 0, 12], seed=9)
+    q2, p2 = query[:, 1::2], points.t().contiguous().t()[:, :2]
+    assert not q2.is_contiguous() and not p2.is_contiguous()
+    a = grt.ops.knn(q2, qoff.int(), p2, off, 5)
+    b = grt.ops.knn(q2.contiguous(), qoff, p2.contiguous(), off, 5)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_knn_opcheck(device):
+    query, qoff, points, off = _batch(device, torch.float32, 3, sizes=[25, 0, 7], seed=2)
+    torch.library.opcheck(torch.ops.grt.knn.default, (query, qoff, points, off, 4))
+
+
+def test_use_reference_dispatches(monkeypatch):
+    query, qoff, points, off = _batch("cpu", sizes=[30, 4])
+    calls = []
+    real = grt.ops._ref_sampling.knn
+    monkeypatch.setattr(grt.ops._ref_sampling, "knn", lambda *a: calls.append(1) or real(*a))
+    fast = grt.ops.knn(query, qoff, points, off, 3)
+    assert not calls
+    with grt.ops.use_reference():
+        slow = grt.ops.knn(query, qoff, points, off, 3)
+    assert calls and torch.equal(fast[0], slow[0])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_compile_fps_then_knn(device):
+    """fps -> gather -> knn traced whole by torch.compile (fake kernels, no graph break)."""
+    points, offset = make_ragged([50, 0, 20, 1], 2, torch.float32, device, seed=6)
+    new_offset = grt.ops.sample_offsets(offset, 0.5)
+    m = int(new_offset[-1])
+
+    def down(points, offset, new_offset):
+        idx = grt.ops.fps(points, offset, new_offset, num_samples=m)
+        centres = points[idx]
+        nbr, d2 = grt.ops.knn(centres, new_offset, points, offset, 4)
+        return idx, nbr, d2
+
+    compiled = torch.compile(down, fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
+    got = compiled(points, offset, new_offset)
+    want = down(points, offset, new_offset)
+    for g, w in zip(got, want):
+        assert torch.equal(g, w)
+
+
+# ------------------------------------------------------------------ CUDA vs CPU
+
+
+@requires_cuda
+@pytest.mark.parametrize(
+    "sizes", [[700] * 32, [0, 1, 3, 1000, 17, 0, 256], [16384, 2000], [30000]], ids=lambda s: f"{len(s)}x{max(s)}"
+)
+@pytest.mark.parametrize("k", [1, 9, 16, 64])
+def test_knn_cuda_equals_cpu(sizes, k):
+    dim = 3 if k == 9 else 2
+    query, qoff, points, off = _batch("cpu", torch.float32, dim, sizes=sizes, ratio=0.25, seed=k)
+    ci, cd = grt.ops.knn(query, qoff, points, off, k)
+    gi, gd = grt.ops.knn(query.cuda(), qoff.cuda(), points.cuda(), off.cuda(), k)
+    torch.testing.assert_close(gd.cpu(), cd, rtol=1e-5, atol=0)
+    assert (gi.cpu() == ci).float().mean() > 0.9999  # identical up to exact distance ties
+    assert torch.equal(gi.cpu() == -1, ci == -1)
+
+
+@requires_cuda
+def test_knn_cuda_float64_int32():
+    query, qoff, points, off = _batch("cpu", torch.float64, 2, sizes=[300, 0, 50], offset_dtype=torch.int32)
+    ci, cd = grt.ops.knn(query, qoff, points, off, 16)
+    gi, gd = grt.ops.knn(query.cuda(), qoff.cuda(), points.cuda(), off.cuda(), 16)
+    assert torch.equal(gi.cpu(), ci) and torch.equal(gd.cpu(), cd)
+
+
+# ------------------------------------------------------------------ bad inputs
+
+
+def _good():
+    return _batch("cpu", sizes=[10, 6])
+
+
+@pytest.mark.parametrize(
+    "mutate, exc, match",
+    [
+        (lambda q, qo, r, ro, k: (q[:, 0], qo, r, ro, k), ValueError, "query"),
+        (lambda q, qo, r, ro, k: (q.int(), qo, r, ro, k), TypeError, "query"),
+        (lambda q, qo, r, ro, k: (q, qo, r.double(), ro, k), TypeError, "ref"),
+        (lambda q, qo, r, ro, k: (q, qo, r[:, :1], ro, k), ValueError, "ref"),
+        (lambda q, qo, r, ro, k: (q, qo, r[None], ro, k), ValueError, "ref"),
+        (lambda q, qo, r, ro, k: (q, qo.float(), r, ro, k), TypeError, "query_offset"),
+        (lambda q, qo, r, ro, k: (q, qo, r, ro[:1], k), ValueError, "ref_offset"),
+        (lambda q, qo, r, ro, k: (q, qo, r, torch.tensor([12, 10]), k), ValueError, "ref_offset"),
+        (lambda q, qo, r, ro, k: (q, qo, r, torch.tensor([10, 17]), k), ValueError, r"ref_offset\[-1\]"),
+        (lambda q, qo, r, ro, k: (q, torch.tensor([5, 9]), r, ro, k), ValueError, r"query_offset\[-1\]"),
+        (lambda q, qo, r, ro, k: (q, qo.to("meta"), r, ro, k), ValueError, "query_offset"),
+        (lambda q, qo, r, ro, k: (q, qo, r, ro, 0), ValueError, "k must be >= 1"),
+        (lambda q, qo, r, ro, k: (q, qo, r, ro, -3), ValueError, "k must be >= 1"),
+        (lambda q, qo, r, ro, k: (q, qo, r, ro, 129), ValueError, "k must be <= 128"),
+        (lambda q, qo, r, ro, k: (q, qo, r, ro, 4.0), TypeError, "k"),
+    ],
+)
+def test_knn_bad_inputs(mutate, exc, match):
+    q, qo, r, ro = _good()
+    with pytest.raises(exc, match=match):
+        grt.ops.knn(*mutate(q, qo, r, ro, 4))
+
+
+def test_knn_direct_op_checks():
+    q, qo, r, ro = _good()
+    with pytest.raises(ValueError, match="k must be <= 128"):
+        torch.ops.grt.knn(q, qo, r, ro, 500)
+    with pytest.raises(ValueError, match="ref_offset"):
+        torch.ops.grt.knn(q, qo, r, torch.tensor([3, 2]), 4)
+    with pytest.raises(TypeError, match="ref"):
+        torch.ops.grt.knn(q, qo, r.double(), ro, 4)
+
+
+@requires_cuda
+def test_knn_cuda_device_mismatch():
+    q, qo, r, ro = _good()
+    with pytest.raises(ValueError, match="ref"):
+        grt.ops.knn(q.cuda(), qo.cuda(), r, ro.cuda(), 4)
+    with pytest.raises(ValueError, match="ref_offset"):
+        grt.ops.knn(q.cuda(), qo.cuda(), r.cuda(), ro, 4)
+
+
+@requires_cuda
+def test_knn_cuda_unchecked_offsets_stay_in_range():
+    q, qo, r, ro = _good()
+    bad = torch.tensor([12, 10], device="cuda")  # decreasing, unchecked on the GPU
+    idx, _ = torch.ops.grt.knn(q.cuda(), qo.cuda(), r.cuda(), bad, 4)
+    assert ((idx >= -1) & (idx < r.shape[0])).all()
