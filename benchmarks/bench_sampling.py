@@ -30,8 +30,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import copy_bandwidth, device_name, median, print_table, time_cpu, time_cuda, write_json  # noqa: E402
 
-import grt  # noqa: E402
-from grt.ops import reference  # noqa: E402
+grt = reference = None  # imported in run(), so --build-torch-cluster-only works before grt is built
 
 SIZES = {
     # name: (clouds, points per cloud, FPS ratio)
@@ -121,7 +120,15 @@ def make_batch(clouds, n, ratio, device, seed=0):
 
 
 def run(args):
+    global grt, reference
     device = torch.device(args.device)
+    if args.build_torch_cluster_only:
+        print("torch_cluster:", "loaded" if load_torch_cluster(device) else "not available")
+        return
+    import grt as _grt
+    from grt.ops import reference as _reference
+
+    grt, reference = _grt, _reference
     timer = (lambda fn, reps: median(time_cuda(fn, warmup=2, reps=reps))) if device.type == "cuda" else (
         lambda fn, reps: median(time_cpu(fn, warmup=1, reps=reps))
     )
@@ -186,6 +193,7 @@ def main(argv=None):
     p.add_argument("--slow", action="store_true", help="also time the reference FPS on the large sizes")
     p.add_argument("--no-torch-cluster", action="store_true")
     p.add_argument("--json", default=None, help="write the rows to this JSON file")
+    p.add_argument("--build-torch-cluster-only", action="store_true", help="only JIT-build torch_cluster's fps/knn")
     run(p.parse_args(argv))
 
 

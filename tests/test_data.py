@@ -572,6 +572,9 @@ def test_instance_augmentation(moving_item):
             np.testing.assert_allclose(np.hypot(*out["points"][k]), np.hypot(*src["points"][j]), rtol=1e-4)
             np.testing.assert_allclose(out["features"][k, 2:], src["features"][j, 2:])
             np.testing.assert_allclose(out["features"][k, :2], out["points"][k])
+        if pasted.any():  # never on top of the ego car
+            q = out["points"][pasted]
+            assert not ((q[:, 0] > -1.1) & (q[:, 0] < 4.0) & (np.abs(q[:, 1]) < 1.0)).any()
     assert grew >= 3
     assert transforms.InstanceAugmentation(bank, prob=0.0)(item) is item
 

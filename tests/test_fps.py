@@ -192,10 +192,22 @@ def test_fps_opcheck(device):
 # ------------------------------------------------------------------ CUDA vs CPU
 
 
+CUDA_SIZES = {
+    "radar": [700] * 32,  # one block per cloud
+    "ragged": [0, 1, 3, 1000, 17, 0, 256],
+    "overflow": [5000] + [1] * 10,  # small-cloud config; rows beyond registers in scratch
+    "medium": [3000, 10, 2000],  # 512-thread config
+    "multi": [20000, 3000],  # several blocks per cloud (cooperative)
+    "large": [60000],
+}
+
+
 @requires_cuda
-@pytest.mark.parametrize("sizes", [[700] * 32, [0, 1, 3, 1000, 17, 0, 256], [20000, 3000], [60000]], ids=str)
-@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("sizes", list(CUDA_SIZES.values()), ids=list(CUDA_SIZES))
+@pytest.mark.parametrize("dim", [2, 3, 5])
 def test_fps_cuda_equals_cpu(sizes, dim):
+    if dim == 5 and sum(sizes) > 10000:
+        pytest.skip("generic-D path: small sizes only")
     points, offset = make_ragged(sizes, dim, torch.float32, "cpu", seed=len(sizes) + dim)
     new_offset = grt.ops.sample_offsets(offset, 0.25 if sum(sizes) > 10000 else 0.5)
     cpu = grt.ops.fps(points, offset, new_offset)

@@ -172,9 +172,9 @@ def test_compile_fps_then_knn(device):
 @pytest.mark.parametrize(
     "sizes", [[700] * 32, [0, 1, 3, 1000, 17, 0, 256], [16384, 2000], [30000]], ids=lambda s: f"{len(s)}x{max(s)}"
 )
-@pytest.mark.parametrize("k", [1, 9, 16, 64])
+@pytest.mark.parametrize("k", [1, 9, 16, 64, 100])
 def test_knn_cuda_equals_cpu(sizes, k):
-    dim = 3 if k == 9 else 2
+    dim = {9: 3, 100: 5}.get(k, 2)  # 5: the generic-D path
     query, qoff, points, off = _batch("cpu", torch.float32, dim, sizes=sizes, ratio=0.25, seed=k)
     ci, cd = grt.ops.knn(query, qoff, points, off, k)
     gi, gd = grt.ops.knn(query.cuda(), qoff.cuda(), points.cuda(), off.cuda(), k)

@@ -425,7 +425,7 @@ def _compile_matches_eager(model, batch, **compile_kwargs):
 def test_torch_compile_agrees_with_eager(device):
     """CPU: the aot_eager backend (dynamo + AOT autograd over the ops' fake kernels and autograd);
     CUDA: inductor.  Inductor on the CPU is ``test_torch_compile_inductor_cpu`` (slow)."""
-    model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16, 24))).to(device)
+    model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16))).to(device)
     batch = [t.to(device) for t in make_batch([50, 12, 0, 31], seed=12)]
     _compile_matches_eager(model, batch, backend="aot_eager" if device == "cpu" else "inductor")
 

@@ -387,20 +387,35 @@ def _grt(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "grt", *args], capture_output=True, text=True, timeout=120, cwd=cwd)
 
 
-def test_cli_bad_data_is_one_line_error(tmp_path):
+def _main(capsys, *args):
+    from grt.cli import main
+
+    rc = main(list(args))
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def test_cli_bad_data_is_one_line_error(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
+    # the real entry point, in a fresh interpreter
+    r = _grt("train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "run"))
+    assert r.returncode == 2, r
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("grt train: error: --data"), r.stderr
+    assert "does not exist" in lines[0] and "Traceback" not in r.stderr
     for args in (
-        ["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "run")],
         ["eval", "--data", str(tmp_path / "empty"), "--checkpoint", str(tmp_path / "x.pt")],
         ["predict", "--data", str(tmp_path / "empty"), "--checkpoint", str(tmp_path / "x.pt"), "--out", str(tmp_path)],
+        ["eval", "--data", str(tmp_path / "empty" / "nope.txt"), "--checkpoint", str(tmp_path / "x.pt")],
     ):
-        r = _grt(*args)
-        assert r.returncode == 2, r
-        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-        assert len(lines) == 1 and lines[0].startswith(f"grt {args[0]}: error: --data"), r.stderr
-        assert "Traceback" not in r.stderr
-    r = _grt("--help")
-    assert r.returncode == 0 and all(c in r.stdout for c in ("train", "eval", "predict", "demo", "synth"))
+        rc, out, err = _main(capsys, *args)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert rc == 2 and len(lines) == 1 and lines[0].startswith(f"grt {args[0]}: error: --data"), err
+    with pytest.raises(SystemExit) as exc:
+        _main(capsys, "--help")
+    assert exc.value.code == 0
+    help_text = capsys.readouterr().out
+    assert all(c in help_text for c in ("train", "eval", "predict", "demo", "synth"))
 
 
 # --------------------------------------------------------------------------- end to end through the CLI
@@ -414,23 +429,26 @@ def tiny_data(tmp_path_factory):
     from grt.data import synthetic
 
     root = tmp_path_factory.mktemp("syn")
-    return synthetic.generate(root, sequences=2, seed=1, duration=2.0)
+    return synthetic.generate(root, sequences=2, seed=1, duration=3.0)
 
 
-def test_cli_train_eval_predict(tiny_data, tmp_path):
+def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     from grt.data import RadarScenes
     from grt.predict import read_viewer_predictions
 
     run = tmp_path / "run"
-    r = _grt("train", "--data", str(tiny_data), "--out", str(run), "--epochs", "2", *_TINY_ARGS)
-    assert r.returncode == 0, r.stderr[-2000:]
+    rc, out, err = _main(capsys, "train", "--data", str(tiny_data), "--out", str(run), "--epochs", "2", *_TINY_ARGS)
+    assert rc == 0, err[-2000:]
     assert (run / "best.pt").is_file() and (run / "last.pt").is_file()
     assert len((run / "log.jsonl").read_text().splitlines()) == 2
+    rc, out, err = _main(capsys, "train", "--data", str(tiny_data), "--out", str(run), "--epochs", "3", "--resume",
+                         *_TINY_ARGS)
+    assert rc == 2 and "epochs" in err and "another configuration" in err  # resume refuses another schedule
 
-    r = _grt("eval", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"), "--split", "val",
-             "--out", str(tmp_path / "ev"), "--workers", "0")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "mIoU" in r.stdout and "ped. grp." in r.stdout and "majority class" in r.stdout
+    rc, out, err = _main(capsys, "eval", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"),
+                         "--split", "val", "--out", str(tmp_path / "ev"), "--workers", "0")
+    assert rc == 0, err[-2000:]
+    assert "mIoU" in out and "ped. grp." in out and "majority class" in out
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert {"miou", "f1", "per_class", "confusion_matrix"} <= set(m)
     val = RadarScenes(tiny_data, split="val")
@@ -438,9 +456,9 @@ def test_cli_train_eval_predict(tiny_data, tmp_path):
     assert m["num_points"] == n_labelled  # every labelled point of the split, once
     assert (tmp_path / "ev" / "confusion_matrix.png").stat().st_size > 1000
 
-    r = _grt("predict", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"), "--split", "val",
-             "--out", str(tmp_path / "pr"), "--workers", "0", "--num-plots", "2")
-    assert r.returncode == 0, r.stderr[-2000:]
+    rc, out, err = _main(capsys, "predict", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"),
+                         "--split", "val", "--out", str(tmp_path / "pr"), "--workers", "0", "--num-plots", "2")
+    assert rc == 0, err[-2000:]
     preds, mapping, names = read_viewer_predictions(tmp_path / "pr" / "predictions_val.json")
     uuids = {str(u) for i in range(len(val)) for u in val[i]["uuids"]}
     assert set(preds) == uuids and set(preds.values()) <= set(range(6))

@@ -26,6 +26,12 @@
 #include <type_traits>
 #include <vector>
 
+// Lets GCC if-convert the float min/max/select in the channel loops (and so
+// vectorise them); no effect on results, this file raises no FP exceptions.
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("no-trapping-math")
+#endif
+
 namespace grt {
 namespace {
 
@@ -36,7 +42,8 @@ constexpr double kZClamp = 1.0e4;
 
 template <typename T>
 inline T clampz(T z) {
-  return std::min<T>(std::max<T>(z, T(-kZClamp)), T(kZClamp));
+  z = z < T(-kZClamp) ? T(-kZClamp) : z;  // ternaries, not std::min/max: these vectorise
+  return z > T(kZClamp) ? T(kZClamp) : z;
 }
 
 inline bool valid_index(int64_t m, int64_t M) { return m >= 0 && m < M; }
@@ -46,7 +53,8 @@ inline bool valid_index(int64_t m, int64_t M) { return m >= 0 && m < M; }
 // bits; ~2 ulp) that the compiler vectorises, unlike std::exp; exact 0
 // below -87.  double: std::exp (float64 is the accuracy path).
 inline float gexp(float x) {
-  const float xc = std::min(std::max(x, -87.0f), 88.0f);
+  float xc = x < -87.0f ? -87.0f : x;
+  xc = xc > 88.0f ? 88.0f : xc;
   const float t = xc * 1.44269504088896341f + 12582912.0f;  // round(x / ln2) via 1.5 * 2^23
   const float fn = t - 12582912.0f;
   const float r = (xc - fn * 0.693359375f) + fn * 2.12194440e-4f;
@@ -60,7 +68,8 @@ inline float gexp(float x) {
   const int32_t bits = (static_cast<int32_t>(fn) + 127) << 23;
   float scale;
   std::memcpy(&scale, &bits, sizeof(scale));
-  return x < -87.0f ? 0.0f : y * scale;
+  const float res = y * scale;  // computed unconditionally, so the select below if-converts
+  return x < -87.0f ? 0.0f : res;
 }
 inline double gexp(double x) { return std::exp(x); }
 
@@ -90,7 +99,10 @@ void forward_rows(const T* __restrict q, const T* __restrict k, const T* __restr
           any = true;
           const T* __restrict km = k + m * C;
           const T* __restrict pj = pe + (n * K + j) * C;
-          for (int64_t c = 0; c < C; ++c) mx[c] = std::max(mx[c], qn[c] - km[c] + pj[c]);
+          for (int64_t c = 0; c < C; ++c) {
+            const T z = qn[c] - km[c] + pj[c];
+            mx[c] = z > mx[c] ? z : mx[c];
+          }
         }
       }
       for (int64_t j = 0; j < K; ++j) {
@@ -101,15 +113,15 @@ void forward_rows(const T* __restrict q, const T* __restrict k, const T* __restr
         const T* __restrict vm = v + m * C;
         const T* __restrict pj = pe + (n * K + j) * C;
         if (SOFTMAX) {
-  #pragma omp simd
-        for (int64_t c = 0; c < C; ++c) {
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) {
             const T e = gexp(qn[c] - km[c] + pj[c] - mx[c]);
             s[c] += e;
             acc[c] += e * (PIV ? vm[c] + pj[c] : vm[c]);
           }
         } else {
-  #pragma omp simd
-        for (int64_t c = 0; c < C; ++c) {
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) {
             const T z = clampz(qn[c] - km[c] + pj[c]);
             acc[c] += gexp(T(-0.5) * z * z) * (PIV ? vm[c] + pj[c] : vm[c]);
           }
@@ -119,8 +131,8 @@ void forward_rows(const T* __restrict q, const T* __restrict k, const T* __restr
       if (SOFTMAX) {
         T* __restrict ln = lse + n * C;
         if (any) {
-  #pragma omp simd
-        for (int64_t c = 0; c < C; ++c) {
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) {
             on[c] = acc[c] / s[c];
             ln[c] = mx[c] + std::log(s[c]);
           }

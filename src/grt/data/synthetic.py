@@ -24,6 +24,9 @@ What is simulated, per sequence (deterministic per ``seed``):
   (range, Doppler) resolution cell merge into the strongest one.  While the
   ego car stands, every static return has zero Doppler and many share cells,
   so standing scans hold fewer detections -- the effect seen in the real data;
+* occlusion: per scan, an azimuth buffer (0.5 deg bins) of the nearest solid
+  surface (facades, parked and moving vehicles) hides, with probability
+  0.85, whatever lies more than 1 m behind it -- static and moving alike;
 * moving road users with real extents, speeds and trajectories: a car (or
   bus) ahead that the ego car follows, oncoming cars and large vehicles,
   overtaking traffic in a second lane, cyclists and motorbikes, pedestrians and
@@ -96,9 +99,12 @@ CYCLE_S = 0.074
 SCAN_GAP_S = 0.015
 ODO_DT = 0.01
 LANE = 3.5
+_OCC_BIN = np.deg2rad(0.5)
+_SOLID_KINDS = (1, 7, 8)  # static scatterer kinds that hide what is behind: parked cars, facades, corners
 _SCENARIOS = ("urban", "junction", "arterial", "urban", "junction")
 # raw label ids
 CAR, LARGE, TRUCK, BUS, TRAIN, BICYCLE, MOTO, PED, GROUP, ANIMAL, OTHER, STATIC = range(12)
+_SOLID_LABELS = (CAR, LARGE, TRUCK, BUS, TRAIN)  # moving objects that hide what is behind them
 
 # detections per object per scan: n(r) = a * max(r, 1) ** -b  (RADARSCENES.md)
 _COUNT_CURVE = {CAR: (20.0, 0.62), LARGE: (26.0, 0.65), TRUCK: (26.0, 0.65), BUS: (26.0, 0.65),
@@ -132,6 +138,15 @@ def _uuids(rng: np.random.Generator, n: int) -> np.ndarray:
                      (slice(16, 20), slice(19, 23)), (slice(20, 32), slice(24, 36))):
         out[:, dst] = h[:, src]
     return out.view("S36").reshape(n)
+
+
+def _window(yaw: float):
+    """Road arc-length window ``(lo, hi)`` around the ego car that a sensor of mounting yaw
+    ``yaw`` can see (its +-60 deg, 100 m wedge projected on the road direction, plus margins
+    for curves and lateral offsets)."""
+    th = np.linspace(yaw - FOV, yaw + FOV, 61)
+    along = MAX_RANGE * np.cos(th)
+    return float(min(along.min(), 0.0) - 25.0), float(max(along.max(), 0.0) + 25.0)
 
 
 def _box_template(length: float, width: float, k: int = 24):
@@ -207,6 +222,7 @@ class _Sequence:
         self._ego_motion()
         self.road = _Road(rng, self.s_ego[-1] + 50, curvy=rng.random() < 0.7, lanes_per_dir=self.lanes)
         self._ego_poses()
+        self._choose_leader()
         self._static_world()
         self._moving_objects()
         self._scan_schedule()
@@ -286,7 +302,9 @@ class _Sequence:
         self.s_junction = None
         if self.stand is not None:
             s_stop = float(np.interp(self.stand[0] + 0.5, self.t_odo, self.s_ego))
-            self.s_junction = s_stop + 3.9 + 4.0 + 9.0 + W  # ego front + leader gap + crosswalk + half road
+            front = s_stop + (self.leader["gap"] + self.leader["L"] / 2 if self.leader else 3.9)
+            # stop line 1 m after the queue's front, a 3 m crosswalk, then the crossing road (half width 3.5 m)
+            self.s_junction = front + 8.0
         self.sidewalk = (W + 2.4, W + 5.0) if self.urban else (W + 1.5, W + 3.0)
         for side in (-1, 1):
             # parked cars in the parking strip (urban), guard rail otherwise
@@ -331,20 +349,24 @@ class _Sequence:
                         add(ts[k] + rng.normal(0, 0.7, m), td[k] + rng.normal(0, 0.7, m), rng.normal(-5, 4, m), kind=5)
                 s += length + gap
             # ground / vegetation clutter behind the sidewalk
-            n = rng.poisson((s_hi - s_lo) * 0.8)
+            n = rng.poisson((s_hi - s_lo) * 1.2)
             add(rng.uniform(s_lo, s_hi, n), side * (W + rng.exponential(12.0, n)), rng.normal(-12, 5, n), kind=6)
-        s = np.concatenate(S)
-        d = np.concatenate(D)
-        p, h = road.point(s, d)
+        s, d, rcs, kind = np.concatenate(S), np.concatenate(D), np.concatenate(R), np.concatenate(KIND)
         ns, nd = np.concatenate(NS), np.concatenate(ND)
+        if self.s_junction is not None:  # the crossing road: no parked cars, rails, curbs, poles or ground on it
+            near = np.abs(s - self.s_junction)
+            keep = ~(((near < 8.0) & np.isin(kind, (1, 2, 3, 4))) | ((near < 4.0) & (kind == 6)))
+            s, d, rcs, kind, ns, nd = s[keep], d[keep], rcs[keep], kind[keep], ns[keep], nd[keep]
+        p, h = road.point(s, d)
         ch, sh = np.cos(h), np.sin(h)
         normal = np.stack([ns * ch - nd * sh, ns * sh + nd * ch], -1)
         order = np.argsort(s)
         self.st_xy = p[order]
         self.st_s = s[order]
-        self.st_rcs = np.concatenate(R)[order]
+        self.st_rcs = rcs[order]
         self.st_normal = normal[order]
-        self.st_kind = np.concatenate(KIND)[order]
+        self.st_kind = kind[order]
+        self.st_solid = np.isin(self.st_kind, _SOLID_KINDS)
         # reflecting walls for multipath ghosts: lateral offset per side (facade or guard rail)
         self.wall_d = {-1: -(W + 0.8) if not self.urban else -(self.sidewalk[1] + 2.5),
                        1: (W + 0.8) if not self.urban else (self.sidewalk[1] + 2.5)}
@@ -358,7 +380,7 @@ class _Sequence:
 
     def _facade(self, add, s0, length, d, side):
         rng = self.rng
-        n = max(2, int(length / rng.uniform(0.35, 0.7)))
+        n = max(2, int(length / rng.uniform(0.3, 0.6)))
         s = s0 + np.sort(rng.uniform(0, length, n))
         rough = rng.normal(0, 0.15, n)
         # facade faces the road: normal = -side in the (t, n) basis
@@ -372,39 +394,50 @@ class _Sequence:
         add(np.full(m, s0 + length), dd, rng.normal(2, 5, m), 1.0, 0.0, kind=7)
 
     # -- moving objects --------------------------------------------------------
+    def _car_dims(self, label):
+        rng = self.rng
+        if label == CAR:
+            return rng.uniform(3.9, 5.1), rng.uniform(1.7, 2.0)
+        if label == BUS:
+            return rng.uniform(11, 13.5), 2.55
+        if label == TRUCK:
+            return rng.uniform(7, 12), 2.5
+        return rng.uniform(5.5, 7.5), 2.1  # large vehicle: vans
+
+    def _big_label(self):
+        return self.rng.choice([LARGE, TRUCK, BUS], p=[0.35, 0.35, 0.3])
+
+    def _choose_leader(self):
+        """A vehicle ahead that the ego car follows: it replays the ego speed profile ``tau`` s earlier."""
+        rng = self.rng
+        self.leader = None
+        if rng.random() < 0.7:
+            lab = CAR if rng.random() < 0.65 else self._big_label()
+            L, Wd = self._car_dims(lab)
+            self.leader = dict(label=lab, L=L, W=Wd, kind="follow", tau=rng.uniform(1.0, 2.0),
+                               gap=3.9 + 4.0 + L / 2 + rng.uniform(0.5, 1.5), d=self.d_ego, t0=0.0, t1=self.T,
+                               track=None)
+
     def _moving_objects(self):
         rng, road, T = self.rng, self.road, self.T
         W = road.half_width
         objs = []  # dicts: label, L, W, kind ('road'|'follow'|'line'), params, t0, t1, track
 
+        car_dims, big_label = self._car_dims, self._big_label
+
         def road_obj(label, L, Wd, s0, d, v, t0=0.0, t1=None, track=None):
             objs.append(dict(label=label, L=L, W=Wd, kind="road", s0=s0, d=d, v=v, t0=t0,
                              t1=T if t1 is None else t1, track=track))
 
-        def car_dims(label):
-            if label == CAR:
-                return rng.uniform(3.9, 5.1), rng.uniform(1.7, 2.0)
-            if label == BUS:
-                return rng.uniform(11, 13.5), 2.55
-            if label == TRUCK:
-                return rng.uniform(7, 12), 2.5
-            return rng.uniform(5.5, 7.5), 2.1  # large vehicle: vans
-
-        def big_label():
-            return rng.choice([LARGE, TRUCK, BUS], p=[0.35, 0.35, 0.3])
-
         s_end = self.s_ego[-1]
         # 1. a vehicle ahead that the ego car follows (replays the ego speed profile ahead of time)
-        if rng.random() < 0.7:
-            lab = CAR if rng.random() < 0.55 else big_label()
-            L, Wd = car_dims(lab)
-            objs.append(dict(label=lab, L=L, W=Wd, kind="follow", tau=rng.uniform(1.0, 2.0),
-                             gap=3.9 + 4.0 + L / 2 + rng.uniform(0.5, 1.5), d=self.d_ego, t0=0.0, t1=T, track=None))
+        if self.leader is not None:
+            objs.append(self.leader)
         # 2. oncoming traffic passing the ego car at random times
         rate = (9.5 if self.urban else 13.0) / 60.0 * self.lanes
         n = rng.poisson(rate * (T + 10))
         for _ in range(n):
-            lab = CAR if rng.random() < 0.5 else big_label()
+            lab = CAR if rng.random() < 0.6 else big_label()
             L, Wd = car_dims(lab)
             v = rng.uniform(7, 13) if self.urban else rng.uniform(12, 20)
             t_pass = rng.uniform(-5, T + 5)
@@ -439,7 +472,7 @@ class _Sequence:
                      direction * v)
         # 5. pedestrians and groups on the sidewalks around the ego car's path
         span = (self.s_ego[0] - 60, s_end + 80)
-        dens = 0.01 if self.urban else 0.003
+        dens = 0.016 if self.urban else 0.004
         walk_lo, walk_hi = self.sidewalk
         for side in (-1, 1):
             for _ in range(rng.poisson(dens * (span[1] - span[0]))):
@@ -465,7 +498,7 @@ class _Sequence:
             pj, hj = road.frame(self.s_junction)
             nj = np.array([-np.sin(hj), np.cos(hj)])
             tj = np.array([np.cos(hj), np.sin(hj)])
-            cross_w = self.s_junction - W - 3.0  # crosswalk centre s
+            cross_w = self.s_junction - 5.0  # crosswalk centre s
             pc, hc = road.frame(cross_w)
             nc = np.array([-np.sin(hc), np.cos(hc)])
             tc = np.array([np.cos(hc), np.sin(hc)])
@@ -562,6 +595,8 @@ class _Sequence:
         rcs_a = np.array([_RCS_CURVE[l][0] for l in labels])
         rcs_b = np.array([_RCS_CURVE[l][1] for l in labels])
         rcs_s = np.array([_RCS_CURVE[l][2] for l in labels])
+        self._solid_obj = np.isin(labels, _SOLID_LABELS)
+        self._ped_obj = np.isin(labels, (PED, GROUP, ANIMAL, OTHER))
 
         t_odo_rows = np.arange(self.odo_start, self.t_odo[-1] - 0.2, ODO_DT)
         out, scans = [], []
@@ -588,6 +623,7 @@ class _Sequence:
     def _scan(self, t, sid, mount, pos, head, vel, act, labels, tracks, tpl_pts, tpl_nrm, ca, cb,
               rcs_a, rcs_b, rcs_s, t_odo_rows):
         rng = self.rng
+        solid_obj, ped_obj = self._solid_obj, self._ped_obj
         ex, ey, eyaw, _, _, s_e = self.ego_at(t)
         # odometry row of this scan: vx / yaw_rate used for the compensation
         k = int(np.clip(np.round((t - self.odo_start) / ODO_DT), 0, len(t_odo_rows) - 1))
@@ -605,8 +641,9 @@ class _Sequence:
 
         P, V, RCS, LAB, TRK = [], [], [], [], []
 
-        # --- static scatterers ---
-        a, b = np.searchsorted(self.st_s, [s_e - 140, s_e + 140])
+        # --- static scatterers in the field of view, facing the sensor ---
+        lo, hi = _window(myaw)
+        a, b = np.searchsorted(self.st_s, [s_e + lo, s_e + hi])
         xy = self.st_xy[a:b]
         rel = xy - sp
         r = np.hypot(rel[:, 0], rel[:, 1])
@@ -618,16 +655,54 @@ class _Sequence:
         m &= omni | (cos_inc > 0.05)
         idx = np.flatnonzero(m)
         r_, az_ = r[idx], az[idx]
+        solid_st = self.st_solid[a:b][idx]
+
+        # --- moving objects: their box scatterers facing the sensor ---
+        if len(labels):
+            rel_c = pos - sp
+            rc = np.hypot(rel_c[:, 0], rel_c[:, 1])
+            cand = np.flatnonzero(act & (rc < MAX_RANGE + 8) & (rc > 0.5))
+        else:
+            cand = np.zeros(0, np.int64)
+        if len(cand):
+            ch, shh = np.cos(head[cand]), np.sin(head[cand])
+            ch, shh = ch[:, None], shh[:, None]
+            tp, tn = tpl_pts[cand], tpl_nrm[cand]
+            gp = np.stack([ch * tp[..., 0] - shh * tp[..., 1], shh * tp[..., 0] + ch * tp[..., 1]], -1) \
+                + pos[cand][:, None, :]
+            gn = np.stack([ch * tn[..., 0] - shh * tn[..., 1], shh * tn[..., 0] + ch * tn[..., 1]], -1)
+            rel = gp - sp
+            r = np.hypot(rel[..., 0], rel[..., 1])
+            az = _wrap(np.arctan2(rel[..., 1], rel[..., 0]) - sh)
+            facing = (gn * rel).sum(-1) < 0
+            infov = facing & (np.abs(az) < FOV) & (r < MAX_RANGE) & (r > 0.3)
+            solid_mv = solid_obj[cand][:, None] & infov
+        else:
+            solid_mv = r = az = None
+
+        # --- occlusion: an azimuth buffer (0.5 deg) of the nearest solid surface (facades, parked
+        # and moving vehicles); what lies more than 1 m behind it is hidden with probability 0.85
+        # (the rest reaches the sensor under vehicles, through gaps, by diffraction)
+        n_bins = int(np.ceil(2 * FOV / _OCC_BIN))
+        buf = np.full(n_bins + 1, np.inf)
+        bin_st = ((az_ + FOV) / _OCC_BIN).astype(np.int64)
+        np.minimum.at(buf, bin_st[solid_st], r_[solid_st])
+        if solid_mv is not None:
+            bin_mv = np.clip(((az + FOV) / _OCC_BIN).astype(np.int64), 0, n_bins)
+            np.minimum.at(buf, bin_mv[solid_mv], r[solid_mv])
+        hidden_st = (r_ > buf[bin_st] + 1.0) & (rng.random(len(r_)) < 0.85)
+
+        # --- static detections: Swerling-1 probability from the SNR ---
         inc_gain = np.where(omni[idx], 1.0, 0.25 + 0.75 * np.abs(cos_inc[idx]) ** 2)
-        u = rel[idx] / r_[:, None]
+        u = (xy[idx] - sp) / r_[:, None]
         vr_raw = -(u @ v_s)
         # clutter-limited zero-Doppler cells: the CFAR threshold is higher where all the static
         # world piles up (everything, when the ego car stands)
         snr_db = (self.st_rcs[a:b][idx] + 10 * np.log10(inc_gain) + 20 * np.log10(np.cos(az_) ** 2 + 0.05)
-                  - 40 * np.log10(np.maximum(r_, 1.0)) + 86.0 - 8.0 * (np.abs(vr_raw) < 0.3))
+                  - 40 * np.log10(np.maximum(r_, 1.0)) + 90.0 - 8.0 * (np.abs(vr_raw) < 0.3))
         snr = 10 ** (snr_db / 10)
         pd = 1e-4 ** (1.0 / (1.0 + snr))
-        hit = rng.random(len(idx)) < pd
+        hit = (rng.random(len(idx)) < pd) & ~hidden_st
         idx, r_, snr_db, vr_raw = idx[hit], r_[hit], snr_db[hit], vr_raw[hit]
         # resolution cells (0.15 m range x 0.1 m/s Doppler): keep the strongest scatterer per cell
         cell = np.round(r_ / 0.15).astype(np.int64) * 100000 + np.round(vr_raw / 0.1).astype(np.int64)
@@ -641,31 +716,17 @@ class _Sequence:
         LAB.append(np.full(n_st, STATIC))
         TRK.append(np.full(n_st, b"", dtype="S36"))
 
-        # --- moving objects ---
-        if len(labels):
-            rel_c = pos - sp
-            rc = np.hypot(rel_c[:, 0], rel_c[:, 1])
-            cand = np.flatnonzero(act & (rc < MAX_RANGE + 8) & (rc > 0.5))
-        else:
-            cand = np.zeros(0, np.int64)
+        # --- moving detections: count from the class curve, on the visible, unoccluded sides ---
         if len(cand):
-            ch, shh = np.cos(head[cand]), np.sin(head[cand])
-            R = np.stack([np.stack([ch, -shh], -1), np.stack([shh, ch], -1)], -2)  # (c, 2, 2)
-            gp = np.einsum("cij,ckj->cki", R, tpl_pts[cand]) + pos[cand][:, None, :]
-            gn = np.einsum("cij,ckj->cki", R, tpl_nrm[cand])
-            rel = gp - sp
-            r = np.hypot(rel[..., 0], rel[..., 1])
-            az = _wrap(np.arctan2(rel[..., 1], rel[..., 0]) - sh)
-            facing = (gn * rel).sum(-1) < 0
-            infov = facing & (np.abs(az) < FOV) & (r < MAX_RANGE) & (r > 0.3)
+            visible = infov & ~((r > buf[bin_mv] + 1.0) & (rng.random(r.shape) < 0.85))
             n_face = np.maximum(facing.sum(1), 1)
-            n_fov = infov.sum(1)
+            n_fov = visible.sum(1)
             rcen = np.maximum(rc[cand], 1.0)
             expect = ca[cand] * rcen ** (-cb[cand]) * n_fov / n_face * np.cos(np.minimum(np.abs(az).min(1), FOV)) ** 0.5
             cnt = np.minimum(rng.poisson(expect), n_fov)
             # choose which facing scatterers respond: weighted towards specular ones (Gumbel top-k)
             spec = np.abs((gn * rel).sum(-1)) / np.maximum(r, 1e-6)
-            key = np.where(infov, np.log(0.15 + spec ** 2) + rng.gumbel(size=r.shape), -np.inf)
+            key = np.where(visible, np.log(0.15 + spec ** 2) + rng.gumbel(size=r.shape), -np.inf)
             rank = np.argsort(np.argsort(-key, axis=1), axis=1)
             sel = rank < cnt[:, None]
             ci, ki = np.nonzero(sel)
@@ -674,7 +735,7 @@ class _Sequence:
             P.append(gp[ci, ki])
             vv = vel[obj].copy()
             # micro-Doppler: limbs of pedestrians, wheels of vehicles
-            is_ped = np.isin(labels[obj], (PED, GROUP, ANIMAL, OTHER))
+            is_ped = ped_obj[obj]
             spd = np.hypot(vv[:, 0], vv[:, 1])
             jitter = np.where(is_ped, 0.45, 0.08 + 0.02 * spd)
             u = rel[ci, ki] / r[ci, ki][:, None]

@@ -39,6 +39,8 @@ __all__ = ["Compose", "RandomScale", "RandomRotation", "RandomJitter", "Instance
            "train_transform"]
 
 _ROW_KEYS = ("points", "features", "labels", "uuids", "track_ids")
+# the ego car's footprint in the car frame (rear axle at the origin): [x_min, y_min], [x_max, y_max]
+_EGO_BOX = (np.array([-1.1, -1.0]), np.array([4.0, 1.0]))
 
 
 class _Random:
@@ -236,7 +238,7 @@ class InstanceAugmentation(_Random):
     bank's instances of that class).  Existing static points inside the
     object's footprint (its bounding box + ``margin``) are removed -- the object
     now hides them; an object whose footprint holds a non-static point of the
-    cloud is not pasted.
+    cloud or the ego car is not pasted.
     """
 
     def __init__(self, bank: InstanceBank, prob=0.5, max_instances=3, balance=True, margin=0.3, seed=None):
@@ -271,6 +273,8 @@ class InstanceAugmentation(_Random):
             c, s = np.cos(th), np.sin(th)
             p = inst["points"].astype(np.float64) @ np.array([[c, -s], [s, c]]).T
             lo, hi = p.min(0) - self.margin, p.max(0) + self.margin
+            if (lo < _EGO_BOX[1]).all() and (hi > _EGO_BOX[0]).all():
+                continue  # would overlap the ego car
             pts = out["points"][:, :2]
             inside = ((pts >= lo) & (pts <= hi)).all(1)
             if (inside & (out["labels"] != STATIC)).any():
