@@ -5,6 +5,8 @@ For each (N, C, K), dtype and index pattern it times
 * ``grt``: the fused kernels,
 * ``eager``: the pure-PyTorch reference (grt.ops.reference),
 * ``compile``: ``torch.compile`` of the reference,
+* ``grt_det`` (optional): grt with ``torch.use_deterministic_algorithms(True)``
+  (the CSR backward instead of atomics),
 
 forward (under ``no_grad``) and forward+backward (``autograd.grad`` of all
 four inputs), with CUDA events, warm-up, L2 flushed between repetitions and
@@ -134,7 +136,7 @@ def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, comp
     leaves = [t.detach().clone().requires_grad_(True) for t in (q, k, v, pe)]
     rows = []
     for impl in impls:
-        if impl == "grt":
+        if impl in ("grt", "grt_det"):
             f = lambda *a: gva(*a, check_idx=False)  # noqa: E731
         elif impl == "eager":
             f = ref_gva
@@ -146,8 +148,13 @@ def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, comp
                 return f(q, k, v, pe, idx)
 
         def fwdbwd():
-            out = f(*leaves, idx)
-            return torch.autograd.grad(out, leaves, gout)
+            prev = torch.are_deterministic_algorithms_enabled()
+            torch.use_deterministic_algorithms(impl == "grt_det" or prev)
+            try:
+                out = f(*leaves, idx)
+                return torch.autograd.grad(out, leaves, gout)
+            finally:
+                torch.use_deterministic_algorithms(prev)
 
         row = dict(N=n, C=c, K=kk, dtype=str(dtype).replace("torch.", ""), idx=pattern, impl=impl)
         try:
@@ -230,7 +237,7 @@ def main(argv=None):
             patterns[pat] = knn_indices(n, kk, device) if pat == "knn" else random_indices(n, n, kk, device)
         for dname in dtypes:
             dtype = DTYPES[dname]
-            use = [i for i in impls if i == "grt" or dname in args.baseline_dtypes.split(",")]
+            use = [i for i in impls if i.startswith("grt") or dname in args.baseline_dtypes.split(",")]
             for pat, idx in patterns.items():
                 rows += bench_case(n, c, kk, dtype, pat, idx, use, device, copy_bw, args.reps, compiled)
                 print_table(rows[-len(use):], COLUMNS)
@@ -246,7 +253,7 @@ def main(argv=None):
     for r in rows:
         if r["impl"] != "grt" or "fb_ms" not in r:
             continue
-        same = [o for o in rows if o["impl"] != "grt" and all(o[key] == r[key] for key in ("N", "C", "K", "dtype", "idx"))]
+        same = [o for o in rows if not o["impl"].startswith("grt") and all(o[key] == r[key] for key in ("N", "C", "K", "dtype", "idx"))]
         msg = ", ".join(f"{o['impl']}: fwd x{o['fwd_ms'] / r['fwd_ms']:.2f} fb x{o['fb_ms'] / r['fb_ms']:.2f}" for o in same if "fb_ms" in o)
         if msg:
             print(f"grt speed-up at ({r['N']}, {r['C']}, {r['K']}) {r['dtype']} {r['idx']}: {msg}")

@@ -67,8 +67,8 @@ def main(argv=None):
     ap.add_argument("--min-points", type=int, default=300)
     ap.add_argument("--max-points", type=int, default=900)
     ap.add_argument("--single-points", type=int, default=600)
-    ap.add_argument("--reps", type=int, default=None, help="timed repetitions (default: 30 CUDA, 5 CPU)")
-    ap.add_argument("--ref-reps", type=int, default=None, help="repetitions on reference ops (default: 5 CUDA, 2 CPU)")
+    ap.add_argument("--reps", type=int, default=None, help="timed repetitions (default: 30 CUDA, 3 CPU)")
+    ap.add_argument("--ref-reps", type=int, default=None, help="repetitions on reference ops (default: 5 CUDA, 1 CPU)")
     ap.add_argument("--no-compile", action="store_true", help="skip torch.compile(mode='reduce-overhead')")
     ap.add_argument("--no-reference", action="store_true", help="skip the reference-op rows")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
@@ -76,8 +76,8 @@ def main(argv=None):
 
     device = torch.device(args.device)
     cuda = device.type == "cuda"
-    reps = args.reps or (30 if cuda else 5)
-    ref_reps = args.ref_reps or (5 if cuda else 2)
+    reps = args.reps or (30 if cuda else 3)
+    ref_reps = args.ref_reps or (5 if cuda else 1)
     name = device_name(device)
     print(f"device: {name}   torch {torch.__version__}   grt {grt.__version__}   config {args.config}")
 

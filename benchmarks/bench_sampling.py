@@ -13,6 +13,8 @@ JIT-compiles only its fps and knn sources from an unpacked source
 distribution named by ``GRT_TORCH_CLUSTER_SRC`` (``pip download --no-deps
 --no-binary :all: --no-build-isolation torch-cluster``), with ninja.
 
+``cdist+topk`` loops over the clouds (one ``cdist`` and one ``topk`` each);
+``cdist+topk batched`` (equal-size clouds only) does all clouds in one call.
 FPS samples ``ratio`` of every cloud; kNN takes the FPS samples as queries and
 all points of the same cloud as refs.  Prints the device, the median time of
 every method and its ratio to grt (``x`` = how many times slower than grt).
@@ -108,6 +110,15 @@ def cdist_topk(query, qoff, points, off, k):
     return idx, dist
 
 
+def cdist_topk_batched(query, points, clouds, k):
+    """Equal-size clouds only: one batched ``torch.cdist`` + ``topk`` over (B, m, n)."""
+    q = query.view(clouds, -1, query.shape[1])
+    p = points.view(clouds, -1, points.shape[1])
+    val, j = torch.topk(torch.cdist(q, p), k, dim=2, largest=False)
+    base = torch.arange(clouds, device=points.device).view(-1, 1, 1) * p.shape[1]
+    return (j + base).view(-1, k), (val * val).view(-1, k)
+
+
 # ----------------------------------------------------------------- main
 
 
@@ -149,7 +160,7 @@ def run(args):
 
         # ---- FPS
         res = {"grt": timer(lambda: grt.ops.fps(points, off, new, num_samples=m), reps)}
-        if not big or args.slow:
+        if (not big or args.slow) and not args.skip_reference:
             res["reference"] = timer(lambda: reference.fps(points, off, new, m), 1 if big else 3)
         if tc is not None:
             res["torch_cluster"] = timer(lambda: tc[0](points, ptr, ratio), reps)
@@ -168,10 +179,12 @@ def run(args):
             if device.type == "cuda" and cd is not None and k == 16:
                 gd = grt.ops.knn(query, new, points, off, k)[1].cpu()
                 torch.testing.assert_close(gd, cd, rtol=1e-5, atol=0)
-            if not big:
+            if not big and not args.skip_reference:
                 res["reference"] = timer(lambda: reference.knn(query, new, points, off, k), 3)
             if not (device.type == "cpu" and big):
                 res["cdist+topk"] = timer(lambda: cdist_topk(query, new, points, off, k), reps)
+                if clouds > 1 and m % clouds == 0:
+                    res["cdist+topk batched"] = timer(lambda: cdist_topk_batched(query, points, clouds, k), reps)
             if tc is not None:
                 res["torch_cluster"] = timer(lambda: tc[1](query, qptr, points, ptr, k), reps)
             for method, ms in res.items():
@@ -192,6 +205,7 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=20)
     p.add_argument("--slow", action="store_true", help="also time the reference FPS on the large sizes")
     p.add_argument("--no-torch-cluster", action="store_true")
+    p.add_argument("--skip-reference", action="store_true", help="do not time the pure-PyTorch reference")
     p.add_argument("--json", default=None, help="write the rows to this JSON file")
     p.add_argument("--build-torch-cluster-only", action="store_true", help="only JIT-build torch_cluster's fps/knn")
     run(p.parse_args(argv))

@@ -290,7 +290,8 @@ def test_splits_of_generated_set(synth, tmp_path):
     meta = json.loads((synth / "data" / "sequences.json").read_text())["sequences"]
     assert {k: v["category"] for k, v in meta.items()} == {
         "sequence_1": "train", "sequence_6": "validation", "sequence_13": "validation"}
-    got = {s: RadarScenes(synth, s, cache_dir=_cache(tmp_path), progress=False) for s in ("train", "val", "test", "all")}
+    got = {s: RadarScenes(synth, s, cache_dir=_cache(tmp_path), progress=False)
+           for s in ("train", "val", "test", "all")}
     assert got["train"].sequence_names == ["sequence_1"]
     assert got["val"].sequence_names == ["sequence_6"]
     assert got["test"].sequence_names == ["sequence_13"]
@@ -407,7 +408,8 @@ def test_generator_deterministic(tmp_path):
     read = lambda r: h5py.File(r / "data" / "sequence_1" / "radar_data.h5", "r")["radar_data"][...]  # noqa: E731
     ra, rb, rc = read(a), read(b), read(c)
     assert ra.tobytes() == rb.tobytes()
-    assert (a / "data" / "sequence_1" / "scenes.json").read_text() == (b / "data" / "sequence_1" / "scenes.json").read_text()
+    scenes = lambda r: (r / "data" / "sequence_1" / "scenes.json").read_text()  # noqa: E731
+    assert scenes(a) == scenes(b)
     assert len(ra) != len(rc) or ra.tobytes() != rc.tobytes()
     with pytest.raises(ValueError, match="sequences"):
         synthetic.generate(tmp_path / "d", sequences=0)
@@ -446,7 +448,8 @@ def test_pickle_and_dataloader_workers(synth, tmp_path):
 # ----------------------------------------------------------------------------- collate / normaliser
 def _item(n, f=4, seed=0):
     rng = np.random.default_rng(seed)
-    return {"points": rng.normal(size=(n, 2)).astype(np.float32), "features": rng.normal(size=(n, f)).astype(np.float32),
+    return {"points": rng.normal(size=(n, 2)).astype(np.float32),
+            "features": rng.normal(size=(n, f)).astype(np.float32),
             "labels": rng.integers(0, 6, n), "uuids": np.array([f"u{k}" for k in range(n)]),
             "track_ids": np.array([""] * n), "sequence": f"sequence_{seed}", "timestamp": seed}
 
@@ -499,7 +502,11 @@ def test_feature_normalizer(synth, tmp_path):
 @pytest.fixture(scope="module")
 def moving_item(synth):
     ds = RadarScenes(synth, "all", progress=False, cache_dir=synth / "cache")
-    best = max(range(0, len(ds), 3), key=lambda i: ((ds.load(i)["labels"] != STATIC) & (ds.load(i)["labels"] >= 0)).sum())
+    def n_moving(i):
+        lab = ds.load(i)["labels"]
+        return ((lab != STATIC) & (lab >= 0)).sum()
+
+    best = max(range(0, len(ds), 3), key=n_moving)
     return ds, ds.load(best)
 
 

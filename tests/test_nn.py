@@ -86,6 +86,15 @@ def test_segment_softmax_matches_per_cloud_softmax(three_d):
         torch.testing.assert_close(got.sum(0), torch.ones(c, dtype=torch.float64))
 
 
+def test_segment_softmax_all_masked_segment_is_zero():
+    scores = torch.randn(4, 2, 3)
+    mask = torch.tensor([[True, True], [False, False], [False, False], [True, False]])
+    w = segment_softmax(scores, cloud_ids(torch.tensor([1, 3, 4]), 4), 3, mask=mask)
+    assert torch.isfinite(w).all() and (w[1:3] == 0).all()
+    torch.testing.assert_close(w[0].sum(0), torch.ones(3))
+    torch.testing.assert_close(w[3, 0], torch.ones(3))
+
+
 def test_segment_softmax_gradient():
     offset = torch.tensor([3, 5])
     scores = torch.randn(5, 2, 3, dtype=torch.float64, requires_grad=True)
@@ -295,6 +304,17 @@ def test_model_shapes(point_dim):
     assert logits.shape == (78, 6) and logits.dtype == torch.float32
     assert torch.isfinite(logits).all()
     assert model.sample_counts(offset) == [40, 21, 12, 7]  # ceil halving per cloud, >= 1 when non-empty
+
+
+def test_model_num_samples_given_or_read():
+    points, features, offset = make_batch([40, 12, 0, 25])
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL))
+    counts = model.sample_counts(offset)
+    torch.testing.assert_close(model(points, features, offset, num_samples=counts), model(points, features, offset))
+    with pytest.raises(ValueError, match="num_samples"):
+        model(points, features, offset, num_samples=counts[:2])
+    with pytest.raises(ValueError, match="new_offset"):  # a wrong total is caught on the CPU
+        model(points, features, offset, num_samples=[counts[0] + 1] + counts[1:])
 
 
 @pytest.mark.parametrize("config", sorted(TABLE_II))

@@ -110,18 +110,22 @@ __global__ void __launch_bounds__(kThreads)
     }
 #pragma unroll 4
     for (int j = 0; j < K; ++j) {
+      // An absent neighbour reads row 0 (M > 0 here) and contributes nothing:
+      // branch-free loads let the unrolled iterations' loads overlap.
       const int64_t m = in[j];
-      if (!valid_index(m, M)) continue;
+      const bool ok = valid_index(m, M);
+      const int64_t ms = ok ? m : 0;
       float kv[V], vv[V], pv[V];
-      load<T, V>(k + m * C + c0, kv);
-      load<T, V>(v + m * C + c0, vv);
+      load<T, V>(k + ms * C + c0, kv);
+      load<T, V>(v + ms * C + c0, vv);
       load<T, V>(pe + (n * K + j) * C + c0, pv);
 #pragma unroll
       for (int i = 0; i < V; ++i) {
         const float z = qv[i] - kv[i] + pv[i];
         const float val = PIV ? vv[i] + pv[i] : vv[i];
         if (SOFTMAX) {
-          if (z > mx[i]) {  // new running max: rescale what was summed so far
+          if (!ok) {
+          } else if (z > mx[i]) {  // new running max: rescale what was summed so far
             const float sc = expf(mx[i] - z);
             s[i] = s[i] * sc + 1.f;
             acc[i] = acc[i] * sc + val;
@@ -133,7 +137,8 @@ __global__ void __launch_bounds__(kThreads)
           }
         } else {
           const float zc = fminf(fmaxf(z, -kZClamp), kZClamp);
-          acc[i] += expf(-0.5f * zc * zc) * val;
+          const float a = expf(-0.5f * zc * zc);
+          acc[i] += ok ? a * val : 0.f;
         }
       }
     }
@@ -181,26 +186,22 @@ __global__ void __launch_bounds__(kThreads)
 #pragma unroll 4
     for (int j = 0; j < K; ++j) {
       const int64_t m = in[j];
-      T* __restrict__ gp = gpe + (n * K + j) * C + c0;
-      if (!valid_index(m, M)) {
-        float zero[V];
-#pragma unroll
-        for (int i = 0; i < V; ++i) zero[i] = 0.f;
-        store<T, V>(gp, zero);
-        continue;
-      }
+      const bool ok = valid_index(m, M);
+      const int64_t ms = ok ? m : 0;  // absent neighbour: read row 0, grads 0 (see forward)
       float kv[V], vv[V], pv[V], dz[V], ga[V], gpv[V];
-      load<T, V>(k + m * C + c0, kv);
-      load<T, V>(v + m * C + c0, vv);
+      load<T, V>(k + ms * C + c0, kv);
+      load<T, V>(v + ms * C + c0, vv);
       load<T, V>(pe + (n * K + j) * C + c0, pv);
 #pragma unroll
       for (int i = 0; i < V; ++i) {
         pair_grad<SOFTMAX, PIV>(qv[i], kv[i], vv[i], pv[i], gv_[i], ov[i], lv[i], dz[i], ga[i]);
+        dz[i] = ok ? dz[i] : 0.f;
+        ga[i] = ok ? ga[i] : 0.f;
         acc[i] += dz[i];
         gpv[i] = PIV ? dz[i] + ga[i] : dz[i];
       }
-      store<T, V>(gp, gpv);
-      if (ATOMIC) {
+      store<T, V>(gpe + (n * K + j) * C + c0, gpv);
+      if (ATOMIC && ok) {
 #pragma unroll
         for (int i = 0; i < V; ++i) dz[i] = -dz[i];
         atomic_add_vec<V>(gk + m * C + c0, dz);

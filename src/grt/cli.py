@@ -151,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "against the majority-class baseline and plot predictions.")
     p.add_argument("--out", default="grt-demo", help="output folder (default: %(default)s)")
     p.add_argument("--sequences", type=int, default=12, help="synthetic sequences to generate (default: %(default)s)")
-    p.add_argument("--epochs", type=int, default=6, help="training epochs (default: %(default)s)")
+    p.add_argument("--epochs", type=int, default=4, help="training epochs (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=8, help="clouds per step (default: %(default)s)")
     p.add_argument("--lr", type=float, default=0.05, help="initial learning rate (default: %(default)s)")
     p.add_argument("--widths", type=_int_list, default="16,32,48,64,96",
@@ -194,9 +194,7 @@ def cmd_train(args) -> int:
     res = train(_train_config_from_args(args))
     if res.stop_reason == "ctrl-c":
         return 130
-    from . import distributed as gdist
-
-    if gdist.is_main():
+    if res.rank == 0:
         best = f"{100 * res.best_miou:.1f}" if res.best_miou >= 0 else "n/a"
         print(f"[grt] done: {res.epochs_done} epochs, {res.global_step} steps, best val mIoU {best}; "
               f"checkpoints in {res.out}")

@@ -24,8 +24,9 @@ Determinism / exact resume: the data order of epoch ``e`` comes from
 ``DistributedSampler(seed=seed).set_epoch(e)`` and every RNG (python, numpy,
 torch, and the DataLoader worker seeds) is re-seeded from ``(seed, epoch,
 rank)`` at the start of each epoch, so a run resumed from a checkpoint taken
-mid-epoch replays the same batches (the already-done ones are loaded and
-skipped) and ends with the same weights as an uninterrupted run.
+mid-epoch continues with the same remaining batches (the augmentation of a
+cloud depends only on ``(seed, epoch, index)``) and ends with the same weights
+as an uninterrupted run.
 
 ``--batch-size`` is the global batch: under DDP each of the ``W`` ranks loads
 ``batch_size / W`` clouds per step (it must divide evenly).
@@ -120,6 +121,7 @@ class TrainResult:
     stop_reason: Optional[str] = None  # "ctrl-c", "max-steps" or None (all epochs done)
     history: List[dict] = field(default_factory=list)
     out: Optional[Path] = None
+    rank: int = 0  # this process's rank (0 when single-process)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -221,6 +223,19 @@ class _Augmented(torch.utils.data.Dataset):
 
         item_seed = ((self.seed % 100_003) * 1_000_003 + self.epoch * 100_019 + int(i)) * 10
         return train_transform(self.bank, features=self.features, seed=item_seed)(item)
+
+
+class _Skip(torch.utils.data.Sampler):
+    """The indices of ``sampler`` (one epoch) without the first ``n``."""
+
+    def __init__(self, sampler, n: int):
+        self.sampler, self.n = sampler, int(n)
+
+    def __iter__(self):
+        return iter(list(self.sampler)[self.n:])
+
+    def __len__(self):
+        return max(0, len(self.sampler) - self.n)
 
 
 class _Mapped(torch.utils.data.Dataset):
@@ -546,11 +561,14 @@ def _train(cfg, info, device, out, quiet, CLASS_NAMES, IGNORE_INDEX, FeatureNorm
             sampler.set_epoch(epoch)
             if isinstance(train_data, _Augmented):
                 train_data.epoch = epoch
+            skip = skip_steps if epoch == start_epoch else 0
+            # a resumed epoch starts after the batches it already trained on (the augmentation
+            # of an item depends only on (seed, epoch, index), so skipping them changes nothing)
+            epoch_sampler = _Skip(sampler, skip * per_rank_batch) if skip else sampler
             loader = make_loader(train_data, per_rank_batch, shuffle=False, workers=cfg.workers,
-                                 seed=_epoch_seed(cfg.seed, epoch, rank), sampler=sampler,
+                                 seed=_epoch_seed(cfg.seed, epoch, rank), sampler=epoch_sampler,
                                  pin=device.type == "cuda")
             ddp_model.train()
-            skip = skip_steps if epoch == start_epoch else 0
             sums = torch.zeros(4, dtype=torch.float64, device=device)  # loss, lovasz, ce, batches
             clouds = points = 0
             t0 = time.perf_counter()
@@ -560,10 +578,8 @@ def _train(cfg, info, device, out, quiet, CLASS_NAMES, IGNORE_INDEX, FeatureNorm
 
                 bar = tqdm(total=steps_per_epoch, initial=skip, desc=f"epoch {epoch + 1}/{cfg.epochs}",
                            dynamic_ncols=True, leave=False)
-            step = 0
-            for step, batch in enumerate(loader, start=1):
-                if step <= skip:  # replay of a resumed epoch: batches already trained on
-                    continue
+            step = skip
+            for step, batch in enumerate(loader, start=skip + 1):
                 feats = normalizer(batch["features"])
                 pts = batch["points"].to(device, non_blocking=True)
                 feats = feats.to(device, non_blocking=True)
@@ -664,4 +680,4 @@ def _train(cfg, info, device, out, quiet, CLASS_NAMES, IGNORE_INDEX, FeatureNorm
 
     return TrainResult(model=unwrap_model(model), epochs_done=epochs_done, global_step=global_step,
                        best_miou=best_miou, last_metrics=last_metrics, interrupted=interrupted,
-                       stop_reason=stop_reason, history=history, out=out)
+                       stop_reason=stop_reason, history=history, out=out, rank=rank)

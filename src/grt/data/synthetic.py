@@ -49,22 +49,24 @@ What is simulated, per sequence (deterministic per ``seed``):
 
 Choices for learnability (stated, within plausible statistics): sequences are
 short (20-30 s, drawn per sequence) and traffic is kept near the ego car (a
-followed vehicle in 70 % of the sequences, oncoming traffic every ~6 s per
+followed vehicle in 70 % of the sequences, oncoming traffic every ~5-6 s per
 lane, sidewalk pedestrians around the ego car's path), so moving detections
 are ~4-5 % of all (RadarScenes: 3-4 %).  Scenarios rotate through urban (1 or
 2 lanes, facades, parked cars), junction (the ego car stands 35-60 % of the
 time; crossing pedestrians and cross traffic) and arterial (guard rails,
 faster traffic).
 
-Measured on the default set (``generate(out, 12, seed=0)``: 12 sequences, 2.97 M
-detections, 3906 clouds, ~35 s on 2 busy cores, 360 MB): static 95.3 %;
-moving mix car 41.5 %, pedestrian group 18.1 %, large vehicle 26.7 %,
-pedestrian 9.4 %, two-wheeler 4.4 %; detections per scan 101 +- 43 standing,
-202 +- 102 driving; 758 +- 152 points per cloud; static mean ``|v|`` 0.145 m/s;
-car RCS -3 / +5 / +12 dBsm at 1-3 / 8-12 / 35-45 m, pedestrians -13 / -5 / +1.5.
-A per-point MLP on ``(x, y, v, rcs)`` alone reaches 42 % mIoU on the
-validation/test sequences (majority class: 16 %), so the data is learnable
-but not trivially: the context of neighbouring points matters.
+Measured on the default set (``generate(out, 12, seed=0)``: 12 sequences, 2.86 M
+detections, 3905 clouds, 328 MB; 42 s with 2 processes on 2 cores shared with
+other jobs, load average ~6): static 95.6 %; moving mix car 43.6 %, pedestrian
+group 18.7 %, large vehicle 22.5 %, pedestrian 8.7 %, two-wheeler 6.5 %;
+detections per scan 94 +- 35 standing, 194 +- 87 driving; 722 +- 179 points
+per cloud; static mean ``|v|`` 0.144 m/s; car RCS -3 / +5 / +12 dBsm at 1-3 /
+8-12 / 35-45 m, pedestrians -5 at 8-12 m.  Vehicles stopped in a queue keep
+their class (a Doppler threshold does not give the labels).  A per-point MLP
+on ``(x, y, v, rcs)`` alone reaches 38 % mIoU on the validation/test
+sequences (majority class: 16 %), so the data is learnable but not
+trivially: the context of neighbouring points matters.
 """
 
 from __future__ import annotations
@@ -433,52 +435,57 @@ class _Sequence:
         # 1. a vehicle ahead that the ego car follows (replays the ego speed profile ahead of time)
         if self.leader is not None:
             objs.append(self.leader)
-        # 2. oncoming traffic passing the ego car at random times
-        rate = (9.5 if self.urban else 13.0) / 60.0 * self.lanes
-        n = rng.poisson(rate * (T + 10))
-        for _ in range(n):
-            lab = CAR if rng.random() < 0.6 else big_label()
-            L, Wd = car_dims(lab)
+        def lane_label():
+            r = rng.random()
+            return CAR if r < 0.66 else (MOTO if r < 0.69 else big_label())
+
+        def lane_flow(d, v, headway_s, s_from, s_to, oncoming):
+            """Vehicles of one lane at one common speed ``v`` (so they never run into each other),
+            spaced by exponential time headways (plus their lengths and 5 m) over ``[s_from, s_to]``
+            at t = 0."""
+            s = s_from + rng.uniform(0, v * headway_s)
+            prev_half = 0.0
+            while s < s_to:
+                lab = lane_label()
+                L, Wd = car_dims(lab) if lab != MOTO else (2.1, 0.8)
+                s += prev_half + L / 2
+                vv = v
+                ok = True
+                if oncoming and self.s_junction is not None:
+                    tj = (s - self.s_junction) / vv
+                    ok = not (self.stand[0] - 1 < tj < self.stand[1] + 1)  # cross traffic has green then
+                if ok:
+                    road_obj(lab, L, Wd, s, d, -vv if oncoming else vv)
+                prev_half = L / 2
+                s += 5.0 + v * rng.exponential(headway_s)
+
+        s0, s1 = float(self.s_ego[0]), float(self.s_ego[-1])
+        # 2. oncoming traffic, one flow per lane
+        for lane in range(self.lanes):
             v = rng.uniform(7, 13) if self.urban else rng.uniform(12, 20)
-            t_pass = rng.uniform(-5, T + 5)
-            s_pass = float(np.interp(t_pass, self.t_odo, self.s_ego))
-            lane = rng.integers(0, self.lanes)
-            d = LANE / 2 + lane * LANE
-            if self.s_junction is not None and self.stand is not None:
-                tj = t_pass + (s_pass - self.s_junction) / v
-                if self.stand[0] - 1 < tj < self.stand[1] + 1:
-                    continue  # would cross the junction while the cross traffic has green
-            road_obj(lab, L, Wd, s_pass + v * t_pass, d, -v)
+            headway = 60.0 / (9.5 if self.urban else 13.0)
+            lane_flow(LANE / 2 + lane * LANE, v, headway, s0 - 60, s1 + v * T + 120, oncoming=True)
         # 3. same-direction traffic in the second lane (overtaking / being overtaken)
         if self.lanes == 2:
-            for _ in range(rng.poisson(0.15 * T)):
-                lab = CAR if rng.random() < 0.75 else big_label()
-                L, Wd = car_dims(lab)
-                v = max(3.0, float(self.v_ego.mean()) + rng.uniform(-4, 5))
-                t_pass = rng.uniform(0, T)
-                s_pass = float(np.interp(t_pass, self.t_odo, self.s_ego))
-                road_obj(lab, L, Wd, s_pass - v * t_pass, -LANE * 1.5, v)
-        # 4. two-wheelers at the right road edge (cyclists) or in the lane (motorbikes), either direction
-        for _ in range(rng.poisson(0.06 * T)):
-            lab = BICYCLE if rng.random() < 0.65 else MOTO
-            v = rng.uniform(3.5, 7) if lab == BICYCLE else rng.uniform(8, 16)
+            v = max(3.0, float(self.v_ego.mean()) + rng.uniform(-4, 5))
+            lane_flow(-LANE * 1.5, v, 6.5, s0 - v * T - 120, s1 + 120, oncoming=False)
+        # 4. cyclists on the bike path along the sidewalk, either direction
+        bike_d = self.sidewalk[0] + 0.4
+        for _ in range(rng.poisson(0.05 * T)):
+            v = rng.uniform(3.5, 7)
             direction = 1 if rng.random() < 0.6 else -1
-            d = direction * (W - 0.8) if lab == BICYCLE else direction * LANE / 2
-            if direction > 0:
-                d = -abs(d)
             t_pass = rng.uniform(0, T)
             s_pass = float(np.interp(t_pass, self.t_odo, self.s_ego)) + rng.uniform(5, 25)
-            road_obj(lab, 1.9, 0.7, s_pass - direction * v * t_pass, d if direction > 0 else abs(d),
-                     direction * v)
+            road_obj(BICYCLE, 1.9, 0.7, s_pass - direction * v * t_pass, -direction * bike_d, direction * v)
         # 5. pedestrians and groups on the sidewalks around the ego car's path
         span = (self.s_ego[0] - 60, s_end + 80)
-        dens = 0.016 if self.urban else 0.004
+        dens = 0.014 if self.urban else 0.0035
         walk_lo, walk_hi = self.sidewalk
         for side in (-1, 1):
             for _ in range(rng.poisson(dens * (span[1] - span[0]))):
                 s0 = rng.uniform(*span)
                 v = rng.uniform(0.8, 1.7) * rng.choice([-1, 1])
-                d = side * rng.uniform(walk_lo + 0.3, walk_hi - 0.3)
+                d = side * rng.uniform(walk_lo + 1.0, walk_hi - 0.3)
                 r = rng.random()
                 if r < 0.6:
                     road_obj(PED, 0.5, 0.5, s0, d, v)
@@ -989,7 +996,11 @@ def plot_example(root, path=None, index=None) -> Path:
     from .radarscenes import RadarScenes
     from .labels import STATIC
 
-    ds = RadarScenes(root, split="all", progress=False)
+    import warnings
+
+    with warnings.catch_warnings():  # the first scans of each sequence precede the odometry: expected
+        warnings.simplefilter("ignore", UserWarning)
+        ds = RadarScenes(root, split="all", progress=False)
     if index is None:
         best, index = -1, 0
         for i in range(0, min(len(ds), 400), 5):

@@ -10,6 +10,26 @@ Every module works on packed clouds ``(points (N, D), features (N, C), offset (B
   :class:`AttentiveUpsampling` (AUS, or inverse-distance interpolation);
 * :class:`GaussianRadarTransformer`, with :data:`TABLE_II` the switches of the
   paper's component ablation (``GaussianRadarTransformer(**TABLE_II["A"])``).
+
+Choices where the paper leaves room (DESIGN.md §3 is followed otherwise):
+
+* A fully connected layer directly before a LayerNorm has no bias (the norm's
+  shift replaces it).  After ADS/AUS this also makes the block independent of
+  the overall scale of the cloud-normalised sums (the weights of a cloud sum
+  to 1 over the whole cloud, so ``sum_j a_j x_j`` shrinks with cloud size).
+* The ablation substitutes use the same FC-LayerNorm-GELU blocks as the rest
+  of the network instead of Point Transformer's BatchNorm-ReLU: max pooling
+  runs over ``GELU(LN(FC([p_j - p_i, x_j])))`` of the kNN, interpolation uses
+  ``1 / (|p_i - p_j| + 1e-8)`` over 3 neighbours (as Point Transformer).
+* AUS computes ``W [f_j, p_i - p_j]`` as ``W_f f_j + W_r (p_i - p_j)`` (the
+  same linear map, the feature part once per coarse point).
+* Padding neighbours (``-1`` from :func:`grt.ops.knn`, when a cloud has fewer
+  points than ``k``) are excluded from every sum, softmax and maximum.
+* Host syncs: the network reads the per-level FPS sample totals from the
+  device once per forward (:meth:`GaussianRadarTransformer.sample_counts`);
+  passing them as ``num_samples`` makes the forward sync-free (CUDA graphs,
+  ``torch.compile(fullgraph=True)``).  No other module syncs: the
+  cloud-wide softmax uses scatter/index-add kernels over per-row cloud ids.
 """
 
 from .attention import GaussianTransformerBlock, GaussianTransformerLayer

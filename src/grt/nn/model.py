@@ -58,7 +58,9 @@ class GaussianRadarTransformer(nn.Module):
     sample totals are read from the device once per forward (one host sync,
     see :meth:`sample_counts`) unless given as ``num_samples``, a sequence of
     ``len(widths) - 1`` ints, which makes the forward sync-free (CUDA-graph
-    capture).
+    capture, ``torch.compile(fullgraph=True)``).  They must equal
+    ``model.sample_counts(offset)`` (checked on the CPU; trusted on CUDA,
+    where the kernels stay memory safe but the result would be wrong).
     """
 
     def __init__(

@@ -78,10 +78,11 @@ def segment_softmax(
 
     # 1. per-segment maximum (for a stable exp; the softmax is shift invariant,
     #    so no gradient needs to flow through it).
+    #    The running max starts at the lowest finite value, not -inf, so an
+    #    all-masked segment gives exp(-inf - lowest) = 0 rather than NaN.
     with torch.no_grad():
-        seg_max = x.new_full((num_segments, channels), float("-inf"))
+        seg_max = x.new_full((num_segments, channels), torch.finfo(x.dtype).min)
         seg_max = seg_max.scatter_reduce(0, ids.unsqueeze(-1).expand(-1, channels), row_max, "amax", include_self=True)
-        seg_max = torch.where(torch.isfinite(seg_max), seg_max, torch.zeros_like(seg_max))
     shift = seg_max.index_select(0, ids)
     if x.dim() == 3:
         shift = shift.unsqueeze(1)
