@@ -71,8 +71,11 @@ def main(argv=None):
     ap.add_argument("--ref-reps", type=int, default=None, help="repetitions on reference ops (default: 5 CUDA, 1 CPU)")
     ap.add_argument("--no-compile", action="store_true", help="skip torch.compile(mode='reduce-overhead')")
     ap.add_argument("--no-reference", action="store_true", help="skip the reference-op rows")
+    ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
     args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     device = torch.device(args.device)
     cuda = device.type == "cuda"

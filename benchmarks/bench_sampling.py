@@ -34,6 +34,10 @@ from _common import copy_bandwidth, device_name, median, print_table, time_cpu, 
 
 grt = reference = None  # imported in run(), so --build-torch-cluster-only works before grt is built
 
+COLUMNS = ["op", "size", "k", "method", "ms", "x", "ms_b2b"]
+"""ms: median of single calls (CUDA events / wall clock); x: ms / grt's ms;
+ms_b2b (CUDA, small sizes): per call, timing ten back-to-back calls."""
+
 SIZES = {
     # name: (clouds, points per cloud, FPS ratio)
     "radar": (32, 700, 0.5),
@@ -140,9 +144,12 @@ def run(args):
     from grt.ops import reference as _reference
 
     grt, reference = _grt, _reference
-    timer = (lambda fn, reps: median(time_cuda(fn, warmup=2, reps=reps))) if device.type == "cuda" else (
-        lambda fn, reps: median(time_cpu(fn, warmup=1, reps=reps))
-    )
+    def timer(fn, reps):
+        warmup = 1 if reps <= 3 else 2
+        if device.type == "cuda":
+            return median(time_cuda(fn, warmup=warmup, reps=reps))
+        return median(time_cpu(fn, warmup=1, reps=reps))
+
     tc = load_torch_cluster(device) if not args.no_torch_cluster else None
     meta = {"device": device_name(device), "torch": torch.__version__, "torch_cluster": tc is not None}
     if device.type == "cuda":
@@ -164,8 +171,14 @@ def run(args):
             res["reference"] = timer(lambda: reference.fps(points, off, new, m), 1 if big else 3)
         if tc is not None:
             res["torch_cluster"] = timer(lambda: tc[0](points, ptr, ratio), reps)
+        b2b = {}
+        if device.type == "cuda" and not big:
+            # ten back-to-back calls per timed region: host overhead overlaps the GPU work
+            b2b["grt"] = timer(lambda: [grt.ops.fps(points, off, new, num_samples=m) for _ in range(10)], reps) / 10
+            if tc is not None:
+                b2b["torch_cluster"] = timer(lambda: [tc[0](points, ptr, ratio) for _ in range(10)], reps) / 10
         for method, ms in res.items():
-            rows.append(dict(op="fps", size=name, k="", method=method, ms=ms, x=ms / res["grt"]))
+            rows.append(dict(op="fps", size=name, k="", method=method, ms=ms, x=ms / res["grt"], ms_b2b=b2b.get(method, "")))
 
         # ---- kNN with the FPS samples as queries
         sample = grt.ops.fps(points, off, new, num_samples=m)
@@ -187,12 +200,18 @@ def run(args):
                     res["cdist+topk batched"] = timer(lambda: cdist_topk_batched(query, points, clouds, k), reps)
             if tc is not None:
                 res["torch_cluster"] = timer(lambda: tc[1](query, qptr, points, ptr, k), reps)
+            b2b = {}
+            if device.type == "cuda" and not big:
+                b2b["grt"] = timer(lambda: [grt.ops.knn(query, new, points, off, k) for _ in range(10)], reps) / 10
+                b2b["cdist+topk batched"] = timer(lambda: [cdist_topk_batched(query, points, clouds, k) for _ in range(10)], reps) / 10
+                if tc is not None:
+                    b2b["torch_cluster"] = timer(lambda: [tc[1](query, qptr, points, ptr, k) for _ in range(10)], reps) / 10
             for method, ms in res.items():
-                rows.append(dict(op="knn", size=name, k=k, method=method, ms=ms, x=ms / res["grt"]))
-        print_table([r for r in rows if r["size"] == name], ["op", "size", "k", "method", "ms", "x"])
+                rows.append(dict(op="knn", size=name, k=k, method=method, ms=ms, x=ms / res["grt"], ms_b2b=b2b.get(method, "")))
+        print_table([r for r in rows if r["size"] == name], COLUMNS)
         sys.stdout.flush()
     print("\n# summary (x = time / grt time)")
-    print_table(rows, ["op", "size", "k", "method", "ms", "x"])
+    print_table(rows, COLUMNS)
     if args.json:
         write_json(args.json, rows, meta)
 

@@ -169,7 +169,11 @@ def main(argv=None):
         t_gen = 0.0
     else:
         t = time.perf_counter()
-        root = synthetic.generate(work / "synthetic", sequences=args.sequences, seed=args.seed)
+        try:  # the generator parallelises over sequences when it takes a worker count
+            root = synthetic.generate(work / "synthetic", sequences=args.sequences, seed=args.seed,
+                                      workers=min(16, os.cpu_count() or 1))
+        except TypeError:
+            root = synthetic.generate(work / "synthetic", sequences=args.sequences, seed=args.seed)
         t_gen = time.perf_counter() - t
         print(f"[table2] generated {args.sequences} synthetic sequences in {t_gen:.1f} s", flush=True)
     features = ("x", "y", "v", "rcs")
@@ -191,7 +195,7 @@ def main(argv=None):
     val_s = sum(step_s.values()) / len(step_s) / 3 * math.ceil(n_val / args.batch_size)  # rough eval cost
     epoch_s = {c: step_s[c] * steps_per_epoch * 1.25 + val_s for c in configs}  # 25% for data loading etc.
     elapsed = time.perf_counter() - t_start
-    remaining = args.budget_s - elapsed - 15.0
+    remaining = 0.92 * (args.budget_s - elapsed) - 15.0  # reserve: inference timing, writing, slack
     if args.epochs is not None:
         epochs = args.epochs
     else:

@@ -74,10 +74,19 @@ SHAPES = [
 ]
 
 
+@pytest.fixture(params=["buffers", "csr"])
+def cpu_backward_path(request, monkeypatch):
+    """The CPU backward's two grad_k/grad_v strategies (per-chunk buffers, or
+    a key-row pass through a reverse-neighbour CSR, forced by a 0 scratch limit)."""
+    if request.param == "csr":
+        monkeypatch.setenv("GRT_ATTENTION_CPU_SCRATCH", "0")
+    return request.param
+
+
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("pe_in_value", [True, False])
 @pytest.mark.parametrize("shape", SHAPES, ids=lambda s: "n{}m{}K{}C{}".format(*s[:4]))
-def test_cpu_matches_reference_float64(mode, pe_in_value, shape):
+def test_cpu_matches_reference_float64(mode, pe_in_value, shape, cpu_backward_path):
     n, m, kk, c, p, e = shape
     inp = make_inputs(n, m, kk, c, p_missing=p, empty_rows=e, seed=n * 7 + kk)
     g = torch.randn(n, c, dtype=torch.float64)
@@ -174,7 +183,7 @@ def test_torch_compile_forward_backward_fullgraph():
     _compiled_step_matches_eager(make_inputs(30, 20, 6, 8, dtype=torch.float32, seed=2), "aot_eager")
 
 
-def test_deterministic_backward_bit_identical_cpu():
+def test_deterministic_backward_bit_identical_cpu(cpu_backward_path):
     inp = make_inputs(300, 300, 16, 32, dtype=torch.float32, p_missing=0.1, seed=4)
     g = torch.randn(300, 32)
     prev = torch.are_deterministic_algorithms_enabled()
@@ -186,6 +195,10 @@ def test_deterministic_backward_bit_identical_cpu():
         torch.use_deterministic_algorithms(prev)
     for a, b in zip(g1, g2):
         assert torch.equal(a, b)
+    # and both CPU strategies agree with the reference
+    _, gr = grads_of(ref_gva, [t.double() if t.is_floating_point() else t for t in inp], g.double())
+    errs = grad_errs(g1, gr, "gaussian")
+    assert max(errs.values()) < 1e-5, errs
 
 
 def test_non_contiguous_inputs():

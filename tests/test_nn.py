@@ -86,6 +86,20 @@ def test_segment_softmax_matches_per_cloud_softmax(three_d):
         torch.testing.assert_close(got.sum(0), torch.ones(c, dtype=torch.float64))
 
 
+def test_segment_softmax_mean_one():
+    offset = torch.tensor([2, 2, 5])
+    ids = cloud_ids(offset, 5)
+    scores = torch.randn(5, 3, 4, dtype=torch.float64)
+    mask = torch.tensor([[True, False, False], [True, True, False], [True, True, True],
+                         [True, False, True], [True, True, False]])
+    w = segment_softmax(scores, ids, 3, mask=mask, mean_one=True)
+    plain = segment_softmax(scores, ids, 3, mask=mask)
+    torch.testing.assert_close(w[:2], plain[:2] * 3)  # cloud 0 has 3 valid pairs
+    torch.testing.assert_close(w[2:], plain[2:] * 7)  # cloud 2 has 7
+    w2 = segment_softmax(scores[:, 0], ids, 3, mean_one=True)
+    torch.testing.assert_close(w2[2:].mean(0), torch.ones(4, dtype=torch.float64))
+
+
 def test_segment_softmax_all_masked_segment_is_zero():
     scores = torch.randn(4, 2, 3)
     mask = torch.tensor([[True, True], [False, False], [False, False], [True, False]])
@@ -95,11 +109,12 @@ def test_segment_softmax_all_masked_segment_is_zero():
     torch.testing.assert_close(w[3, 0], torch.ones(3))
 
 
-def test_segment_softmax_gradient():
+@pytest.mark.parametrize("mean_one", [False, True])
+def test_segment_softmax_gradient(mean_one):
     offset = torch.tensor([3, 5])
     scores = torch.randn(5, 2, 3, dtype=torch.float64, requires_grad=True)
     mask = torch.tensor([[True, False], [True, True], [True, False], [True, True], [True, False]])
-    fn = lambda s: segment_softmax(s, cloud_ids(offset, 5), 2, mask=mask)  # noqa: E731
+    fn = lambda s: segment_softmax(s, cloud_ids(offset, 5), 2, mask=mask, mean_one=mean_one)  # noqa: E731
     assert torch.autograd.gradcheck(fn, (scores,))
 
 
@@ -185,7 +200,8 @@ def test_ads_matches_formula(point_dim):
         if lo == hi:
             assert nlo == nhi
             continue
-        a = torch.softmax(scores[lo:hi], dim=0)  # over the whole cloud, per channel
+        # softmax over the whole cloud, per channel, scaled to average 1
+        a = torch.softmax(scores[lo:hi], dim=0) * (hi - lo)
         for i in range(nlo, nhi):
             # the centre is a point of the same cloud
             assert ((points[lo:hi] - new_points[i]).abs().sum(-1) == 0).any()
@@ -250,7 +266,9 @@ def test_aus_matches_formula(point_dim):
             # s_ij = W [f_j, p_i - p_j] as one FC layer on the concatenation
             w = torch.cat([aus.score_feat.weight, aus.score_pos.weight], 1)
             scores.append(torch.cat([f[nb], points[i] - cp[nb]], -1) @ w.T + aus.score_feat.bias)
-        a = torch.softmax(torch.stack(scores).reshape(-1, 7), dim=0).reshape(hi - lo, k, 7)  # over all pairs
+        # softmax over all pairs of the cloud, per channel, scaled to average 1
+        pairs = (hi - lo) * k
+        a = torch.softmax(torch.stack(scores).reshape(-1, 7), dim=0).reshape(hi - lo, k, 7) * pairs
         for r, i in enumerate(range(lo, hi)):
             ref = skip[i] + aus.out_proj((a[r] * f[nbs[r]]).sum(0))
             torch.testing.assert_close(out[i], ref, rtol=1e-4, atol=1e-5)

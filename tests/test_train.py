@@ -429,7 +429,7 @@ def tiny_data(tmp_path_factory):
     from grt.data import synthetic
 
     root = tmp_path_factory.mktemp("syn")
-    return synthetic.generate(root, sequences=2, seed=1, duration=3.0)
+    return synthetic.generate(root, sequences=2, seed=1)
 
 
 def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
@@ -446,18 +446,22 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     assert rc == 2 and "epochs" in err and "another configuration" in err  # resume refuses another schedule
 
     rc, out, err = _main(capsys, "eval", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"),
-                         "--split", "val", "--out", str(tmp_path / "ev"), "--workers", "0")
+                         "--split", "val", "--out", str(tmp_path / "ev"), "--workers", "0", "--limit", "6")
     assert rc == 0, err[-2000:]
     assert "mIoU" in out and "ped. grp." in out and "majority class" in out
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert {"miou", "f1", "per_class", "confusion_matrix"} <= set(m)
-    val = RadarScenes(tiny_data, split="val")
+    from grt.train import _Limited
+
+    val = _Limited(RadarScenes(tiny_data, split="val"), 6)  # the clouds --limit 6 picks
+    assert len(val) == 6
     n_labelled = sum(int((val[i]["labels"] != IGN).sum()) for i in range(len(val)))
     assert m["num_points"] == n_labelled  # every labelled point of the split, once
     assert (tmp_path / "ev" / "confusion_matrix.png").stat().st_size > 1000
 
     rc, out, err = _main(capsys, "predict", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"),
-                         "--split", "val", "--out", str(tmp_path / "pr"), "--workers", "0", "--num-plots", "2")
+                         "--split", "val", "--out", str(tmp_path / "pr"), "--workers", "0", "--num-plots", "2",
+                         "--limit", "6")
     assert rc == 0, err[-2000:]
     preds, mapping, names = read_viewer_predictions(tmp_path / "pr" / "predictions_val.json")
     uuids = {str(u) for i in range(len(val)) for u in val[i]["uuids"]}

@@ -6,12 +6,12 @@
 //
 // Forward: at::parallel_for over query rows; per row a C-long accumulator and
 // an inner loop over the channels (contiguous, vectorisable).
-// Backward, in two passes, both without write conflicts (hence deterministic
-// for any thread count, and no atomics):
-//   1. over query rows: grad_q[n] and grad_pe[n, j] (row-local);
-//   2. over key rows, through a reverse-neighbour CSR (key m -> the (n, j)
-//      that reference it, in increasing n*K+j): grad_k[m] and grad_v[m],
-//      recomputing the weight of each pair on the fly.
+// Backward, without atomics and bit-identical run to run: one pass over
+// query rows gives grad_q[n], grad_pe[n, j] and scatters grad_k/grad_v into
+// per-chunk buffers summed in a fixed order (see backward_impl); for very
+// large M a second pass over key rows through a reverse-neighbour CSR
+// (key m -> the (n, j) that reference it, in increasing n*K+j) recomputes
+// the pairs' grads instead.
 // Neither a nor k[idx]/v[idx] is ever stored as an (N, K, C) tensor.
 
 #include <ATen/ATen.h>
@@ -21,6 +21,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
 #include <limits>
 #include <type_traits>
@@ -164,44 +165,99 @@ inline void pair_grads(T qc, T kc, T vc, T pc, T gc, T oc, T lc, T& dz, T& ga) {
   }
 }
 
+// Rows [n0, n1): grad_q, grad_pe; with SCATTER also adds into bk/bv
+// (grad_k/grad_v partial sums owned by the caller's chunk alone).
+template <typename T, bool SOFTMAX, bool PIV, bool SCATTER>
+void backward_rows(const T* __restrict go, const T* __restrict q, const T* __restrict k, const T* __restrict v,
+                   const T* __restrict pe, const int64_t* __restrict idx, const T* __restrict out,
+                   const T* __restrict lse, T* __restrict gq, T* __restrict gpe, T* __restrict bk,
+                   T* __restrict bv, int64_t n0, int64_t n1, int64_t M, int64_t K, int64_t C, T* __restrict acc) {
+  for (int64_t n = n0; n < n1; ++n) {
+    const T* __restrict qn = q + n * C;
+    const T* __restrict gn = go + n * C;
+    const T* __restrict on = SOFTMAX ? out + n * C : nullptr;
+    const T* __restrict ln = SOFTMAX ? lse + n * C : nullptr;
+    const int64_t* __restrict in = idx + n * K;
+    std::fill(acc, acc + C, T(0));
+    for (int64_t j = 0; j < K; ++j) {
+      const int64_t m = in[j];
+      T* __restrict gp = gpe + (n * K + j) * C;
+      if (!valid_index(m, M)) {
+        std::fill(gp, gp + C, T(0));
+        continue;
+      }
+      const T* __restrict km = k + m * C;
+      const T* __restrict vm = v + m * C;
+      const T* __restrict pj = pe + (n * K + j) * C;
+      T* __restrict bkm = SCATTER ? bk + m * C : nullptr;
+      T* __restrict bvm = SCATTER ? bv + m * C : nullptr;
+#pragma omp simd
+      for (int64_t c = 0; c < C; ++c) {
+        T dz, ga;
+        pair_grads<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),
+                                    SOFTMAX ? ln[c] : T(0), dz, ga);
+        acc[c] += dz;
+        gp[c] = PIV ? dz + ga : dz;
+        if (SCATTER) {
+          bkm[c] -= dz;
+          bvm[c] += ga;
+        }
+      }
+    }
+    std::copy(acc, acc + C, gq + n * C);
+  }
+}
+
+// Backward.  Rows are split into P fixed chunks (P = thread count); chunk t
+// scatters grad_k/grad_v into its own buffer (chunk 0 into the outputs),
+// and the buffers are summed in chunk order: no atomics, bit-identical run
+// to run.  Where the P-1 extra buffers would exceed kMaxScratch bytes, a
+// second pass over key rows through a reverse-neighbour CSR recomputes each
+// pair's grads instead (bit-identical for any thread count).
+// kMaxScratch: 256 MiB, or the environment variable GRT_ATTENTION_CPU_SCRATCH
+// (bytes; 0 forces the CSR pass, which the tests use).
+int64_t max_scratch() {
+  const char* env = std::getenv("GRT_ATTENTION_CPU_SCRATCH");
+  return env ? std::atoll(env) : (int64_t(256) << 20);
+}
+
 template <typename T, bool SOFTMAX, bool PIV>
 void backward_impl(const T* __restrict go, const T* __restrict q, const T* __restrict k, const T* __restrict v,
                    const T* __restrict pe, const int64_t* __restrict idx, const T* __restrict out,
                    const T* __restrict lse, T* __restrict gq, T* __restrict gk, T* __restrict gv,
                    T* __restrict gpe, int64_t N, int64_t M, int64_t K, int64_t C) {
   const int64_t grain = std::max<int64_t>(1, 4096 / std::max<int64_t>(1, K * C));
-  // pass 1: rows -> grad_q, grad_pe
-  at::parallel_for(0, N, grain, [&](int64_t begin, int64_t end) {
-    std::vector<T> acc_buf(C);
-    T* __restrict acc = acc_buf.data();
-    for (int64_t n = begin; n < end; ++n) {
-      const T* __restrict qn = q + n * C;
-      const T* __restrict gn = go + n * C;
-      const T* __restrict on = SOFTMAX ? out + n * C : nullptr;
-      const T* __restrict ln = SOFTMAX ? lse + n * C : nullptr;
-      const int64_t* __restrict in = idx + n * K;
-      std::fill(acc, acc + C, T(0));
-      for (int64_t j = 0; j < K; ++j) {
-        const int64_t m = in[j];
-        T* __restrict gp = gpe + (n * K + j) * C;
-        if (!valid_index(m, M)) {
-          std::fill(gp, gp + C, T(0));
-          continue;
-        }
-        const T* __restrict km = k + m * C;
-        const T* __restrict vm = v + m * C;
-        const T* __restrict pj = pe + (n * K + j) * C;
-#pragma omp simd
-        for (int64_t c = 0; c < C; ++c) {
-          T dz, ga;
-          pair_grads<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),
-                                      SOFTMAX ? ln[c] : T(0), dz, ga);
-          acc[c] += dz;
-          gp[c] = PIV ? dz + ga : dz;
-        }
+  const int64_t P = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), (N + grain - 1) / grain));
+  const int64_t limit = max_scratch();
+  if (limit > 0 && (P - 1) * 2 * M * C * static_cast<int64_t>(sizeof(T)) <= limit) {
+    std::vector<T> extra(static_cast<size_t>((P - 1) * 2 * M * C), T(0));
+    at::parallel_for(0, P, 1, [&](int64_t b, int64_t e) {
+      std::vector<T> acc(C);
+      for (int64_t t = b; t < e; ++t) {
+        T* bk = t == 0 ? gk : extra.data() + (t - 1) * 2 * M * C;
+        T* bv = t == 0 ? gv : bk + M * C;
+        backward_rows<T, SOFTMAX, PIV, true>(go, q, k, v, pe, idx, out, lse, gq, gpe, bk, bv, t * N / P,
+                                             (t + 1) * N / P, M, K, C, acc.data());
       }
-      std::copy(acc, acc + C, gq + n * C);
+    });
+    if (P > 1) {
+      at::parallel_for(0, M, std::max<int64_t>(1, 16384 / std::max<int64_t>(1, C)), [&](int64_t b, int64_t e) {
+        for (int64_t t = 1; t < P; ++t) {
+          const T* __restrict bk = extra.data() + (t - 1) * 2 * M * C;
+          const T* __restrict bv = bk + M * C;
+          for (int64_t i = b * C; i < e * C; ++i) {
+            gk[i] += bk[i];
+            gv[i] += bv[i];
+          }
+        }
+      });
     }
+    return;
+  }
+  at::parallel_for(0, N, grain, [&](int64_t begin, int64_t end) {
+    std::vector<T> acc(C);
+    backward_rows<T, SOFTMAX, PIV, false>(go, q, k, v, pe, idx, out, lse, gq, gpe, nullptr, nullptr, begin, end, M, K,
+                                          C, acc.data());
   });
 
   // reverse-neighbour CSR: key m -> pairs p = n*K + j in increasing order

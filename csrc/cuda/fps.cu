@@ -96,26 +96,6 @@ __device__ __forceinline__ C warp_best(C c) {
   return c;
 }
 
-// float32: two single-instruction warp reductions (redux.sync, sm_80+) instead
-// of five shuffle rounds: the largest distance code, then the largest ~row
-// among the lanes that hold it (= the lowest row).
-template <>
-__device__ __forceinline__ Cand<float> warp_best(Cand<float> c) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  const unsigned int key = static_cast<unsigned int>(c.w >> 32), nrow = static_cast<unsigned int>(c.w);
-  const unsigned int mk = __reduce_max_sync(0xffffffffu, key);
-  const unsigned int mr = __reduce_max_sync(0xffffffffu, key == mk ? nrow : 0u);
-  return Cand<float>{(static_cast<unsigned long long>(mk) << 32) | mr};
-#else
-#pragma unroll
-  for (int m = 16; m > 0; m >>= 1) {
-    const Cand<float> o = c.xor_shfl(m);
-    if (o.beats(c)) c = o;
-  }
-  return c;
-#endif
-}
-
 // running-distance update (NaN -> -1, then min); the CPU does the same
 template <typename scalar_t>
 __device__ __forceinline__ scalar_t fold(scalar_t old, scalar_t d) {

@@ -7,7 +7,7 @@
 // template parameter: the smallest of 4, 8, 16, 32, 64, 128 that holds k;
 // fully unrolled insertion, so the lists never leave registers for K <= 64).
 // Ties keep the earlier (lower) row; empty slots are (+inf, -1): a ref at
-// distance +inf fills an empty slot, a NaN distance never enters (see Code).
+// distance +inf fills an empty slot, a NaN distance never enters.
 //
 // Distances: __fsub_rn/__fmul_rn/__fadd_rn in the CPU kernel's order, so the
 // two devices agree (bit for bit in practice; the tests allow 1e-5).
@@ -31,51 +31,29 @@ namespace {
 constexpr int kKnnThreads = 64;
 constexpr int kKnnTile = 256;  // ref rows per shared-memory tile
 
-// Top-K entries are kept as unsigned codes: for a squared distance d >= +0 the
-// IEEE bit pattern is monotone in d, +inf included; NaN and the empty slot
-// get the all-ones code, so a NaN never enters and +inf still fills an empty
-// slot.  One unsigned compare per slot.
+// Does distance d go before slot (sd, si)?  Empty slot = (+inf, -1).
 template <typename scalar_t>
-struct Code;
-template <>
-struct Code<float> {
-  using type = unsigned int;
-  static constexpr type empty = 0xffffffffu;
-  static __device__ __forceinline__ type of(float d) { return d != d ? empty : __float_as_uint(d); }
-  static __device__ __forceinline__ float value(type c) { return c == empty ? INFINITY : __uint_as_float(c); }
-};
-template <>
-struct Code<double> {
-  using type = unsigned long long;
-  static constexpr type empty = 0xffffffffffffffffull;
-  static __device__ __forceinline__ type of(double d) {
-    return d != d ? empty : static_cast<type>(__double_as_longlong(d));
-  }
-  static __device__ __forceinline__ double value(type c) {
-    return c == empty ? static_cast<double>(INFINITY) : __longlong_as_double(static_cast<long long>(c));
-  }
-};
+__device__ __forceinline__ bool goes_before(scalar_t d, scalar_t sd, int si) {
+  return d < sd || (si < 0 && d == sd);
+}
 
-// Branch-free sorted insertion (caller checked c < tc[K-1]).  Slot p takes
-// the new entry if it goes before slot p but not before slot p-1, the entry
-// of slot p-1 if it goes before both; equal codes keep the earlier row.
-template <typename code_t, int K>
-__device__ __forceinline__ void insert(code_t (&tc)[K], int (&ti)[K], code_t c, int j) {
-  bool before_prev = c < tc[0];
-  code_t prev_c = tc[0];
-  int prev_i = ti[0];
-  tc[0] = before_prev ? c : tc[0];
-  ti[0] = before_prev ? j : ti[0];
+template <typename scalar_t, int K>
+__device__ __forceinline__ void insert(scalar_t (&td)[K], int (&ti)[K], scalar_t d, int j) {
+  if (!goes_before(d, td[K - 1], ti[K - 1])) return;
+  // every slot decides from the old values of itself and its predecessor
 #pragma unroll
-  for (int p = 1; p < K; ++p) {
-    const bool before = c < tc[p];
-    const code_t cur_c = tc[p];
-    const int cur_i = ti[p];
-    tc[p] = before_prev ? prev_c : (before ? c : cur_c);
-    ti[p] = before_prev ? prev_i : (before ? j : cur_i);
-    before_prev = before;
-    prev_c = cur_c;
-    prev_i = cur_i;
+  for (int p = K - 1; p > 0; --p) {
+    if (goes_before(d, td[p - 1], ti[p - 1])) {
+      td[p] = td[p - 1];
+      ti[p] = ti[p - 1];
+    } else if (goes_before(d, td[p], ti[p])) {
+      td[p] = d;
+      ti[p] = j;
+    }
+  }
+  if (goes_before(d, td[0], ti[0])) {
+    td[0] = d;
+    ti[0] = j;
   }
 }
 
@@ -105,19 +83,18 @@ __global__ void __launch_bounds__(kKnnThreads) knn_kernel(const scalar_t* __rest
     atomicMin(&range[0], static_cast<int>(rs));
     atomicMax(&range[1], static_cast<int>(re));
   }
-  scalar_t qc[CD];
+  scalar_t qc[DIM > 0 ? DIM : 8];
   if (q < M) {
     if (DIM > 0) {
 #pragma unroll
       for (int a = 0; a < CD; ++a) qc[a] = query[q * dims + a];
     }
   }
-  using code_t = typename Code<scalar_t>::type;
-  code_t tc[K];
+  scalar_t td[K];
   int ti[K];
 #pragma unroll
   for (int p = 0; p < K; ++p) {
-    tc[p] = Code<scalar_t>::empty;
+    td[p] = inf_of<scalar_t>();
     ti[p] = -1;
   }
   __syncthreads();
@@ -132,21 +109,20 @@ __global__ void __launch_bounds__(kKnnThreads) knn_kernel(const scalar_t* __rest
       }
       __syncthreads();
       const int j0 = max(static_cast<int>(rs) - t0, 0), j1 = min(static_cast<int>(re) - t0, tn);
-#pragma unroll 4
       for (int j = j0; j < j1; ++j) {
         scalar_t p[CD];
 #pragma unroll
         for (int a = 0; a < CD; ++a) p[a] = tile[a][j];
-        const code_t c = Code<scalar_t>::of(sqdist_fixed<scalar_t, CD>(p, qc));
-        if (c < tc[K - 1]) insert(tc, ti, c, t0 + j);
+        const scalar_t d = sqdist_fixed<scalar_t, CD>(p, qc);
+        insert(td, ti, d, t0 + j);
       }
     }
   } else if (q < M) {
     // any D: straight from global memory (rare; no tiling)
     const scalar_t* qp = query + q * dims;
     for (int64_t j = rs; j < re; ++j) {
-      const code_t c = Code<scalar_t>::of(sqdist_ptr(ref + j * dims, qp, dims));
-      if (c < tc[K - 1]) insert(tc, ti, c, static_cast<int>(j));
+      const scalar_t d = sqdist_ptr(ref + j * dims, qp, dims);
+      insert(td, ti, d, static_cast<int>(j));
     }
   }
   if (q < M) {
@@ -154,7 +130,7 @@ __global__ void __launch_bounds__(kKnnThreads) knn_kernel(const scalar_t* __rest
     for (int p = 0; p < K; ++p) {
       if (p < k) {
         idx_out[q * k + p] = ti[p];
-        dist_out[q * k + p] = Code<scalar_t>::value(tc[p]);
+        dist_out[q * k + p] = td[p];
       }
     }
   }

@@ -25,7 +25,7 @@ __device__ __forceinline__ scalar_t inf_of() {
 
 // d = sum_a (p[a] - c[a])^2, column by column.
 template <typename scalar_t, int DIM>
-__device__ __forceinline__ scalar_t sqdist_fixed(const scalar_t (&p)[DIM], const scalar_t (&c)[DIM]) {
+__device__ __forceinline__ scalar_t sqdist_fixed(const scalar_t (&p)[DIM], const scalar_t* c) {
   scalar_t dx = sub_rn(p[0], c[0]);
   scalar_t d = mul_rn(dx, dx);
 #pragma unroll

@@ -109,10 +109,10 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     _add_model_args(p, d)
 
 
-def _add_eval_args(p: argparse.ArgumentParser, out_required: bool = False) -> None:
+def _add_eval_args(p: argparse.ArgumentParser, out_required: bool = False, default_split: str = "test") -> None:
     p.add_argument("--data", required=True, help="RadarScenes root (the folder holding data/sequences.json)")
     p.add_argument("--checkpoint", required=True, help="checkpoint written by grt train (best.pt or last.pt)")
-    p.add_argument("--split", default="test" if not out_required else "val",
+    p.add_argument("--split", default=default_split,
                    help="split to run on: train, val, test or all (default: %(default)s)")
     p.add_argument("--out", required=out_required, default=None,
                    help="output folder" + ("" if out_required else " (default: <checkpoint dir>/eval_<split>)"))
@@ -143,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("predict", help="viewer prediction JSON and BEV plots of a checkpoint",
                        description="Per-detection predictions in the RadarScenes viewer format, plus "
                                    "bird's-eye-view PNGs (ground truth beside prediction).")
-    _add_eval_args(p, out_required=True)
+    _add_eval_args(p, out_required=True, default_split="val")
     p.add_argument("--num-plots", type=int, default=6, help="number of BEV PNGs to draw (default: %(default)s)")
 
     p = sub.add_parser("demo", help="synthetic data -> train -> eval -> plots, in minutes on a CPU",
@@ -158,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model widths, smaller than the paper's for speed (default: %(default)s)")
     p.add_argument("--num-neighbors", type=int, default=8,
                    help="kNN size of the transformer layers, half the paper's 16 for speed (default: %(default)s)")
-    p.add_argument("--limit-train", type=int, default=600, help="use only N training clouds, evenly spread (default: %(default)s)")
+    p.add_argument("--limit-train", type=int, default=800, help="use only N training clouds, evenly spread (default: %(default)s)")
     p.add_argument("--limit-val", type=int, default=160, help="validate on only N clouds, evenly spread (default: %(default)s)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="(default: %(default)s)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: %(default)s)")
@@ -346,11 +346,15 @@ def cmd_demo(args) -> int:
     print(f"[demo] time: data {t_data:.0f} s, training {t_train:.0f} s, total {total:.0f} s "
           f"(torch threads: {torch.get_num_threads()})")
     print(f"[demo] outputs in {out}/:")
-    print(f"  run/best.pt, run/last.pt   checkpoints     run/log.jsonl   per-epoch log")
-    print(f"  metrics.json               metrics         {cm_png.name:<15} confusion matrix")
-    print(f"  {pred_json.name:<26} viewer predictions")
-    for p in pngs:
-        print(f"  {p.relative_to(out)}")
+    listing = [("run/best.pt, run/last.pt", "checkpoints (best by val mIoU, last)"),
+               ("run/log.jsonl", "per-epoch loss, lr, throughput, val metrics"),
+               ("metrics.json", "validation metrics of best.pt"),
+               (cm_png.name, "confusion matrix"),
+               (pred_json.name, "per-detection predictions, RadarScenes viewer format")]
+    listing += [(str(p.relative_to(out)), "ground truth | prediction") for p in pngs]
+    width = max(len(a) for a, _ in listing)
+    for a, b in listing:
+        print(f"  {a:<{width}}  {b}")
     print(f"next: grt eval --data {data_root} --checkpoint {out / 'run' / 'best.pt'} --split val")
     return 0
 

@@ -50,20 +50,24 @@ What is simulated, per sequence (deterministic per ``seed``):
 Choices for learnability (stated, within plausible statistics): sequences are
 short (20-30 s, drawn per sequence) and traffic is kept near the ego car (a
 followed vehicle in 70 % of the sequences, oncoming traffic every ~5-6 s per
-lane, sidewalk pedestrians around the ego car's path), so moving detections
-are ~4-5 % of all (RadarScenes: 3-4 %).  Scenarios rotate through urban (1 or
+lane, sidewalk pedestrians around the ego car's path), so that moving objects
+are common near it while moving detections stay at ~4 % of all (RadarScenes:
+3-4 %).  Scenarios rotate through urban (1 or
 2 lanes, facades, parked cars), junction (the ego car stands 35-60 % of the
 time; crossing pedestrians and cross traffic) and arterial (guard rails,
 faster traffic).
 
-Measured on the default set (``generate(out, 12, seed=0)``: 12 sequences, 2.86 M
-detections, 3905 clouds, 328 MB; 42 s with 2 processes on 2 cores shared with
-other jobs, load average ~6): static 95.6 %; moving mix car 43.6 %, pedestrian
-group 18.7 %, large vehicle 22.5 %, pedestrian 8.7 %, two-wheeler 6.5 %;
-detections per scan 94 +- 35 standing, 194 +- 87 driving; 722 +- 179 points
-per cloud; static mean ``|v|`` 0.144 m/s; car RCS -3 / +5 / +12 dBsm at 1-3 /
-8-12 / 35-45 m, pedestrians -5 at 8-12 m.  Vehicles stopped in a queue keep
-their class (a Doppler threshold does not give the labels).  A per-point MLP
+Measured on the default set (``generate(out, 12, seed=0)``: 12 sequences, 2.83 M
+detections, 3899 clouds (2556 train, 694 val, 638 test after the 11 with NaN),
+325 MB; 41 s with 2 processes on 2 cores shared with other jobs, load average
+~6): static 96.0 %; moving mix car 47.3 %, pedestrian group 20.8 %, large
+vehicle 19.0 %, pedestrian 8.2 %, two-wheeler 4.7 % (a dozen short sequences
+hold few objects, so the mix varies by a few points per seed); detections per
+scan 93 +- 35 standing, 192 +- 86 driving; 715 +- 183 points per cloud;
+static mean ``|v|`` 0.145 m/s; car RCS -3 / +5 / +12 dBsm at 1-3 / 8-12 /
+35-45 m, pedestrians -5 / +1.5 at 8-12 / 35-45 m.
+Vehicles stopped in a queue keep their class (a Doppler threshold does not
+give the labels).  A per-point MLP
 on ``(x, y, v, rcs)`` alone reaches 38 % mIoU on the validation/test
 sequences (majority class: 16 %), so the data is learnable but not
 trivially: the context of neighbouring points matters.
@@ -108,10 +112,11 @@ _SCENARIOS = ("urban", "junction", "arterial", "urban", "junction")
 CAR, LARGE, TRUCK, BUS, TRAIN, BICYCLE, MOTO, PED, GROUP, ANIMAL, OTHER, STATIC = range(12)
 _SOLID_LABELS = (CAR, LARGE, TRUCK, BUS, TRAIN)  # moving objects that hide what is behind them
 
-# detections per object per scan: n(r) = a * max(r, 1) ** -b  (RADARSCENES.md)
+# detections per object per scan: n(r) = a * max(r, 1) ** -b  (RADARSCENES.md); for a pedestrian group
+# it is per member, decaying faster: far away the sensor no longer resolves the members
 _COUNT_CURVE = {CAR: (20.0, 0.62), LARGE: (26.0, 0.65), TRUCK: (26.0, 0.65), BUS: (26.0, 0.65),
                 TRAIN: (26.0, 0.65), BICYCLE: (4.0, 0.3), MOTO: (4.5, 0.33), PED: (3.5, 0.27),
-                GROUP: (2.3, 0.18), ANIMAL: (1.5, 0.09), OTHER: (2.0, 0.15)}
+                GROUP: (2.3, 0.36), ANIMAL: (1.5, 0.09), OTHER: (2.0, 0.15)}
 # measured RCS: a + b*log10(max(r, 1)) + N(0, sigma)   (cars -7 at 1 m, +12 at 40 m; peds -16 / -5)
 _RCS_CURVE = {CAR: (-7.0, 11.9, 6.0), LARGE: (-2.0, 12.0, 7.0), TRUCK: (-2.0, 12.0, 7.0),
               BUS: (-2.0, 12.0, 7.0), TRAIN: (0.0, 12.0, 7.0), BICYCLE: (-13.0, 10.0, 5.0),
@@ -479,7 +484,7 @@ class _Sequence:
             road_obj(BICYCLE, 1.9, 0.7, s_pass - direction * v * t_pass, -direction * bike_d, direction * v)
         # 5. pedestrians and groups on the sidewalks around the ego car's path
         span = (self.s_ego[0] - 60, s_end + 80)
-        dens = 0.014 if self.urban else 0.0035
+        dens = 0.018 if self.urban else 0.0045
         walk_lo, walk_hi = self.sidewalk
         for side in (-1, 1):
             for _ in range(rng.poisson(dens * (span[1] - span[0]))):
@@ -487,12 +492,12 @@ class _Sequence:
                 v = rng.uniform(0.8, 1.7) * rng.choice([-1, 1])
                 d = side * rng.uniform(walk_lo + 1.0, walk_hi - 0.3)
                 r = rng.random()
-                if r < 0.6:
+                if r < 0.4:
                     road_obj(PED, 0.5, 0.5, s0, d, v)
                     if rng.random() < 0.04:  # a dog on a leash
                         road_obj(ANIMAL, 0.7, 0.3, s0 + 0.8, d + 0.3 * side, v)
                 elif r < 0.97:
-                    m = rng.integers(2, 6)
+                    m = rng.integers(2, 7)
                     track = _uuids(rng, 1)[0]
                     for k in range(m):
                         road_obj(GROUP, 0.5, 0.5, s0 + rng.uniform(-1.2, 1.2), d + rng.uniform(-0.6, 0.6) * side,
@@ -509,7 +514,7 @@ class _Sequence:
             pc, hc = road.frame(cross_w)
             nc = np.array([-np.sin(hc), np.cos(hc)])
             tc = np.array([np.cos(hc), np.sin(hc)])
-            for _ in range(rng.poisson(0.12 * (a1 - a0))):
+            for _ in range(rng.poisson(0.12 * (a1 - a0)) if a1 - a0 > 4 else 0):
                 t0 = rng.uniform(a0, a1 - 3)
                 v = rng.uniform(1.0, 1.6)
                 dirn = rng.choice([-1, 1])
@@ -521,7 +526,7 @@ class _Sequence:
                     off = tc * rng.uniform(-1, 1) + nc * rng.uniform(-0.6, 0.6) if m > 1 else 0
                     objs.append(dict(label=lab, L=0.5, W=0.5, kind="line", p0=start + off, vel=dirn * nc * v,
                                      t0=t0, t1=t0 + 2 * (walk_lo + 1) / v, track=track))
-            for _ in range(rng.poisson(0.35 * (a1 - a0))):
+            for _ in range(rng.poisson(0.35 * (a1 - a0)) if a1 - a0 > 2 else 0):
                 lab = CAR if rng.random() < 0.75 else big_label()
                 L, Wd = car_dims(lab)
                 v = rng.uniform(6, 13)

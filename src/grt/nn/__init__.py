@@ -14,9 +14,12 @@ Every module works on packed clouds ``(points (N, D), features (N, C), offset (B
 Choices where the paper leaves room (DESIGN.md §3 is followed otherwise):
 
 * A fully connected layer directly before a LayerNorm has no bias (the norm's
-  shift replaces it).  After ADS/AUS this also makes the block independent of
-  the overall scale of the cloud-normalised sums (the weights of a cloud sum
-  to 1 over the whole cloud, so ``sum_j a_j x_j`` shrinks with cloud size).
+  shift replaces it).  In ADS/AUS this makes the output invariant to a
+  per-cloud factor of the cloud-normalised attention weights, so they are
+  scaled to average 1 over the cloud instead of summing to 1 (the paper's
+  softmax times the number of entries): the same output up to LayerNorm's
+  ``eps``, but ``sum_j a_j x_j`` stays O(1) instead of shrinking like
+  ``k / n`` with the cloud size ``n``.
 * The ablation substitutes use the same FC-LayerNorm-GELU blocks as the rest
   of the network instead of Point Transformer's BatchNorm-ReLU: max pooling
   runs over ``GELU(LN(FC([p_j - p_i, x_j])))`` of the kNN, interpolation uses

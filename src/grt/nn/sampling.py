@@ -33,11 +33,20 @@ class AttentiveDownsampling(nn.Module):
 
     ``mode="attentive"`` (the paper's ADS):
         ``s_j = W_f [x_j, p_j]`` per input point (``W_f: (C + D) -> C``);
-        ``a_j = softmax`` of ``s_j`` over all points of ``j``'s cloud, per channel;
+        ``a_j = n_b * softmax`` of ``s_j`` over all ``n_b`` points of ``j``'s cloud, per channel
+        (see the note below on the factor ``n_b``);
         ``y_i = sum_{j in kNN(i)} a_j * x_j`` for every FPS centre ``i``;
         output ``GELU(LN(FC(y_i)))`` with ``FC: C -> out_dim``.
     ``mode="maxpool"`` (Point Transformer's TransitionDown, the ablation):
         ``y_i = max_{j in kNN(i)} GELU(LN(FC([p_j - p_i, x_j])))``.
+
+    Note on ``n_b``: the paper normalises the weights over the whole cloud
+    (a softmax, summing to 1).  The following bias-free FC + LayerNorm is
+    invariant to a per-cloud positive factor, so weights that *average* 1
+    (softmax times the cloud's point count) give the same output up to
+    LayerNorm's ``eps``, but keep ``y`` O(1) whatever the cloud size (with a
+    plain softmax ``y`` shrinks like ``k / n_b`` and falls below ``eps`` for
+    large clouds).
 
     Args:
         in_dim: input channels ``C``.
@@ -92,7 +101,7 @@ class AttentiveDownsampling(nn.Module):
         if self.mode == "attentive":
             # attention weights from [x_j, p_j], one FC layer, normalised over the whole cloud
             scores = self.score(torch.cat([features, points.to(features.dtype)], dim=-1))
-            weights = segment_softmax(scores, cloud_ids(offset, points.shape[0]), offset.shape[0])
+            weights = segment_softmax(scores, cloud_ids(offset, points.shape[0]), offset.shape[0], mean_one=True)
             weighted = (weights * features).to(features.dtype)
             # y_i = sum over the centre's kNN of a_j * x_j
             y = gather_rows(weighted, idx).masked_fill(~valid, 0.0).sum(dim=1)
@@ -112,7 +121,10 @@ class AttentiveUpsampling(nn.Module):
     (``s`` and ``f``).  ``mode="attentive"`` (the paper's AUS): for every fine
     point ``i`` and each of its ``k`` nearest coarse points ``j``,
     ``s_ij = W [f_j, p_i - p_j]``; ``a_ij`` = softmax of ``s_ij`` over all
-    pairs of the cloud, per channel; output
+    pairs of the cloud, per channel, times the number of (valid) pairs of the
+    cloud (weights average 1; as for :class:`AttentiveDownsampling` the factor
+    only keeps the sum O(1): the bias-free FC + LayerNorm after it removes any
+    per-cloud factor up to LayerNorm's ``eps``); output
     ``s_i + GELU(LN(FC(sum_j a_ij * f_j)))``.
     ``mode="interpolate"`` (Point Transformer's TransitionUp, the ablation):
     output ``s_i + sum_j w_ij f_j`` over the 3 nearest coarse points with
@@ -178,7 +190,7 @@ class AttentiveUpsampling(nn.Module):
             rel = relative_positions(fine_points, coarse_points, idx).to(f.dtype)
             scores = gather_rows(self.score_feat(f), idx) + self.score_pos(rel)
             weights = segment_softmax(scores, cloud_ids(fine_offset, fine_points.shape[0]),
-                                      fine_offset.shape[0], mask=valid)
+                                      fine_offset.shape[0], mask=valid, mean_one=True)
             # y_i = sum_j a_ij * f_j, then FC - Norm - GELU, added to the skip features
             y = (weights * f_j).sum(dim=1).to(f.dtype)
             return skip + self.out_proj(y)

@@ -42,6 +42,7 @@ def segment_softmax(
     ids: torch.Tensor,
     num_segments: int,
     mask: torch.Tensor | None = None,
+    mean_one: bool = False,
 ) -> torch.Tensor:
     """Softmax over all entries of the same segment (cloud), per channel.
 
@@ -54,11 +55,14 @@ def segment_softmax(
         num_segments: ``B``.
         mask: optional ``(N, K)`` bool for 3-D ``scores``: ``False`` entries
             (padding neighbours) take no part and get weight 0.
+        mean_one: scale each segment's weights by its number of (unmasked)
+            entries, so they average 1 instead of summing to 1.
 
     Returns:
         Weights of the shape of ``scores``, float32 (or float64 for float64
-        input): they sum to 1 over each non-empty segment and channel.  A
-        segment whose entries are all masked gets all-zero weights.
+        input): they sum to 1 (``mean_one``: to the entry count) over each
+        non-empty segment and channel.  A segment whose entries are all
+        masked gets all-zero weights.
     """
     if scores.dim() not in (2, 3):
         raise ValueError(f"segment_softmax: scores must be (N, C) or (N, K, C), got shape {tuple(scores.shape)}")
@@ -91,6 +95,13 @@ def segment_softmax(
     e = torch.exp(x - shift)
     row_sum = e.sum(dim=1) if x.dim() == 3 else e
     seg_sum = segment_sum(row_sum, ids, num_segments)
+    if mean_one:
+        # divide by the segment mean instead of the sum
+        if x.dim() == 3:
+            entries = mask.sum(dim=1).to(x.dtype) if mask is not None else x.new_full((x.shape[0],), x.shape[1])
+        else:
+            entries = x.new_ones(x.shape[0])
+        seg_sum = seg_sum / segment_sum(entries, ids, num_segments).clamp_min(1.0).unsqueeze(-1)
     denom = seg_sum.clamp_min(torch.finfo(x.dtype).tiny).index_select(0, ids)
     if x.dim() == 3:
         denom = denom.unsqueeze(1)

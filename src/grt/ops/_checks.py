@@ -35,6 +35,8 @@ __all__ = [
     "check_same_batch",
     "check_int",
     "check_same_device",
+    "check_offset_values",
+    "offset_values",
     "values_checkable",
     "set_check_device_values",
     "is_tracing",
@@ -53,28 +55,26 @@ def set_check_device_values(enabled: bool) -> bool:
     return previous
 
 
+try:  # private torch APIs, resolved once (these helpers run on every op call)
+    from torch._guards import detect_fake_mode as _detect_fake_mode
+    from torch._subclasses.fake_tensor import FakeTensor as _FakeTensor
+except Exception:  # pragma: no cover - moved in some torch version
+    _detect_fake_mode = None
+    _FakeTensor = ()
+
+
 def is_tracing() -> bool:
     """True while ``torch.compile`` / ``torch.export`` / a fake-tensor mode is tracing."""
+    if torch.compiler.is_compiling():
+        return True
     try:
-        if torch.compiler.is_compiling():
-            return True
-    except AttributeError:  # pragma: no cover - old torch
-        pass
-    try:
-        from torch._guards import detect_fake_mode
-
-        return detect_fake_mode() is not None
-    except Exception:  # pragma: no cover - private API moved
+        return _detect_fake_mode is not None and _detect_fake_mode() is not None
+    except Exception:  # pragma: no cover
         return False
 
 
 def _is_fake(t: torch.Tensor) -> bool:
-    try:
-        from torch._subclasses.fake_tensor import FakeTensor
-
-        return isinstance(t, FakeTensor) or t.device.type == "meta"
-    except Exception:  # pragma: no cover
-        return t.device.type == "meta"
+    return t.device.type == "meta" or isinstance(t, _FakeTensor)
 
 
 def values_checkable(t: torch.Tensor, check_values: Optional[bool] = None) -> bool:
@@ -84,7 +84,7 @@ def values_checkable(t: torch.Tensor, check_values: Optional[bool] = None) -> bo
     :func:`set_check_device_values` / ``GRT_CHECK_DEVICE_VALUES=1`` asks for it;
     never while tracing.  ``True`` forces, ``False`` forbids it.
     """
-    if check_values is False or _is_fake(t) or is_tracing():
+    if check_values is False or _is_fake(t) or torch.compiler.is_compiling():
         return False
     if check_values:
         return True
@@ -192,21 +192,31 @@ def check_offset(
             raise ValueError(f"{name} is empty (no clouds) but the data has {n} rows")
         return offset
     if values_checkable(offset, check_values):
-        host = offset.detach().to("cpu", torch.int64)
-        first = int(host[0])
-        if first < 0:
-            raise ValueError(f"{name} must be non-negative; {name}[0] = {first}")
-        if b > 1:
-            steps = host[1:] - host[:-1]
-            if bool((steps < 0).any()):
-                bad = int(torch.nonzero(steps < 0)[0, 0]) + 1
-                raise ValueError(
-                    f"{name} must be non-decreasing (cumulative end index per cloud); "
-                    f"{name}[{bad}] = {int(host[bad])} < {name}[{bad - 1}] = {int(host[bad - 1])}"
-                )
-        if n is not None and isinstance(n, int) and int(host[-1]) != n:
-            raise ValueError(f"{name}[-1] must equal the number of rows ({n}), got {int(host[-1])}")
+        check_offset_values(name, offset, n)
     return offset
+
+
+def offset_values(offset: torch.Tensor) -> list:
+    """The offsets as a Python list of ints (one device-to-host copy for CUDA tensors)."""
+    return offset.detach().tolist()
+
+
+def check_offset_values(name: str, offset, n: Optional[int] = None) -> list:
+    """Value checks of :func:`check_offset` on a host copy; returns the values as a list."""
+    vals = offset_values(offset) if isinstance(offset, torch.Tensor) else list(offset)
+    if not vals:
+        return vals
+    if vals[0] < 0:
+        raise ValueError(f"{name} must be non-negative; {name}[0] = {vals[0]}")
+    for i in range(1, len(vals)):
+        if vals[i] < vals[i - 1]:
+            raise ValueError(
+                f"{name} must be non-decreasing (cumulative end index per cloud); "
+                f"{name}[{i}] = {vals[i]} < {name}[{i - 1}] = {vals[i - 1]}"
+            )
+    if n is not None and isinstance(n, int) and vals[-1] != n:
+        raise ValueError(f"{name}[-1] must equal the number of rows ({n}), got {vals[-1]}")
+    return vals
 
 
 def check_same_batch(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor) -> None:

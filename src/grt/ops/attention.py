@@ -202,7 +202,8 @@ def gaussian_vector_attention(
     ``(N, K, C)`` tensors). With ``torch.use_deterministic_algorithms(True)``
     the CUDA backward gathers ``grad_k``/``grad_v`` through a reverse-neighbour
     CSR instead of atomics, giving bit-identical results run to run; the CPU
-    backward always does (it is deterministic for any thread count).
+    backward never uses atomics and is always bit-identical run to run (for
+    a fixed ``torch.get_num_threads()``).
 
     Non-contiguous inputs (e.g. slices of one ``Linear`` output) are copied
     to contiguous tensors first.  Dtypes: CPU float32/float64; CUDA float32,
@@ -227,7 +228,36 @@ def gaussian_vector_attention(
         )
     if values_checkable(idx, check_idx):
         _check_idx_range(idx, k.shape[0])
-    out, _ = torch.ops.grt.gaussian_vector_attention(
-        q.contiguous(), k.contiguous(), v.contiguous(), pe.contiguous(), idx.contiguous(), mode, pe_in_value
-    )
-    return out
+    args = (q.contiguous(), k.contiguous(), v.contiguous(), pe.contiguous(), idx.contiguous(), mode, pe_in_value)
+    if not torch.compiler.is_compiling() and torch.is_grad_enabled() and (
+        q.requires_grad or k.requires_grad or v.requires_grad or pe.requires_grad
+    ):
+        # eager autograd: a plain autograd.Function over the same two ops has
+        # less Python overhead per call than the custom-op autograd wrapper
+        # (which torch.compile uses, through register_autograd above).
+        return _EagerFunction.apply(*args)
+    return _FWD(*args)[0]
+
+
+_FWD = torch.ops.grt.gaussian_vector_attention.default
+_BWD = torch.ops.grt.gaussian_vector_attention_backward.default
+
+
+class _EagerFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, q, k, v, pe, idx, mode, pe_in_value):
+        out, lse = _FWD(q, k, v, pe, idx, mode, pe_in_value)
+        ctx.mode = mode
+        ctx.pe_in_value = pe_in_value
+        ctx.save_for_backward(q, k, v, pe, idx, out if mode == "softmax" else lse, lse)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        q, k, v, pe, idx, out, lse = ctx.saved_tensors
+        gq, gk, gv, gpe = _BWD(
+            grad_out.contiguous(), q, k, v, pe, idx, out, lse, ctx.mode, ctx.pe_in_value,
+            torch.are_deterministic_algorithms_enabled(),
+        )
+        return gq, gk, gv, gpe, None, None, None

@@ -27,7 +27,7 @@ from typing import Optional
 import torch
 
 from . import _ref_sampling as _ref
-from ._checks import check_int, check_offset, check_tensor, values_checkable
+from ._checks import check_int, check_offset, check_offset_values, check_tensor, offset_values, values_checkable
 from ._state import reference_enabled
 
 __all__ = ["fps", "sample_offsets"]
@@ -81,18 +81,17 @@ def fps(
         num_samples = int(new_offset[-1]) if new_offset.shape[0] > 0 else 0
     check_int("num_samples", num_samples, minimum=0)
     if values_checkable(new_offset):
-        check_offset("new_offset", new_offset, num_samples, check_values=True)
+        new_vals = check_offset_values("new_offset", new_offset, num_samples)
         if values_checkable(offset):
-            zero = offset.new_zeros(1)
-            counts = torch.diff(offset.detach().cpu(), prepend=zero.cpu())
-            new_counts = torch.diff(new_offset.detach().cpu(), prepend=zero.cpu())
-            bad = torch.nonzero(new_counts > counts)
-            if bad.numel():
-                b = int(bad[0, 0])
-                raise ValueError(
-                    f"new_offset asks for more samples than points: cloud {b} has {int(counts[b])} points "
-                    f"but {int(new_counts[b])} samples requested"
-                )
+            vals = offset_values(offset)
+            for b in range(len(vals)):
+                n_b = vals[b] - (vals[b - 1] if b else 0)
+                m_b = new_vals[b] - (new_vals[b - 1] if b else 0)
+                if m_b > n_b:
+                    raise ValueError(
+                        f"new_offset asks for more samples than points: cloud {b} has {n_b} points "
+                        f"but {m_b} samples requested"
+                    )
     if reference_enabled():
         return _ref.fps(points, offset, new_offset, num_samples)
     return torch.ops.grt.fps(points, offset, new_offset, num_samples)
