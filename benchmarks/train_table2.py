@@ -95,7 +95,7 @@ def time_train_steps(model_cfg, batches, device, amp_dtype, lr, warmup=5, reps=2
         p, f, o, y = batches[i % len(batches)]
         _sync(device)
         t = time.perf_counter()
-        with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+        with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
             logits = model(p, f, o)
         loss, _ = crit(logits, y)
         opt.zero_grad(set_to_none=True)
@@ -112,7 +112,7 @@ def time_train_steps(model_cfg, batches, device, amp_dtype, lr, warmup=5, reps=2
 def time_inference(model, batches, device, amp_dtype, passes=3):
     model.eval()
     for p, f, o, _ in batches[:3]:  # warm-up
-        with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+        with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
             model(p, f, o)
     clouds = sum(int(o.numel()) for _, _, o, _ in batches)
     rates = []
@@ -120,7 +120,7 @@ def time_inference(model, batches, device, amp_dtype, passes=3):
         _sync(device)
         t = time.perf_counter()
         for p, f, o, _ in batches:
-            with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+            with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
                 model(p, f, o)
         _sync(device)
         rates.append(clouds / (time.perf_counter() - t))

@@ -158,6 +158,19 @@ def test_opcheck(mode):
     )
 
 
+@pytest.mark.parametrize("mode", MODES)
+def test_custom_op_autograd_matches_eager_function(mode):
+    # eager calls go through a plain autograd.Function, torch.compile through
+    # register_autograd on the op itself: both must give the same grads
+    inp = make_inputs(20, 15, 6, 5, p_missing=0.3, seed=6)
+    g = torch.randn(20, 5, dtype=torch.float64)
+    out_w, grads_w = grads_of(lambda *a: gva(*a, mode=mode), inp, g)
+    out_o, grads_o = grads_of(lambda *a: torch.ops.grt.gaussian_vector_attention(*a, mode, True)[0], inp, g)
+    assert torch.equal(out_w, out_o)
+    for a, b in zip(grads_w, grads_o):
+        assert torch.equal(a, b)
+
+
 def _compiled_step_matches_eager(inputs, backend, rtol=None, atol=None):
     """torch.compile(fullgraph=True) of forward + loss; backward through the compiled graph."""
 

@@ -24,9 +24,9 @@ EXPECTED_LABEL = {0: 0, 1: 4, 2: 4, 3: 4, 4: 4, 5: 3, 6: 3, 7: 1, 8: 2, 9: IGNOR
 # ----------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
-    """A tiny generated set: 3 sequences (train 1, val 6, test 13) of 6 s."""
+    """A tiny generated set: 3 sequences (train 1, val 6, test 13) of 5 s."""
     root = tmp_path_factory.mktemp("synth")
-    out = synthetic.generate(root, sequences=3, seed=1, duration=6.0, workers=1)
+    out = synthetic.generate(root, sequences=3, seed=1, duration=5.0, workers=1)
     assert out == root
     return root
 

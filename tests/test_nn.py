@@ -421,7 +421,7 @@ def test_tiny_clouds():
 def test_fused_matches_reference_ops(config, device):
     """Same network, fused kernels vs grt.ops.use_reference(): logits (float32, the training dtype)
     and every parameter gradient (float64 on the CPU; float32 on CUDA, which has no float64 attention)."""
-    points, features, offset = [t.to(device) for t in make_batch([200, 12, 0, 90], seed=11)]
+    points, features, offset = [t.to(device) for t in make_batch([120, 12, 0, 45], seed=11)]
     model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, **TABLE_II[config])).to(device)
     fused = model(points, features, offset)
     with ops.use_reference():

@@ -459,6 +459,10 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     assert m["num_points"] == n_labelled  # every labelled point of the split, once
     assert (tmp_path / "ev" / "confusion_matrix.png").stat().st_size > 1000
 
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
+    rc, out, err = _main(capsys, "eval", "--data", str(tiny_data), "--checkpoint", str(tmp_path / "garbage.pt"))
+    assert rc == 2 and "corrupt" in err and len(err.strip().splitlines()) == 1
+
     rc, out, err = _main(capsys, "predict", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"),
                          "--split", "val", "--out", str(tmp_path / "pr"), "--workers", "0", "--num-plots", "2",
                          "--limit", "6")

@@ -1,11 +1,12 @@
 // k nearest neighbours within each cloud, CPU kernel (grt::knn).
 //
 // at::parallel_for over query rows.  For each query the squared distances to
-// every ref row of its cloud are computed into a scratch buffer (a loop the
-// compiler vectorises), then scanned against the current k-th distance and
-// inserted into a sorted top-k list (insertion sort; ties keep the earlier,
-// i.e. lower, ref index).  Empty slots are (+inf, -1): a ref at distance
-// +inf still fills an empty slot, a NaN distance never enters.
+// every ref row of its cloud are computed into a scratch buffer (vectorised,
+// ref in structure-of-arrays layout), then scanned against the current k-th
+// distance and inserted into a sorted top-k list (insertion sort on unsigned
+// distance codes; ties keep the earlier, i.e. lower, ref index).  Empty slots
+// are (+inf, -1): a ref at distance +inf still fills an empty slot, a NaN
+// distance never enters.
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
@@ -31,6 +32,78 @@ struct Vec<double> {
   typedef double type __attribute__((vector_size(16)));
   static constexpr int L = 2;
 };
+
+// Top-k entries as unsigned codes: the IEEE bits of a squared distance
+// d >= +0 are monotone in d (+inf included); NaN and the empty slot get the
+// all-ones code, so a NaN never enters and +inf still fills an empty slot.
+template <typename T>
+struct Code;
+template <>
+struct Code<float> {
+  using type = uint32_t;
+  static constexpr type empty = 0xffffffffu;
+};
+template <>
+struct Code<double> {
+  using type = uint64_t;
+  static constexpr type empty = 0xffffffffffffffffull;
+};
+
+template <typename scalar_t>
+inline typename Code<scalar_t>::type code_of(scalar_t d) {
+  typename Code<scalar_t>::type c;
+  std::memcpy(&c, &d, sizeof(c));
+  return d != d ? Code<scalar_t>::empty : c;
+}
+
+template <typename scalar_t>
+inline scalar_t value_of(typename Code<scalar_t>::type c) {
+  if (c == Code<scalar_t>::empty) return std::numeric_limits<scalar_t>::infinity();
+  scalar_t d;
+  std::memcpy(&d, &c, sizeof(d));
+  return d;
+}
+
+// k smallest of buf[0, n) as sorted (code, rs + j) lists; ties keep the lower j.
+// Once k entries are in, blocks of 2 vectors whose distances all fail the
+// current k-th distance are skipped with one vector compare.
+template <typename scalar_t>
+void select_k(const scalar_t* buf, int64_t n, int64_t k, int64_t rs, typename Code<scalar_t>::type* tc, int64_t* ti) {
+  using code_t = typename Code<scalar_t>::type;
+  using V = typename Vec<scalar_t>::type;
+  constexpr int L = Vec<scalar_t>::L;
+  code_t thr = Code<scalar_t>::empty;
+  auto one = [&](int64_t j) {
+    const code_t c = code_of(buf[j]);
+    if (c < thr) {
+      int64_t p = k - 1;
+      while (p > 0 && c < tc[p - 1]) {
+        tc[p] = tc[p - 1];
+        ti[p] = ti[p - 1];
+        --p;
+      }
+      tc[p] = c;
+      ti[p] = rs + j;
+      thr = tc[k - 1];
+    }
+  };
+  int64_t j = 0;
+  for (; j < n && j < k; ++j) one(j);
+  for (; j + 2 * L <= n; j += 2 * L) {
+    if (thr != Code<scalar_t>::empty) {
+      const V tv = V{} + value_of<scalar_t>(thr);
+      V a, b;
+      std::memcpy(&a, buf + j, sizeof(V));
+      std::memcpy(&b, buf + j + L, sizeof(V));
+      const auto m = (a < tv) | (b < tv);
+      bool any = false;
+      for (int l = 0; l < L; ++l) any |= m[l] != 0;
+      if (!any) continue;  // NaN compares false: skipped too, as it must be
+    }
+    for (int l = 0; l < 2 * L; ++l) one(j + l);
+  }
+  for (; j < n; ++j) one(j);
+}
 
 // d[j] = |ref_j - q|^2 for the n refs of one cloud, ref in structure-of-arrays
 // layout (column a at soa + a * ld), summed column by column.
@@ -73,7 +146,6 @@ void knn_impl(const at::Tensor& query, const at::Tensor& qoff_t, const at::Tenso
   int64_t* idx = idx_t.data_ptr<int64_t>();
   scalar_t* dist = dist_t.data_ptr<scalar_t>();
   const int64_t M = query.size(0), N = ref.size(0), D = query.size(1), B = qoff_t.numel();
-  const scalar_t inf = std::numeric_limits<scalar_t>::infinity();
   // ref in structure-of-arrays layout, so the distance loop vectorises
   std::vector<scalar_t> soa(static_cast<size_t>(N * D));
   at::parallel_for(0, N, 4096, [&](int64_t r0, int64_t r1) {
@@ -82,10 +154,10 @@ void knn_impl(const at::Tensor& query, const at::Tensor& qoff_t, const at::Tenso
   });
   at::parallel_for(0, M, 16, [&](int64_t q0, int64_t q1) {
     std::vector<scalar_t> buf;
-    scalar_t td[kKnnMaxK];
+    typename Code<scalar_t>::type tc[kKnnMaxK];
     int64_t ti[kKnnMaxK];
     for (int64_t q = q0; q < q1; ++q) {
-      std::fill(td, td + k, inf);
+      std::fill(tc, tc + k, Code<scalar_t>::empty);
       std::fill(ti, ti + k, int64_t(-1));
       const int64_t b = cloud_of(qoff, B, q);
       int64_t rs = 0, re = 0;
@@ -94,25 +166,9 @@ void knn_impl(const at::Tensor& query, const at::Tensor& qoff_t, const at::Tenso
       if (n > 0) {
         buf.resize(static_cast<size_t>(n));
         sqdist<scalar_t, DIM>(soa.data() + rs, N, n, D, qp + q * D, buf.data());
-        scalar_t thr = inf;  // k-th distance so far
-        bool full = false;   // k-th slot filled (else +inf may still enter)
-        for (int64_t j = 0; j < n; ++j) {
-          const scalar_t d = buf[j];
-          // enters if it beats the k-th entry; +inf enters an empty slot; NaN never
-          if (!(d < thr || (!full && d == thr))) continue;
-          int64_t p = k - 1;
-          while (p > 0 && (d < td[p - 1] || (ti[p - 1] < 0 && d == td[p - 1]))) {
-            td[p] = td[p - 1];
-            ti[p] = ti[p - 1];
-            --p;
-          }
-          td[p] = d;
-          ti[p] = rs + j;
-          thr = td[k - 1];
-          full = ti[k - 1] >= 0;
-        }
+        select_k<scalar_t>(buf.data(), n, k, rs, tc, ti);
       }
-      std::copy(td, td + k, dist + q * k);
+      for (int64_t p = 0; p < k; ++p) dist[q * k + p] = value_of<scalar_t>(tc[p]);
       std::copy(ti, ti + k, idx + q * k);
     }
   });

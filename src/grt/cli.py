@@ -158,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model widths, smaller than the paper's for speed (default: %(default)s)")
     p.add_argument("--num-neighbors", type=int, default=8,
                    help="kNN size of the transformer layers, half the paper's 16 for speed (default: %(default)s)")
-    p.add_argument("--limit-train", type=int, default=800, help="use only N training clouds, evenly spread (default: %(default)s)")
+    p.add_argument("--limit-train", type=int, default=600, help="use only N training clouds, evenly spread (default: %(default)s)")
     p.add_argument("--limit-val", type=int, default=160, help="validate on only N clouds, evenly spread (default: %(default)s)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="(default: %(default)s)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: %(default)s)")
