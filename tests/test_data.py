@@ -380,8 +380,18 @@ def test_generated_statistics(synth):
         for k in range(1, 5):
             dt = np.diff(t[s == k]) / 1000.0
             assert 72 < np.median(dt) < 76
-        first = [s[j] for j in range(len(s)) if j < 8]
-        assert len(set(first[:4])) == 4 or len(set(first[1:5])) == 4
+        # fixed firing order: each sensor is (almost always: ~3 % of cycles miss one) followed by the
+        # same next sensor, and the successors form one 4-cycle
+        succ = {}
+        for k in range(1, 5):
+            nxt = np.bincount(s[1:][s[:-1] == k], minlength=5)
+            succ[k] = int(nxt.argmax())
+            assert nxt.max() >= 0.85 * nxt.sum()
+        cyc, k = [], 1
+        for _ in range(4):
+            cyc.append(k)
+            k = succ[k]
+        assert sorted(cyc) == [1, 2, 3, 4] and k == 1
         assert np.median(np.diff(t)) / 1000 == pytest.approx(15, abs=1.5)
     rd = np.concatenate(rd)
     lab = rd["label_id"]

@@ -301,3 +301,32 @@ def test_fps_cuda_unchecked_offsets_stay_in_range():
     assert ((idx >= -1) & (idx < p.shape[0])).all()
     assert idx[10] == -1
     assert torch.equal(idx[:10], grt.ops.fps(p, o, torch.tensor([10, 12]))[:10])
+
+
+def test_fps_cpu_vector_paths_agree(tmp_path):
+    """The AVX2 and the portable 16-byte CPU paths pick the same rows
+    (``GRT_NO_AVX2=1`` forces the latter, read once per process)."""
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, torch, grt\n"
+        "g = torch.Generator().manual_seed(0)\n"
+        "off = torch.tensor([0, 1, 5, 333, 0, 70]).cumsum(0)\n"
+        "out = []\n"
+        "for dt in (torch.float32, torch.float64):\n"
+        "    for dim in (2, 3, 4):\n"
+        "        p = ((torch.rand(int(off[-1]), dim, generator=g, dtype=torch.float64) * 2 - 1) * 300).to(dt)\n"
+        "        p[7, 0] = float('nan')\n"
+        "        out.append(grt.ops.fps(p, off, grt.ops.sample_offsets(off, 0.5)))\n"
+        "torch.save(out, sys.argv[1])\n"
+    )
+    results = []
+    for flag in ("0", "1"):
+        path = tmp_path / f"idx{flag}.pt"
+        env = dict(os.environ, GRT_NO_AVX2=flag)
+        subprocess.run([sys.executable, "-c", script, str(path)], check=True, env=env, timeout=120)
+        results.append(torch.load(path))
+    for a, b in zip(*results):
+        assert torch.equal(a, b)

@@ -441,6 +441,23 @@ def test_fused_matches_reference_ops(config, device):
         torch.testing.assert_close(g, r, rtol=tol, atol=tol, msg=lambda m: f"{name}: {m}")
 
 
+@pytest.mark.parametrize("config", ["A", "E"])
+def test_autocast_bf16_runs(config):
+    """Mixed precision (CPU autocast here; CUDA autocast runs the half attention kernels):
+    finite logits close to float32, finite gradients."""
+    points, features, offset = make_batch([60, 12, 0, 33], seed=15)
+    model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16, 32), **TABLE_II[config]))
+    full = model(points, features, offset)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        half = model(points, features, offset)
+    assert half.dtype == torch.bfloat16 and torch.isfinite(half).all()
+    # bf16 keeps ~3 significant digits; the Gaussian weights exp(-z^2/2) amplify the rounding of z
+    err = (half.float() - full).abs()
+    assert err.mean() < 0.05 * full.abs().mean() and err.max() < 0.3 * full.abs().max()
+    half.float().sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters())
+
+
 def _compile_matches_eager(model, batch, **compile_kwargs):
     """torch.compile(model) forward + backward == eager, both through the default path (one graph
     break at the host read of the sample totals) and fullgraph with ``num_samples`` given."""

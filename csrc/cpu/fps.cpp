@@ -17,6 +17,7 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <cstdlib>
 #include <cstring>
 #include <limits>
 #include <vector>
@@ -33,31 +34,52 @@
 namespace grt {
 namespace {
 
-// 16-byte GCC/Clang vector types: SSE2 on x86-64, NEON on Arm, no -march needed.
-template <typename T>
+// GCC/Clang vector types of W bytes: 16 = SSE2 on x86-64 / NEON on Arm (no
+// -march needed); 32 = AVX2, used through a target attribute and a run-time
+// CPU check (no FMA: the build never contracts, see above).
+template <typename T, int W>
 struct Vec;
 template <>
-struct Vec<float> {
+struct Vec<float, 16> {
   typedef float type __attribute__((vector_size(16)));
+  typedef int32_t itype __attribute__((vector_size(16)));
   static constexpr int L = 4;
 };
 template <>
-struct Vec<double> {
+struct Vec<double, 16> {
   typedef double type __attribute__((vector_size(16)));
+  typedef int64_t itype __attribute__((vector_size(16)));
   static constexpr int L = 2;
 };
+template <>
+struct Vec<float, 32> {
+  typedef float type __attribute__((vector_size(32)));
+  typedef int32_t itype __attribute__((vector_size(32)));
+  static constexpr int L = 8;
+};
+template <>
+struct Vec<double, 32> {
+  typedef double type __attribute__((vector_size(32)));
+  typedef int64_t itype __attribute__((vector_size(32)));
+  static constexpr int L = 4;
+};
 
-// One FPS step: fold the squared distances to `c` into `dist` (the key
-// rules above), return the largest key.  Vector body + scalar tail compute
-// exactly the same IEEE operations.
-template <typename scalar_t, int DIM>
-scalar_t fps_update(const scalar_t* soa, int64_t n, int64_t dims, const scalar_t* c, scalar_t* dist) {
-  using V = typename Vec<scalar_t>::type;
-  constexpr int L = Vec<scalar_t>::L;
+// One FPS step: fold the squared distances to `c` into `dist` (the key rules
+// above) and return the first row with the largest key.  The vector body
+// keeps a per-lane (max, first row); the scalar tail does the same IEEE
+// operations, so every width gives the same result.
+template <typename scalar_t, int DIM, int W>
+__attribute__((always_inline)) inline int64_t fps_step(const scalar_t* soa, int64_t n, int64_t dims, const scalar_t* c,
+                                                       scalar_t* dist) {
+  using V = typename Vec<scalar_t, W>::type;
+  using VI = typename Vec<scalar_t, W>::itype;
+  constexpr int L = Vec<scalar_t, W>::L;
   const int64_t D = DIM > 0 ? DIM : dims;
   const scalar_t ninf = -std::numeric_limits<scalar_t>::infinity();
   const V neg1 = V{} - scalar_t(1);
   V vbest = V{} + ninf;
+  VI vrow = VI{}, jv;
+  for (int l = 0; l < L; ++l) jv[l] = l;
   int64_t j = 0;
   for (; j + L <= n; j += L) {
     V x, cur;
@@ -73,10 +95,19 @@ scalar_t fps_update(const scalar_t* soa, int64_t n, int64_t dims, const scalar_t
     std::memcpy(&cur, dist + j, sizeof(V));
     cur = d < cur ? d : cur;
     std::memcpy(dist + j, &cur, sizeof(V));
-    vbest = cur > vbest ? cur : vbest;
+    const auto up = cur > vbest;  // strict: a lane keeps its first maximum
+    vbest = up ? cur : vbest;
+    vrow = up ? jv : vrow;
+    jv += L;
   }
   scalar_t best = ninf;
-  for (int l = 0; l < L; ++l) best = vbest[l] > best ? vbest[l] : best;
+  int64_t row = 0;
+  for (int l = 0; l < L; ++l) {
+    if (vbest[l] > best || (vbest[l] == best && vrow[l] < row)) {
+      best = vbest[l];
+      row = vrow[l];
+    }
+  }
   for (; j < n; ++j) {
     scalar_t dx = soa[j] - c[0];
     scalar_t d = dx * dx;
@@ -88,9 +119,36 @@ scalar_t fps_update(const scalar_t* soa, int64_t n, int64_t dims, const scalar_t
     const scalar_t old = dist[j];
     const scalar_t nv = d < old ? d : old;
     dist[j] = nv;
-    best = nv > best ? nv : best;
+    if (nv > best) {
+      best = nv;
+      row = j;
+    }
   }
-  return best;
+  return row;
+}
+
+template <typename scalar_t, int DIM>
+int64_t fps_step_base(const scalar_t* soa, int64_t n, int64_t dims, const scalar_t* c, scalar_t* dist) {
+  return fps_step<scalar_t, DIM, 16>(soa, n, dims, c, dist);
+}
+
+#if defined(__x86_64__) && defined(__GNUC__)
+#define GRT_FPS_AVX2 1
+template <typename scalar_t, int DIM>
+__attribute__((target("avx2"))) int64_t fps_step_avx2(const scalar_t* soa, int64_t n, int64_t dims,
+                                                       const scalar_t* c, scalar_t* dist) {
+  return fps_step<scalar_t, DIM, 32>(soa, n, dims, c, dist);
+}
+#endif
+
+// GRT_NO_AVX2=1 forces the 16-byte path (the tests compare both).
+inline bool have_avx2() {
+#ifdef GRT_FPS_AVX2
+  static const bool yes = __builtin_cpu_supports("avx2") && !(std::getenv("GRT_NO_AVX2") && std::getenv("GRT_NO_AVX2")[0] == '1');
+  return yes;
+#else
+  return false;
+#endif
 }
 
 template <typename scalar_t, typename index_t, int DIM>
@@ -103,15 +161,16 @@ void fps_cloud(const scalar_t* pts, int64_t dims, int64_t s, int64_t n, int64_t 
   }
   dist.assign(static_cast<size_t>(n), std::numeric_limits<scalar_t>::infinity());
   std::vector<scalar_t> c(static_cast<size_t>(D));
+  auto step = &fps_step_base<scalar_t, DIM>;
+#ifdef GRT_FPS_AVX2
+  if (have_avx2()) step = &fps_step_avx2<scalar_t, DIM>;
+#endif
   int64_t last = 0;
   out[0] = s;
   dist[0] = -std::numeric_limits<scalar_t>::infinity();
   for (int64_t i = 1; i < take; ++i) {
     for (int64_t a = 0; a < D; ++a) c[a] = soa[a * n + last];
-    const scalar_t best = fps_update<scalar_t, DIM>(soa.data(), n, D, c.data(), dist.data());
-    int64_t j = 0;
-    while (j < n - 1 && dist[j] != best) ++j;  // first maximum (keys are never NaN)
-    last = j;
+    last = step(soa.data(), n, D, c.data(), dist.data());
     out[i] = s + last;
     dist[last] = -std::numeric_limits<scalar_t>::infinity();
   }

@@ -57,20 +57,20 @@ are common near it while moving detections stay at ~4 % of all (RadarScenes:
 time; crossing pedestrians and cross traffic) and arterial (guard rails,
 faster traffic).
 
-Measured on the default set (``generate(out, 12, seed=0)``: 12 sequences, 2.83 M
-detections, 3899 clouds (2556 train, 694 val, 638 test after the 11 with NaN),
-325 MB; 41 s with 2 processes on 2 cores shared with other jobs, load average
-~6): static 96.0 %; moving mix car 47.3 %, pedestrian group 20.8 %, large
-vehicle 19.0 %, pedestrian 8.2 %, two-wheeler 4.7 % (a dozen short sequences
-hold few objects, so the mix varies by a few points per seed); detections per
-scan 93 +- 35 standing, 192 +- 86 driving; 715 +- 183 points per cloud;
-static mean ``|v|`` 0.145 m/s; car RCS -3 / +5 / +12 dBsm at 1-3 / 8-12 /
-35-45 m, pedestrians -5 / +1.5 at 8-12 / 35-45 m.
-Vehicles stopped in a queue keep their class (a Doppler threshold does not
-give the labels).  A per-point MLP
-on ``(x, y, v, rcs)`` alone reaches 38 % mIoU on the validation/test
-sequences (majority class: 16 %), so the data is learnable but not
-trivially: the context of neighbouring points matters.
+Measured on the default set (``generate(out, 12, seed=0)``: 12 sequences, 2.83
+M detections, 3899 clouds (2556 train, 694 val, 638 test after the 11 with
+NaN), 325 MB; 28 s of CPU in all, i.e. ~15 s on two idle cores with the default
+2 processes -- 45-55 s wall on our two cores shared with other jobs): static
+96.0 %; moving mix car 47.3 %, pedestrian group 20.8 %, large vehicle 19.0 %,
+pedestrian 8.2 %, two-wheeler 4.7 % (a dozen short sequences hold few objects,
+so the mix varies by a few points per seed); detections per scan 93 +- 35
+standing, 192 +- 86 driving; 715 +- 183 points per cloud; static mean ``|v|``
+0.145 m/s; car RCS -3 / +5 / +12 dBsm at 1-3 / 8-12 / 35-45 m, pedestrians -5 /
++1.5 at 8-12 / 35-45 m. Vehicles stopped in a queue keep their class (a Doppler
+threshold does not give the labels). A per-point MLP on ``(x, y, v, rcs)``
+alone reaches 46 % mIoU on the validation/test sequences (majority class: 16
+%), so the data is learnable but not trivially: the context of neighbouring
+points matters.
 """
 
 from __future__ import annotations
