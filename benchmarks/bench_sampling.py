@@ -150,6 +150,19 @@ def run(args):
             return median(time_cuda(fn, warmup=warmup, reps=reps))
         return median(time_cpu(fn, warmup=1, reps=reps))
 
+    def measure(fns, reps):
+        """Median ms of each callable.  On the CPU the calls are interleaved (one
+        of each per round), so a shared, busy machine slows all methods alike."""
+        if device.type == "cuda":
+            return {name: timer(fn, reps) for name, fn in fns.items()}
+        for fn in fns.values():
+            fn()
+        times = {name: [] for name in fns}
+        for _ in range(reps):
+            for name, fn in fns.items():
+                times[name].extend(time_cpu(fn, warmup=0, reps=1))
+        return {name: median(t) for name, t in times.items()}
+
     tc = load_torch_cluster(device) if not args.no_torch_cluster else None
     meta = {"device": device_name(device), "torch": torch.__version__, "torch_cluster": tc is not None}
     if device.type == "cuda":
@@ -166,11 +179,12 @@ def run(args):
         ptr = torch.cat([off.new_zeros(1), off])
 
         # ---- FPS
-        res = {"grt": timer(lambda: grt.ops.fps(points, off, new, num_samples=m), reps)}
+        fns = {"grt": lambda: grt.ops.fps(points, off, new, num_samples=m)}
+        if tc is not None:
+            fns["torch_cluster"] = lambda: tc[0](points, ptr, ratio)
+        res = measure(fns, reps)
         if (not big or args.slow) and not args.skip_reference:
             res["reference"] = timer(lambda: reference.fps(points, off, new, m), 1 if big else 3)
-        if tc is not None:
-            res["torch_cluster"] = timer(lambda: tc[0](points, ptr, ratio), reps)
         b2b = {}
         if device.type == "cuda" and not big:
             # ten back-to-back calls per timed region: host overhead overlaps the GPU work
@@ -188,18 +202,19 @@ def run(args):
             # check against the CPU kernel once (distances to 1e-5)
             cd = grt.ops.knn(query.cpu(), new_cpu, points.cpu(), off_cpu, 16)[1] if not big else None
         for k in args.k:
-            res = {"grt": timer(lambda: grt.ops.knn(query, new, points, off, k), reps)}
             if device.type == "cuda" and cd is not None and k == 16:
                 gd = grt.ops.knn(query, new, points, off, k)[1].cpu()
                 torch.testing.assert_close(gd, cd, rtol=1e-5, atol=0)
+            fns = {"grt": lambda: grt.ops.knn(query, new, points, off, k)}
+            if not (device.type == "cpu" and big):
+                fns["cdist+topk"] = lambda: cdist_topk(query, new, points, off, k)
+                if clouds > 1 and m % clouds == 0:
+                    fns["cdist+topk batched"] = lambda: cdist_topk_batched(query, points, clouds, k)
+            if tc is not None:
+                fns["torch_cluster"] = lambda: tc[1](query, qptr, points, ptr, k)
+            res = measure(fns, reps)
             if not big and not args.skip_reference:
                 res["reference"] = timer(lambda: reference.knn(query, new, points, off, k), 3)
-            if not (device.type == "cpu" and big):
-                res["cdist+topk"] = timer(lambda: cdist_topk(query, new, points, off, k), reps)
-                if clouds > 1 and m % clouds == 0:
-                    res["cdist+topk batched"] = timer(lambda: cdist_topk_batched(query, points, clouds, k), reps)
-            if tc is not None:
-                res["torch_cluster"] = timer(lambda: tc[1](query, qptr, points, ptr, k), reps)
             b2b = {}
             if device.type == "cuda" and not big:
                 b2b["grt"] = timer(lambda: [grt.ops.knn(query, new, points, off, k) for _ in range(10)], reps) / 10
