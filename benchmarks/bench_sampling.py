@@ -137,6 +137,8 @@ def make_batch(clouds, n, ratio, device, seed=0):
 def run(args):
     global grt, reference
     device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.build_torch_cluster_only:
         print("torch_cluster:", "loaded" if load_torch_cluster(device) else "not available")
         return
@@ -153,7 +155,7 @@ def run(args):
     def measure(fns, reps):
         """Median ms of each callable.  On the CPU the calls are interleaved (one
         of each per round), so a shared, busy machine slows all methods alike."""
-        if device.type == "cuda":
+        if device.type == "cuda" or args.no_interleave:
             return {name: timer(fn, reps) for name, fn in fns.items()}
         for fn in fns.values():
             fn()
@@ -237,6 +239,13 @@ def main(argv=None):
     p.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
     p.add_argument("--k", nargs="+", type=int, default=[9, 16])
     p.add_argument("--reps", type=int, default=20)
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads for the CPU runs")
+    p.add_argument(
+        "--no-interleave",
+        action="store_true",
+        help="CPU: time each method in its own loop (interleaving lets torch_cluster's spinning OpenMP "
+        "threads slow down the next multi-threaded call)",
+    )
     p.add_argument("--slow", action="store_true", help="also time the reference FPS on the large sizes")
     p.add_argument("--no-torch-cluster", action="store_true")
     p.add_argument("--skip-reference", action="store_true", help="do not time the pure-PyTorch reference")

@@ -83,6 +83,21 @@ def test_knn_ties_and_padding(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("k", [1, 5, 20])
+def test_knn_grid_ties(device, k):
+    """A lattice: many equal distances and equal x; every tie goes to the lower row
+    whatever order a kernel visits the refs in."""
+    g = torch.arange(8, dtype=torch.float32)
+    grid = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    refs = torch.cat([grid[torch.randperm(64, generator=torch.Generator().manual_seed(k))], grid[:10]]).to(device)
+    query = torch.cat([grid, grid + 0.5])[::3].to(device)
+    qoff, roff = make_offset([query.shape[0]], device=device), make_offset([refs.shape[0]], device=device)
+    idx, dist2 = grt.ops.knn(query, qoff, refs, roff, k)
+    ridx, rdist2 = ref.knn(query, qoff, refs, roff, k)
+    assert torch.equal(idx, ridx) and torch.equal(dist2, rdist2)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_knn_empty_clouds(device):
     query = torch.rand(4, 2, device=device)
     refs = torch.rand(3, 2, device=device)

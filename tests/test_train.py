@@ -22,6 +22,16 @@ from grt.losses import GRTLoss, class_weights, lovasz_grad, lovasz_softmax
 IGN = -100
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """The models here are tiny: one intra-op thread is faster than two (and
+    far faster on a busy machine); restored afterwards for the other test files."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # --------------------------------------------------------------------------- Lovász vs brute force
 
 
@@ -383,8 +393,12 @@ def test_viewer_json_roundtrip(tmp_path):
         read_viewer_predictions(tmp_path / "bad.json")
 
 
+_ENV1 = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
 def _grt(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "grt", *args], capture_output=True, text=True, timeout=120, cwd=cwd)
+    return subprocess.run([sys.executable, "-m", "grt", *args], capture_output=True, text=True, timeout=120, cwd=cwd,
+                          env=_ENV1)
 
 
 def _main(capsys, *args):
@@ -479,7 +493,8 @@ def test_cli_ctrl_c_saves_and_exits(tiny_data, tmp_path):
 
     run = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "grt", "train", "--data", str(tiny_data), "--out", str(run),
-                          "--epochs", "200", *_TINY_ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                          "--epochs", "200", *_TINY_ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=_ENV1)
     try:
         deadline = time.time() + 90
         log = run / "log.jsonl"

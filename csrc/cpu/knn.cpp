@@ -1,12 +1,18 @@
 // k nearest neighbours within each cloud, CPU kernel (grt::knn).
 //
-// at::parallel_for over query rows.  For each query the squared distances to
-// every ref row of its cloud are computed into a scratch buffer (vectorised,
-// ref in structure-of-arrays layout), then scanned against the current k-th
-// distance and inserted into a sorted top-k list (insertion sort on unsigned
-// distance codes; ties keep the earlier, i.e. lower, ref index).  Empty slots
-// are (+inf, -1): a ref at distance +inf still fills an empty slot, a NaN
-// distance never enters.
+// Exact sweep over x-sorted refs.  Per call, the ref rows of every cloud are
+// sorted by their first coordinate (at::parallel_for over clouds).  Each
+// query (at::parallel_for over query rows) first visits the k refs on either
+// side of its own x in that order, then walks outwards on each side; a side stops once
+// (x_ref - x_query)^2 alone exceeds the current k-th squared distance.  That
+// bound is exact in floating point: rounding is monotone, so the computed
+// distance d = ((dx0*dx0 + dx1*dx1) + ...) is never below the computed dx0*dx0.
+// A sorted top-k list holds (distance code, row) pairs compared
+// lexicographically, so ties go to the lower row whatever the visiting order.
+// Distance codes: the IEEE bits of a squared distance d >= +0 are monotone in
+// d (+inf included); NaN and the empty slot get the all-ones code, so a NaN
+// distance never enters and +inf still fills an empty slot.  Refs whose first
+// coordinate is NaN have only NaN distances and are left out of the sweep.
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
@@ -17,25 +23,18 @@
 
 #include "checks.h"
 
+// No FMA contraction (only possible with -mfma / -march=native): the CUDA
+// kernel rounds every product and sum, and the results must agree.
+#if defined(__FMA__) && defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("fp-contract=off")
+#endif
+#if defined(__clang__)
+#pragma STDC FP_CONTRACT OFF
+#endif
+
 namespace grt {
 namespace {
 
-template <typename T>
-struct Vec;
-template <>
-struct Vec<float> {
-  typedef float type __attribute__((vector_size(16)));
-  static constexpr int L = 4;
-};
-template <>
-struct Vec<double> {
-  typedef double type __attribute__((vector_size(16)));
-  static constexpr int L = 2;
-};
-
-// Top-k entries as unsigned codes: the IEEE bits of a squared distance
-// d >= +0 are monotone in d (+inf included); NaN and the empty slot get the
-// all-ones code, so a NaN never enters and +inf still fills an empty slot.
 template <typename T>
 struct Code;
 template <>
@@ -64,112 +63,111 @@ inline scalar_t value_of(typename Code<scalar_t>::type c) {
   return d;
 }
 
-// k smallest of buf[0, n) as sorted (code, rs + j) lists; ties keep the lower j.
-// Once k entries are in, blocks of 2 vectors whose distances all fail the
-// current k-th distance are skipped with one vector compare.
 template <typename scalar_t>
-void select_k(const scalar_t* buf, int64_t n, int64_t k, int64_t rs, typename Code<scalar_t>::type* tc, int64_t* ti) {
-  using code_t = typename Code<scalar_t>::type;
-  using V = typename Vec<scalar_t>::type;
-  constexpr int L = Vec<scalar_t>::L;
-  code_t thr = Code<scalar_t>::empty;
-  auto one = [&](int64_t j) {
-    const code_t c = code_of(buf[j]);
-    if (c < thr) {
-      int64_t p = k - 1;
-      while (p > 0 && c < tc[p - 1]) {
-        tc[p] = tc[p - 1];
-        ti[p] = ti[p - 1];
-        --p;
-      }
-      tc[p] = c;
-      ti[p] = rs + j;
-      thr = tc[k - 1];
-    }
-  };
-  int64_t j = 0;
-  for (; j < n && j < k; ++j) one(j);
-  for (; j + 2 * L <= n; j += 2 * L) {
-    if (thr != Code<scalar_t>::empty) {
-      const V tv = V{} + value_of<scalar_t>(thr);
-      V a, b;
-      std::memcpy(&a, buf + j, sizeof(V));
-      std::memcpy(&b, buf + j + L, sizeof(V));
-      const auto m = (a < tv) | (b < tv);
-      bool any = false;
-      for (int l = 0; l < L; ++l) any |= m[l] != 0;
-      if (!any) continue;  // NaN compares false: skipped too, as it must be
-    }
-    for (int l = 0; l < 2 * L; ++l) one(j + l);
-  }
-  for (; j < n; ++j) one(j);
-}
+struct Entry {
+  typename Code<scalar_t>::type code;
+  int64_t row;
+  bool operator<(const Entry& o) const { return code < o.code || (code == o.code && row < o.row); }
+};
 
-// d[j] = |ref_j - q|^2 for the n refs of one cloud, ref in structure-of-arrays
-// layout (column a at soa + a * ld), summed column by column.
-template <typename scalar_t, int DIM>
-void sqdist(const scalar_t* soa, int64_t ld, int64_t n, int64_t dims, const scalar_t* q, scalar_t* d) {
-  using V = typename Vec<scalar_t>::type;
-  constexpr int L = Vec<scalar_t>::L;
-  const int64_t D = DIM > 0 ? DIM : dims;
-  int64_t j = 0;
-  for (; j + L <= n; j += L) {
-    V x;
-    std::memcpy(&x, soa + j, sizeof(V));
-    V dx = x - q[0];
-    V acc = dx * dx;
-    for (int64_t a = 1; a < D; ++a) {
-      std::memcpy(&x, soa + a * ld + j, sizeof(V));
-      dx = x - q[a];
-      acc = acc + dx * dx;
-    }
-    std::memcpy(d + j, &acc, sizeof(V));
+// Sorted insertion into a full-length list (the caller checked e < top[k-1]).
+template <typename scalar_t>
+inline void insert(Entry<scalar_t>* top, int64_t k, const Entry<scalar_t>& e) {
+  int64_t p = k - 1;
+  while (p > 0 && e < top[p - 1]) {
+    top[p] = top[p - 1];
+    --p;
   }
-  for (; j < n; ++j) {
-    scalar_t dx = soa[j] - q[0];
-    scalar_t acc = dx * dx;
-    for (int64_t a = 1; a < D; ++a) {
-      dx = soa[a * ld + j] - q[a];
-      acc = acc + dx * dx;
-    }
-    d[j] = acc;
-  }
+  top[p] = e;
 }
 
 template <typename scalar_t, typename index_t, int DIM>
 void knn_impl(const at::Tensor& query, const at::Tensor& qoff_t, const at::Tensor& ref, const at::Tensor& roff_t,
               int64_t k, at::Tensor& idx_t, at::Tensor& dist_t) {
+  using E = Entry<scalar_t>;
   const scalar_t* qp = query.data_ptr<scalar_t>();
   const scalar_t* rp = ref.data_ptr<scalar_t>();
   const index_t* qoff = qoff_t.data_ptr<index_t>();
   const index_t* roff = roff_t.data_ptr<index_t>();
   int64_t* idx = idx_t.data_ptr<int64_t>();
   scalar_t* dist = dist_t.data_ptr<scalar_t>();
-  const int64_t M = query.size(0), N = ref.size(0), D = query.size(1), B = qoff_t.numel();
-  // ref in structure-of-arrays layout, so the distance loop vectorises
-  std::vector<scalar_t> soa(static_cast<size_t>(N * D));
-  at::parallel_for(0, N, 4096, [&](int64_t r0, int64_t r1) {
-    for (int64_t r = r0; r < r1; ++r)
-      for (int64_t a = 0; a < D; ++a) soa[a * N + r] = rp[r * D + a];
+  const int64_t M = query.size(0), N = ref.size(0), B = qoff_t.numel();
+  const int64_t D = DIM > 0 ? DIM : query.size(1);
+
+  // 1. refs of each cloud sorted by x (NaN x left out): coordinates copied in
+  //    that order (row-major, D per row) with their global rows.
+  std::vector<scalar_t> sp(static_cast<size_t>(N * D));
+  std::vector<int64_t> srow(static_cast<size_t>(N));
+  std::vector<int64_t> send(static_cast<size_t>(B));  // end of the sorted, non-NaN part
+  at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b) {
+      int64_t rs, re;
+      segment(roff, b, N, rs, re);
+      int64_t* rows = srow.data() + rs;
+      int64_t nv = 0;
+      for (int64_t r = rs; r < re; ++r) {
+        if (!(rp[r * D] != rp[r * D])) rows[nv++] = r;
+      }
+      std::sort(rows, rows + nv, [&](int64_t a, int64_t c) {
+        return rp[a * D] < rp[c * D] || (rp[a * D] == rp[c * D] && a < c);
+      });
+      for (int64_t i = 0; i < nv; ++i) {
+        for (int64_t a = 0; a < D; ++a) sp[(rs + i) * D + a] = rp[rows[i] * D + a];
+      }
+      send[b] = rs + nv;
+    }
   });
+
+  // 2. per query: sweep outwards from its x
   at::parallel_for(0, M, 16, [&](int64_t q0, int64_t q1) {
-    std::vector<scalar_t> buf;
-    typename Code<scalar_t>::type tc[kKnnMaxK];
-    int64_t ti[kKnnMaxK];
+    E top[kKnnMaxK];
     for (int64_t q = q0; q < q1; ++q) {
-      std::fill(tc, tc + k, Code<scalar_t>::empty);
-      std::fill(ti, ti + k, int64_t(-1));
+      for (int64_t p = 0; p < k; ++p) top[p] = E{Code<scalar_t>::empty, std::numeric_limits<int64_t>::max()};
       const int64_t b = cloud_of(qoff, B, q);
       int64_t rs = 0, re = 0;
       if (b < B) segment(roff, b, N, rs, re);
-      const int64_t n = re - rs;
-      if (n > 0) {
-        buf.resize(static_cast<size_t>(n));
-        sqdist<scalar_t, DIM>(soa.data() + rs, N, n, D, qp + q * D, buf.data());
-        select_k<scalar_t>(buf.data(), n, k, rs, tc, ti);
+      const scalar_t* qc = qp + q * D;
+      const scalar_t qx = qc[0];
+      if (re > rs && !(qx != qx)) {
+        const int64_t end = send[b];
+        // first sorted ref with x >= qx
+        int64_t lo = rs, hi = end;
+        while (lo < hi) {
+          const int64_t mid = (lo + hi) >> 1;
+          if (sp[mid * D] < qx) {
+            lo = mid + 1;
+          } else {
+            hi = mid;
+          }
+        }
+        // visit(i): false once ref i (and so every ref further out on its
+        // side) is farther in x alone than the current k-th distance
+        auto visit = [&](int64_t i) -> bool {
+          const scalar_t* pc = sp.data() + i * D;
+          scalar_t dx = pc[0] - qc[0];
+          scalar_t d = dx * dx;
+          if (code_of(d) > top[k - 1].code) return false;
+          for (int64_t a = 1; a < D; ++a) {
+            dx = pc[a] - qc[a];
+            d = d + dx * dx;
+          }
+          const E e{code_of(d), srow[i]};
+          if (e.code != Code<scalar_t>::empty && e < top[k - 1]) insert(top, k, e);
+          return true;
+        };
+        // seed with the k nearest in x order on each side, then sweep each side
+        const int64_t s0 = std::max(rs, lo - k), s1 = std::min(end, lo + k);
+        for (int64_t i = s0; i < s1; ++i) visit(i);
+        for (int64_t i = s1; i < end && visit(i); ++i) {
+        }
+        for (int64_t i = s0 - 1; i >= rs && visit(i); --i) {
+        }
       }
-      for (int64_t p = 0; p < k; ++p) dist[q * k + p] = value_of<scalar_t>(tc[p]);
-      std::copy(ti, ti + k, idx + q * k);
+      for (int64_t p = 0; p < k; ++p) {
+        const bool none = top[p].code == Code<scalar_t>::empty;
+        idx[q * k + p] = none ? -1 : top[p].row;
+        dist[q * k + p] = value_of<scalar_t>(top[p].code);
+      }
     }
   });
 }

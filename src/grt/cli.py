@@ -19,7 +19,6 @@ saves ``last.pt`` and exits with status 130.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -27,8 +26,6 @@ from pathlib import Path
 from typing import List, Optional
 
 __all__ = ["main", "build_parser"]
-
-_TRAIN_DEFAULTS = None
 
 
 def _defaults():
@@ -117,7 +114,8 @@ def _add_eval_args(p: argparse.ArgumentParser, out_required: bool = False, defau
     p.add_argument("--out", required=out_required, default=None,
                    help="output folder" + ("" if out_required else " (default: <checkpoint dir>/eval_<split>)"))
     p.add_argument("--batch-size", type=int, default=16, help="clouds per forward pass (default: %(default)s)")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="(default: %(default)s)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="auto = CUDA if available, else CPU (default: %(default)s)")
     p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes (default: %(default)s)")
     p.add_argument("--limit", type=int, default=None, help="only N clouds of the split, evenly spread (default: all)")
     p.add_argument("--cache-dir", default=None, help="cache folder for the data reader (default: none)")
@@ -160,7 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="kNN size of the transformer layers, half the paper's 16 for speed (default: %(default)s)")
     p.add_argument("--limit-train", type=int, default=600, help="use only N training clouds, evenly spread (default: %(default)s)")
     p.add_argument("--limit-val", type=int, default=160, help="validate on only N clouds, evenly spread (default: %(default)s)")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="(default: %(default)s)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="auto = CUDA if available, else CPU (default: %(default)s)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of data generation and training (default: %(default)s)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm progress bars")

@@ -26,7 +26,7 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional, Sequence
+from typing import Dict, Iterable, Optional, Sequence
 
 import numpy as np
 import torch
@@ -35,6 +35,7 @@ __all__ = [
     "confusion_matrix",
     "ConfusionMatrix",
     "metrics_from_confusion",
+    "majority_baseline",
     "format_table",
     "plot_confusion_matrix",
     "write_metrics",

@@ -37,7 +37,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import random
 import signal
 import sys
@@ -45,14 +44,14 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
 
 from . import distributed as gdist
 from .checkpoint import CheckpointError, check_config_matches, load_checkpoint, save_checkpoint, unwrap_model
-from .evaluate import evaluate_model, majority_baseline
+from .evaluate import evaluate_model
 from .losses import GRTLoss, class_weights
 
 __all__ = ["TrainConfig", "TrainResult", "train", "build_model", "make_loader", "resolve_device", "parse_features", "DataError"]
@@ -673,6 +672,8 @@ def _train(cfg, info, device, out, quiet, CLASS_NAMES, IGNORE_INDEX, FeatureNorm
                 _log(msg, quiet)
             epochs_done = epoch + 1
             gdist.barrier()
+            if not interrupted and epochs_done < cfg.epochs and _any_rank(stop.requested, device):
+                interrupted, stop_reason, why = True, "ctrl-c", "Ctrl-C"  # pressed during validation/saving
             if interrupted:
                 _log(f"[grt] stopped by {why} after epoch {epoch + 1} (global step {global_step}); "
                      f"saved {last_path}; continue with --resume", quiet)
