@@ -152,7 +152,7 @@ def check_same_device(*named: tuple) -> None:
 
 
 def check_int(name: str, value, minimum: Optional[int] = None, maximum: Optional[int] = None) -> int:
-    """Check that ``value`` is a Python int (or SymInt / 0-d integer tensor is refused) within bounds."""
+    """Check that ``value`` is a Python int (or a ``torch.SymInt`` while tracing; bools and tensors are refused) within bounds."""
     if isinstance(value, bool) or not isinstance(value, (int, torch.SymInt)):
         raise TypeError(f"{name} must be an int, got {type(value).__name__}")
     if isinstance(value, int):
