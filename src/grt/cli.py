@@ -149,14 +149,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "against the majority-class baseline and plot predictions.")
     p.add_argument("--out", default="grt-demo", help="output folder (default: %(default)s)")
     p.add_argument("--sequences", type=int, default=12, help="synthetic sequences to generate (default: %(default)s)")
-    p.add_argument("--epochs", type=int, default=4, help="training epochs (default: %(default)s)")
+    p.add_argument("--epochs", type=int, default=8, help="training epochs (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=8, help="clouds per step (default: %(default)s)")
     p.add_argument("--lr", type=float, default=0.05, help="initial learning rate (default: %(default)s)")
     p.add_argument("--widths", type=_int_list, default="16,32,48,64,96",
                    help="model widths, smaller than the paper's for speed (default: %(default)s)")
     p.add_argument("--num-neighbors", type=int, default=8,
                    help="kNN size of the transformer layers, half the paper's 16 for speed (default: %(default)s)")
-    p.add_argument("--limit-train", type=int, default=600, help="use only N training clouds, evenly spread (default: %(default)s)")
+    p.add_argument("--limit-train", type=int, default=1000, help="use only N training clouds, evenly spread (default: %(default)s)")
     p.add_argument("--limit-val", type=int, default=160, help="validate on only N clouds, evenly spread (default: %(default)s)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                    help="auto = CUDA if available, else CPU (default: %(default)s)")

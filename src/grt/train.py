@@ -600,7 +600,7 @@ def _train(cfg, info, device, out, quiet, CLASS_NAMES, IGNORE_INDEX, FeatureNorm
                 if bar is not None:
                     bar.update(1)
                     if step % 10 == 0 or step == steps_per_epoch:
-                        bar.set_postfix(loss=f"{float(loss):.3f}", lr=f"{scheduler.get_last_lr()[0]:.4f}")
+                        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", lr=f"{scheduler.get_last_lr()[0]:.4f}")
                 limit_hit = cfg.max_steps is not None and global_step >= cfg.max_steps
                 if _any_rank(stop.requested or limit_hit, device):
                     interrupted = True
