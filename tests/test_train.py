@@ -312,7 +312,7 @@ def test_checkpoint_of_another_config_is_rejected(tmp_path):
     from grt.train import train
 
     train(_cfg(tmp_path, "run", epochs=1), train_set=_Clouds(4, seed=1), val_set=_Clouds(2, seed=2))
-    state = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)  # plain values only: safe to load
     model, norm, st = load_model(tmp_path / "run" / "last.pt", "cpu")
     assert st["class_names"][5] == "static" and norm is not None
     state["model_config"]["widths"] = [8, 16, 16, 16, 32]

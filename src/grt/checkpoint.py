@@ -73,13 +73,29 @@ def clean_state_dict(state: Mapping[str, Any]) -> Dict[str, Any]:
     return out
 
 
+def _plain(obj: Any) -> Any:
+    """``obj`` with numpy scalars/arrays and paths turned into plain Python
+    values (tensors untouched), so the file loads with ``weights_only=True``."""
+    if isinstance(obj, torch.Tensor):
+        return obj
+    if isinstance(obj, dict):
+        return {_plain(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_plain(v) for v in obj)
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if type(obj).__module__ == "numpy":
+        return obj.tolist() if hasattr(obj, "tolist") else obj.item()
+    return obj
+
+
 def save_checkpoint(path, state: Dict[str, Any]) -> Path:
     """Atomically write ``state`` (the dict described in the module docstring)
     to ``path``; the ``model`` entry is cleaned of wrapper prefixes and the
     format/version tags are added.  Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = dict(state)
+    state = _plain(dict(state))
     state["format"] = FORMAT
     state["version"] = VERSION
     state["model"] = clean_state_dict(state["model"])
@@ -104,7 +120,9 @@ def load_checkpoint(path, map_location="cpu") -> Dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
+        # weights_only: a checkpoint holds tensors and plain Python values only
+        # (save_checkpoint makes sure), so no pickled code is ever executed.
+        state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # truncated zip, pickle garbage, ...
         raise CheckpointError(
             f"checkpoint {str(path)!r} is corrupt or not a torch file ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
