@@ -18,6 +18,8 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include "attention_checks.h"
+
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -324,18 +326,7 @@ void with_flags(bool a, bool b, F&& f) {
 
 void check_common(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& pe,
                   const at::Tensor& idx, c10::string_view mode) {
-  TORCH_CHECK(mode == "gaussian" || mode == "softmax",
-              "gaussian_vector_attention: mode must be 'gaussian' or 'softmax', got '", std::string(mode), "'");
-  TORCH_CHECK(q.dim() == 2, "gaussian_vector_attention: q must be (N, C)");
-  TORCH_CHECK(k.dim() == 2 && k.size(1) == q.size(1), "gaussian_vector_attention: k must be (M, C)");
-  TORCH_CHECK(v.sizes() == k.sizes(), "gaussian_vector_attention: v must have the shape of k");
-  TORCH_CHECK(idx.dim() == 2 && idx.size(0) == q.size(0), "gaussian_vector_attention: idx must be (N, K)");
-  TORCH_CHECK(pe.dim() == 3 && pe.size(0) == q.size(0) && pe.size(1) == idx.size(1) && pe.size(2) == q.size(1),
-              "gaussian_vector_attention: pe must be (N, K, C)");
-  TORCH_CHECK(idx.scalar_type() == at::kLong, "gaussian_vector_attention: idx must be int64");
-  TORCH_CHECK(k.scalar_type() == q.scalar_type() && v.scalar_type() == q.scalar_type() &&
-                  pe.scalar_type() == q.scalar_type(),
-              "gaussian_vector_attention: q, k, v, pe must share one dtype");
+  check_attention_inputs(q, k, v, pe, idx, mode);
   TORCH_CHECK(q.scalar_type() == at::kFloat || q.scalar_type() == at::kDouble,
               "gaussian_vector_attention (CPU): dtype must be float32 or float64, got ", q.scalar_type());
 }

@@ -26,6 +26,8 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
+#include "attention_checks.h"
+
 #include <cuda_runtime.h>
 
 #include <cstdint>
@@ -299,24 +301,10 @@ unsigned grid_for(int64_t rows, int G) {
 
 void check_common(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& pe,
                   const at::Tensor& idx, c10::string_view mode) {
-  TORCH_CHECK(mode == "gaussian" || mode == "softmax",
-              "gaussian_vector_attention: mode must be 'gaussian' or 'softmax', got '", std::string(mode), "'");
-  TORCH_CHECK(q.dim() == 2, "gaussian_vector_attention: q must be (N, C)");
-  TORCH_CHECK(k.dim() == 2 && k.size(1) == q.size(1), "gaussian_vector_attention: k must be (M, C)");
-  TORCH_CHECK(v.sizes() == k.sizes(), "gaussian_vector_attention: v must have the shape of k");
-  TORCH_CHECK(idx.dim() == 2 && idx.size(0) == q.size(0), "gaussian_vector_attention: idx must be (N, K)");
-  TORCH_CHECK(pe.dim() == 3 && pe.size(0) == q.size(0) && pe.size(1) == idx.size(1) && pe.size(2) == q.size(1),
-              "gaussian_vector_attention: pe must be (N, K, C)");
-  TORCH_CHECK(idx.scalar_type() == at::kLong, "gaussian_vector_attention: idx must be int64");
-  TORCH_CHECK(k.scalar_type() == q.scalar_type() && v.scalar_type() == q.scalar_type() &&
-                  pe.scalar_type() == q.scalar_type(),
-              "gaussian_vector_attention: q, k, v, pe must share one dtype");
+  check_attention_inputs(q, k, v, pe, idx, mode);
   const auto st = q.scalar_type();
   TORCH_CHECK(st == at::kFloat || st == at::kHalf || st == at::kBFloat16,
               "gaussian_vector_attention (CUDA): dtype must be float32, float16 or bfloat16, got ", st);
-  for (const at::Tensor* t : {&k, &v, &pe, &idx})
-    TORCH_CHECK(t->device() == q.device(), "gaussian_vector_attention: all tensors must be on ", q.device());
-  TORCH_CHECK(q.size(1) <= INT32_MAX && idx.size(1) <= INT32_MAX, "gaussian_vector_attention: C or K too large");
 }
 
 template <typename F>
