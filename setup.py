@@ -37,7 +37,9 @@ def extensions():
         and torch.version.cuda is not None
         and (torch.cuda.is_available() or os.environ.get("FORCE_CUDA", "0") == "1" or "TORCH_CUDA_ARCH_LIST" in os.environ)
     )
-    cxx = ["-O3", "-std=c++17", "-fopenmp"]
+    # -ffp-contract=off: no fused multiply-add even where the target has one,
+    # so the CPU FPS/kNN round every product and sum like the CUDA kernels.
+    cxx = ["-O3", "-std=c++17", "-fopenmp", "-ffp-contract=off"]
     kwargs = dict(
         name="grt._C",
         include_dirs=[os.path.join(ROOT, "csrc")],

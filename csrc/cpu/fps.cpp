@@ -24,12 +24,7 @@
 
 #include "checks.h"
 
-#if defined(__FMA__) && defined(__GNUC__) && !defined(__clang__)
-#pragma GCC optimize("fp-contract=off")
-#endif
-#if defined(__clang__)
-#pragma STDC FP_CONTRACT OFF
-#endif
+// No FMA contraction anywhere: setup.py compiles with -ffp-contract=off.
 
 namespace grt {
 namespace {
