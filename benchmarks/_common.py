@@ -25,6 +25,20 @@ def device_name(device: torch.device | str) -> str:
     return f"CPU {platform.processor() or platform.machine()} ({torch.get_num_threads()} threads)"
 
 
+def radar_batch(num_clouds: int, lo: int, hi: int, device, seed: int = 0, in_channels: int = 4):
+    """Packed seeded random clouds of ``lo..hi`` points (x, y within +-60 m; features x, y, v, rcs):
+    ``[points (N, 2), features (N, in_channels), offset (B,) int64, labels (N,)]`` on ``device``."""
+    g = torch.Generator().manual_seed(seed)
+    sizes = torch.randint(lo, hi + 1, (num_clouds,), generator=g)
+    n = int(sizes.sum())
+    points = torch.rand(n, 2, generator=g) * 120 - 60
+    extra = torch.randn(n, in_channels - 2, generator=g)
+    features = torch.cat([points / 30, extra], 1)
+    labels = torch.randint(0, 6, (n,), generator=g)
+    offset = torch.cumsum(sizes, 0)
+    return [t.to(device) for t in (points, features, offset, labels)]
+
+
 def median(xs: Iterable[float]) -> float:
     return statistics.median(list(xs))
 
@@ -115,8 +129,9 @@ def print_table(rows: Sequence[dict], columns: Sequence[str]) -> None:
 
 
 def write_json(path: str, rows: Sequence[dict], meta: dict | None = None) -> None:
-    """Writes ``{"meta": meta, "rows": rows}`` to ``path``."""
+    """Writes ``{"meta": meta, "rows": rows}`` to ``path`` (atomically)."""
+    from grt._io import atomic_write_text  # here, so scripts that only build torch_cluster need no grt
+
     meta = dict(meta or {})
     meta.setdefault("torch", torch.__version__)
-    with open(path, "w") as f:
-        json.dump({"meta": meta, "rows": list(rows)}, f, indent=1)
+    atomic_write_text(path, json.dumps({"meta": meta, "rows": list(rows)}, indent=1))

@@ -37,20 +37,7 @@ import grt  # noqa: E402
 from grt import ops  # noqa: E402
 from grt.nn import TABLE_II, GaussianRadarTransformer  # noqa: E402
 
-from _common import device_name, median, peak_memory, print_table, time_cpu, time_cuda, write_json  # noqa: E402
-
-
-def radar_batch(num_clouds: int, lo: int, hi: int, device, seed: int = 0, in_channels: int = 4):
-    """Packed random clouds of ``lo..hi`` points (x, y within +-60 m; features x, y, v, rcs)."""
-    g = torch.Generator().manual_seed(seed)
-    sizes = torch.randint(lo, hi + 1, (num_clouds,), generator=g)
-    n = int(sizes.sum())
-    points = torch.rand(n, 2, generator=g) * 120 - 60
-    extra = torch.randn(n, in_channels - 2, generator=g)
-    features = torch.cat([points / 30, extra], 1)
-    labels = torch.randint(0, 6, (n,), generator=g)
-    offset = torch.cumsum(sizes, 0)
-    return [t.to(device) for t in (points, features, offset, labels)]
+from _common import device_name, median, peak_memory, print_table, radar_batch, time_cpu, time_cuda, write_json  # noqa: E402
 
 
 def timer(device, warmup, reps):
@@ -73,7 +60,10 @@ def main(argv=None):
     ap.add_argument("--no-reference", action="store_true", help="skip the reference-op rows")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
+    ap.add_argument("--quick", action="store_true", help="10 repetitions, no reference rows")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.reps, args.no_reference = 10, True
     if args.threads:
         torch.set_num_threads(args.threads)
 

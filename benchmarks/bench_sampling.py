@@ -250,8 +250,12 @@ def main(argv=None):
     p.add_argument("--no-torch-cluster", action="store_true")
     p.add_argument("--skip-reference", action="store_true", help="do not time the pure-PyTorch reference")
     p.add_argument("--json", default=None, help="write the rows to this JSON file")
+    p.add_argument("--quick", action="store_true", help="radar sizes only, 10 repetitions, no reference")
     p.add_argument("--build-torch-cluster-only", action="store_true", help="only JIT-build torch_cluster's fps/knn")
-    run(p.parse_args(argv))
+    args = p.parse_args(argv)
+    if args.quick:
+        args.sizes, args.reps, args.skip_reference = ["radar", "32x1000"], 10, True
+    run(args)
 
 
 if __name__ == "__main__":

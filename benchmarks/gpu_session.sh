@@ -1,0 +1,120 @@
+#!/usr/bin/env bash
+# One unattended GPU session of grt: build into a site dir outside the checkout,
+# run the CUDA tests, then the profile and benchmarks named as arguments.
+#
+# Run from the repository root on the GPU machine:
+#
+#     bash benchmarks/gpu_session.sh build tests profile attention model sampling
+#     QUICK=1 bash benchmarks/gpu_session.sh build tests-fps "profile:--optimizer --amp bf16"
+#
+# Stages (in the order given; a stage's failure is logged and later stages still run):
+#   build        pip install grt (CUDA kernels, TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}) into $SITE
+#   tests        pytest -x -k cuda over tests/          tests-all   the whole suite
+#   tests-fps    tests/test_fps_small_cuda.py and the CUDA cases of tests/test_fps.py
+#   torch-cluster  JIT-build torch_cluster's fps/knn (also done on first use by sampling/model)
+#   profile      benchmarks/profile_model.py            attention  benchmarks/bench_attention.py
+#   model        benchmarks/bench_model.py              sampling   benchmarks/bench_sampling.py
+# "stage:ARGS" passes extra arguments to a benchmark stage (one shell word, split on spaces).
+#
+# Environment: OUT (results folder, default ./gpu_out), SITE (default /tmp/grt_site),
+# QUICK=1 (adds --quick to every benchmark), STAGE_TIMEOUT (seconds per stage, default 420),
+# GRT_TORCH_CLUSTER_SRC (unpacked torch_cluster sdist; default: .devcarry/torch_cluster-*.tar.gz
+# unpacked into /tmp).  Everything comes back in two files: $OUT/session.log (every stage's
+# output, a summary at the end) and $OUT/results.json (each benchmark's JSON, keyed by stage).
+set -uo pipefail
+
+REPO=$(pwd)
+OUT=${OUT:-$REPO/gpu_out}
+SITE=${SITE:-/tmp/grt_site}
+STAGE_TIMEOUT=${STAGE_TIMEOUT:-420}
+JSON_DIR=$(mktemp -d /tmp/grt_json.XXXXXX)
+LOG=$OUT/session.log
+mkdir -p "$OUT"
+: > "$LOG"
+SUMMARY=()
+
+log() { echo "$@" | tee -a "$LOG"; }
+
+# run_stage NAME CMD...: runs CMD with a timeout, its output appended to the log.
+run_stage() {
+    local name=$1; shift
+    local t0=$SECONDS rc
+    log ""
+    log "=================== stage $name: $* ($(date -u +%H:%M:%S))"
+    timeout --kill-after=10 "$STAGE_TIMEOUT" "$@" >> "$LOG" 2>&1
+    rc=$?
+    local status="ok"
+    [ $rc -ne 0 ] && status="FAILED rc=$rc"
+    [ $rc -eq 124 ] && status="TIMED OUT after ${STAGE_TIMEOUT}s"
+    log "=================== stage $name: $status in $((SECONDS - t0)) s"
+    SUMMARY+=("$(printf '%-16s %-28s %4d s' "$name" "$status" $((SECONDS - t0)))")
+}
+
+torch_cluster_src() {
+    if [ -n "${GRT_TORCH_CLUSTER_SRC:-}" ]; then echo "$GRT_TORCH_CLUSTER_SRC"; return; fi
+    local tarball
+    tarball=$(ls "$REPO"/.devcarry/torch_cluster-*.tar.gz 2>/dev/null | head -n 1)
+    [ -z "$tarball" ] && return
+    local dest=/tmp/grt_tc
+    mkdir -p "$dest" && tar -xzf "$tarball" -C "$dest" 2>> "$LOG"
+    ls -d "$dest"/torch_cluster-* 2>/dev/null | head -n 1
+}
+
+# bench NAME SCRIPT [ARGS...]: a benchmark script with --json into the bundle (and --quick with QUICK=1).
+bench() {
+    local name=$1 script=$2; shift 2
+    local extra=()
+    [ "${QUICK:-0}" = 1 ] && extra+=(--quick)
+    run_stage "$name" python3 "$REPO/benchmarks/$script" "${extra[@]}" "$@" --json "$JSON_DIR/$name.json"
+}
+
+export PYTHONPATH=$SITE
+export PYTHONUNBUFFERED=1
+export GRT_TORCH_CLUSTER_SRC
+GRT_TORCH_CLUSTER_SRC=$(torch_cluster_src)
+
+log "grt GPU session $(date -u)   repo $REPO   commit $(git -C "$REPO" rev-parse --short HEAD 2>/dev/null || echo '?')"
+log "stages: $*"
+nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv 2>&1 | tee -a "$LOG"
+python3 -c "import torch, sys; print('python', sys.version.split()[0], 'torch', torch.__version__, 'cuda', torch.version.cuda)" 2>&1 | tee -a "$LOG"
+log "torch_cluster source: ${GRT_TORCH_CLUSTER_SRC:-none}"
+
+for spec in "$@"; do
+    stage=${spec%%:*}
+    args=()
+    [ "$spec" != "$stage" ] && read -r -a args <<< "${spec#*:}"
+    case $stage in
+        build) run_stage build env TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}" MAX_JOBS="${MAX_JOBS:-16}" \
+                   python3 -m pip install --no-build-isolation --no-deps --upgrade --target "$SITE" "$REPO" ;;
+        tests) run_stage tests python3 -m pytest -q -x -k cuda "${args[@]}" "$REPO/tests" ;;
+        tests-all) run_stage tests-all python3 -m pytest -q -x "${args[@]}" "$REPO/tests" ;;
+        tests-fps) run_stage tests-fps python3 -m pytest -q "${args[@]}" "$REPO/tests/test_fps_small_cuda.py" \
+                       "$REPO/tests/test_fps.py" -k cuda ;;
+        torch-cluster) run_stage torch-cluster python3 "$REPO/benchmarks/bench_sampling.py" --build-torch-cluster-only ;;
+        profile) bench profile profile_model.py "${args[@]}" ;;
+        attention) bench attention bench_attention.py "${args[@]}" ;;
+        model) bench model bench_model.py "${args[@]}" ;;
+        sampling) bench sampling bench_sampling.py "${args[@]}" ;;
+        *) log "unknown stage '$stage' (skipped)"; SUMMARY+=("$(printf '%-16s %s' "$stage" 'UNKNOWN')") ;;
+    esac
+done
+
+python3 - "$JSON_DIR" "$OUT/results.json" <<'EOF' 2>&1 | tee -a "$LOG"
+import json, os, sys
+src, dst = sys.argv[1:]
+bundle = {}
+for name in sorted(os.listdir(src)):
+    try:
+        with open(os.path.join(src, name)) as f:
+            bundle[name[:-5]] = json.load(f)
+    except (OSError, ValueError) as exc:  # keep the others
+        bundle[name[:-5]] = {"error": f"{type(exc).__name__}: {exc}"}
+with open(dst, "w") as f:
+    json.dump(bundle, f, indent=1)
+print(f"results.json: {', '.join(bundle) or 'no benchmark JSON'}")
+EOF
+rm -rf "$JSON_DIR"
+
+log ""
+log "=================== summary"
+for line in "${SUMMARY[@]}"; do log "$line"; done
