@@ -1,20 +1,34 @@
-// Input checks shared by the grt kernels (CPU and CUDA entry points).
+// Input validation of the sampling ops (fps, knn), shared by the CPU and CUDA
+// entry points, and the packed-cloud helpers their kernels use.
 //
-// The Python wrappers in src/grt/ops/ validate first and raise Python
-// exceptions that name the argument; these checks guard direct calls of
-// torch.ops.grt.* so that no input reaches a kernel that could make it read
-// or write out of range.  Every message names the argument.
+// The C++ entry points own validation: the Python wrappers (src/grt/ops/)
+// only convert arguments, so torch.ops.grt.* and grt.ops.* refuse the same
+// inputs with the same messages.  Every message names the public Python
+// argument.  One exception type per kind of fault:
+//   wrong dtype                                  TORCH_CHECK_TYPE  -> TypeError
+//   wrong rank, shape, device or value           TORCH_CHECK_VALUE -> ValueError
+//   out-of-range index                           TORCH_CHECK_INDEX -> IndexError
 //
-// Offset convention (DESIGN.md §1): offset (B,) int32/int64, cumulative END
-// row of each cloud, no leading zero.  `segment()` turns an offset entry into
-// a [start, end) row range CLAMPED into [0, n], so any offset values
-// (unchecked device tensors) stay memory safe.
+// Offset convention (docs/ops.md): offset (B,) int32/int64, cumulative END row
+// of each cloud, no leading zero, offset[-1] == N.
+//
+// Values (offsets, per-cloud sample counts, coordinate range) are read on the
+// host once per call for CPU tensors.  CUDA values are trusted (no hidden
+// synchronisation) unless device value checks are on (GRT_CHECK_DEVICE_VALUES=1
+// or grt.ops._checks.set_check_device_values(True)); trusted offsets stay
+// memory safe because `segment()` clamps every cloud into [0, n].
+//
+// Host code only, apart from the two GRT_HD helpers at the end; compiles as
+// C++17 and C++20 under g++ and nvcc.
 #pragma once
 
 #include <ATen/ATen.h>
 #include <c10/util/Exception.h>
 
+#include <cmath>
 #include <cstdint>
+#include <limits>
+#include <string>
 
 #if defined(__CUDACC__)
 #define GRT_HD __host__ __device__ __forceinline__
@@ -24,64 +38,174 @@
 
 namespace grt {
 
-// TORCH_CHECK raising c10::ValueError (-> Python ValueError) / TypeError.
-#define GRT_CHECK_VALUE(cond, ...) TORCH_CHECK_VALUE(cond, __VA_ARGS__)
-#define GRT_CHECK_TYPE(cond, ...) TORCH_CHECK_TYPE(cond, __VA_ARGS__)
+constexpr int64_t kKnnMaxK = 128;  // keep equal to grt.ops.knn.MAX_K
+
+// Whether CUDA tensor values are checked too (defined in grt.cpp; read from
+// GRT_CHECK_DEVICE_VALUES at load, set from Python through grt._C).
+bool device_value_checks();
+bool set_device_value_checks(bool enabled);  // returns the previous setting
+
+// ---- metadata (never reads tensor data) -------------------------------------
 
 inline void check_rank(const at::Tensor& t, int64_t ndim, const char* name) {
-  GRT_CHECK_VALUE(t.dim() == ndim, name, " must be a ", ndim, "-D tensor, got shape ", t.sizes());
+  TORCH_CHECK_VALUE(t.dim() == ndim, name, " must be a ", ndim, "-D tensor, got shape ", t.sizes());
 }
 
-inline void check_dtype(const at::Tensor& t, at::ScalarType a, const char* name) {
-  GRT_CHECK_TYPE(t.scalar_type() == a, name, " must have dtype ", a, ", got ", t.scalar_type());
-}
-
-inline void check_floating(const at::Tensor& t, const char* name) {
-  GRT_CHECK_TYPE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, name,
-                 " must be float32 or float64, got ", t.scalar_type());
-}
-
-inline void check_index_dtype(const at::Tensor& t, const char* name) {
-  GRT_CHECK_TYPE(t.scalar_type() == at::kInt || t.scalar_type() == at::kLong, name,
-                 " must be int32 or int64, got ", t.scalar_type());
+// (N, D) float32/float64 coordinates, D >= 1.
+inline void check_coordinates_meta(const at::Tensor& t, const char* name) {
+  check_rank(t, 2, name);
+  TORCH_CHECK_TYPE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, name,
+                   " must be float32 or float64, got ", t.scalar_type());
+  TORCH_CHECK_VALUE(t.size(1) >= 1, name, " must have at least one coordinate column, got shape ", t.sizes());
 }
 
 inline void check_same_device(const at::Tensor& t, const char* name, const at::Tensor& like, const char* like_name) {
-  GRT_CHECK_VALUE(t.device() == like.device(), name, " is on ", t.device(), " but ", like_name, " is on ",
-                  like.device(), "; they must be on the same device");
+  TORCH_CHECK_VALUE(t.device() == like.device(), like_name, " is on ", like.device(), " but ", name, " is on ",
+                    t.device(), "; ", like_name, " and ", name, " must be on one device");
 }
 
 inline void check_device_type(const at::Tensor& t, at::DeviceType type, const char* name) {
-  GRT_CHECK_VALUE(t.device().type() == type, name, " must be a ", type, " tensor, got one on ", t.device());
+  TORCH_CHECK_VALUE(t.device().type() == type, name, " must be a ", type, " tensor, got one on ", t.device());
 }
 
-// Rank, dtype and device of an offset tensor (values: check_offset_values).
+// Suffix for a bad offset that has one entry per row of the data it indexes.
+inline std::string batch_vector_hint(const char* name, int64_t entries, int64_t rows) {
+  if (entries != rows || rows < 1) return "";
+  return std::string("; ") + name +
+         " has one entry per row, so it looks like a per-point batch vector: convert it with "
+         "grt.packed.offsets_from_batch";
+}
+
+// Rank, dtype and device of an offset tensor.
 inline void check_offset_meta(const at::Tensor& off, const char* name, const at::Tensor& like, const char* like_name) {
-  check_rank(off, 1, name);
-  check_index_dtype(off, name);
+  TORCH_CHECK_VALUE(off.dim() == 1, name, " must be a 1-D tensor (B,) of cumulative cloud end rows, got shape ",
+                    off.sizes());
+  TORCH_CHECK_TYPE(off.scalar_type() == at::kInt || off.scalar_type() == at::kLong, name,
+                   " must be int32 or int64, got ", off.scalar_type());
   check_same_device(off, name, like, like_name);
 }
 
-// Value check of a CPU offset tensor: non-negative, non-decreasing, last == n
-// (n < 0: skip the last-entry test).  O(B), no allocation.
-inline void check_offset_values(const at::Tensor& off, int64_t n, const char* name) {
-  TORCH_INTERNAL_ASSERT(off.device().is_cpu());
-  const at::Tensor o = off.to(at::kLong).contiguous();
-  const int64_t* p = o.data_ptr<int64_t>();
-  const int64_t b = o.numel();
+// Both offsets describe the same number of clouds.
+inline void check_same_batch(const at::Tensor& a, const char* a_name, int64_t a_rows, const at::Tensor& b,
+                             const char* b_name, int64_t b_rows) {
+  TORCH_CHECK_VALUE(a.numel() == b.numel(), a_name, " has ", a.numel(), " clouds but ", b_name, " has ", b.numel(),
+                    batch_vector_hint(a_name, a.numel(), a_rows), batch_vector_hint(b_name, b.numel(), b_rows));
+}
+
+// ---- values (read on the host) ----------------------------------------------
+
+// Whether the values of `t` are read here: always on the CPU, on CUDA only
+// when the user opted in.
+inline bool values_on_host(const at::Tensor& t) { return t.device().is_cpu() || device_value_checks(); }
+
+// A CPU int64 contiguous view of an offset (a copy only for int32 or CUDA).
+inline at::Tensor host_offsets(const at::Tensor& off) { return off.to(at::kCPU, at::kLong).contiguous(); }
+
+// Offset values: >= 0, non-decreasing, last == `last` (`what` says what that
+// number is).  An empty offset is legal only when `last` == 0.
+inline void check_offset_values(const at::Tensor& host, const char* name, int64_t last, const char* what,
+                                int64_t rows) {
+  const int64_t* p = host.data_ptr<int64_t>();
+  const int64_t b = host.numel();
+  const std::string hint = batch_vector_hint(name, b, rows);
   if (b == 0) {
-    GRT_CHECK_VALUE(n <= 0, name, " is empty (no clouds) but the data has ", n, " rows");
+    TORCH_CHECK_VALUE(last == 0, name, " is empty (no clouds) but ", what, " is ", last);
     return;
   }
-  GRT_CHECK_VALUE(p[0] >= 0, name, " must be non-negative, ", name, "[0] = ", p[0]);
+  TORCH_CHECK_VALUE(p[0] >= 0, name, " must be non-negative, ", name, "[0] = ", p[0], hint);
   for (int64_t i = 1; i < b; ++i) {
-    GRT_CHECK_VALUE(p[i] >= p[i - 1], name, " must be non-decreasing, ", name, "[", i, "] = ", p[i], " < ", name, "[",
-                    i - 1, "] = ", p[i - 1]);
+    TORCH_CHECK_VALUE(p[i] >= p[i - 1], name, " must be non-decreasing (cumulative end row of each cloud), ", name,
+                      "[", i, "] = ", p[i], " < ", name, "[", i - 1, "] = ", p[i - 1], hint);
   }
-  if (n >= 0) {
-    GRT_CHECK_VALUE(p[b - 1] == n, name, "[-1] must equal the number of rows (", n, "), got ", p[b - 1]);
-  }
+  TORCH_CHECK_VALUE(p[b - 1] == last, name, "[-1] must equal ", what, " (", last, "), got ", p[b - 1], hint);
 }
+
+// Largest |coordinate| whose squared distances cannot overflow: with
+// |x| <= L, d = sum of D squared differences <= 4 D L^2 = max / 2 (a factor-2
+// margin for rounding), so a real distance is never +inf, the padding marker.
+template <typename scalar_t>
+double max_coordinate(int64_t dims) {
+  return std::sqrt(static_cast<double>(std::numeric_limits<scalar_t>::max()) / (8.0 * static_cast<double>(dims)));
+}
+
+// Largest |x| over the finite-or-infinite entries (NaN is ignored: the NaN
+// rules of the kernels handle it).
+inline double abs_max(const at::Tensor& t) {
+  if (t.numel() == 0) return 0.0;
+  if (!t.device().is_cpu()) {
+    const double inf = std::numeric_limits<double>::infinity();
+    return at::nan_to_num(t.abs(), 0.0, inf, inf).max().item<double>();
+  }
+  const at::Tensor c = t.contiguous();
+  double result = 0.0;
+  AT_DISPATCH_FLOATING_TYPES(c.scalar_type(), "grt_abs_max", [&] {
+    const scalar_t* p = c.data_ptr<scalar_t>();
+    scalar_t m = 0;
+    for (int64_t i = 0, n = c.numel(); i < n; ++i) {
+      const scalar_t a = std::abs(p[i]);
+      m = a > m ? a : m;  // NaN compares false: ignored
+    }
+    result = static_cast<double>(m);
+  });
+  return result;
+}
+
+inline void check_coordinate_range(const at::Tensor& t, const char* name) {
+  const double limit = t.scalar_type() == at::kFloat ? max_coordinate<float>(t.size(1)) : max_coordinate<double>(t.size(1));
+  const double m = abs_max(t);
+  TORCH_CHECK_VALUE(m <= limit, name, " has a coordinate of magnitude ", m, "; ", t.scalar_type(),
+                    " squared distances in ", t.size(1), "-D stay finite only for |x| <= ", limit,
+                    " (shift or scale the coordinates, or use float64)");
+}
+
+// ---- the ops' argument checks -----------------------------------------------
+
+inline void check_fps_args(const at::Tensor& points, const at::Tensor& offset, const at::Tensor& new_offset,
+                           int64_t num_samples) {
+  check_coordinates_meta(points, "points");
+  const int64_t n = points.size(0);
+  check_offset_meta(offset, "offset", points, "points");
+  check_offset_meta(new_offset, "new_offset", points, "points");
+  TORCH_CHECK_TYPE(new_offset.scalar_type() == offset.scalar_type(), "new_offset must have the dtype of offset (",
+                   offset.scalar_type(), "), got ", new_offset.scalar_type());
+  check_same_batch(new_offset, "new_offset", num_samples, offset, "offset", n);
+  TORCH_CHECK_VALUE(num_samples >= 0, "num_samples must be >= 0, got ", num_samples);
+  if (!values_on_host(points)) return;
+  const at::Tensor o = host_offsets(offset), no = host_offsets(new_offset);
+  check_offset_values(o, "offset", n, "the number of rows of points", n);
+  check_offset_values(no, "new_offset", num_samples, "num_samples", num_samples);
+  const int64_t *po = o.data_ptr<int64_t>(), *pn = no.data_ptr<int64_t>();
+  for (int64_t b = 0; b < o.numel(); ++b) {
+    const int64_t size = po[b] - (b ? po[b - 1] : 0), m = pn[b] - (b ? pn[b - 1] : 0);
+    TORCH_CHECK_VALUE(m <= size, "new_offset asks for more samples than points: cloud ", b, " has ", size,
+                      " points but ", m, " samples requested");
+  }
+  check_coordinate_range(points, "points");
+}
+
+inline void check_knn_args(const at::Tensor& query, const at::Tensor& query_offset, const at::Tensor& ref,
+                           const at::Tensor& ref_offset, int64_t k) {
+  check_coordinates_meta(query, "query");
+  check_rank(ref, 2, "ref");
+  TORCH_CHECK_TYPE(ref.scalar_type() == query.scalar_type(), "ref must have the dtype of query (",
+                   query.scalar_type(), "), got ", ref.scalar_type());
+  check_same_device(ref, "ref", query, "query");
+  TORCH_CHECK_VALUE(ref.size(1) == query.size(1), "ref must have ", query.size(1), " columns like query, got shape ",
+                    ref.sizes());
+  TORCH_CHECK_VALUE(k >= 1, "k must be >= 1, got ", k);
+  TORCH_CHECK_VALUE(k <= kKnnMaxK, "k must be <= ", kKnnMaxK, " (the largest k the grt kernels support), got ", k);
+  const int64_t m = query.size(0), n = ref.size(0);
+  check_offset_meta(query_offset, "query_offset", query, "query");
+  check_offset_meta(ref_offset, "ref_offset", ref, "ref");
+  check_same_batch(ref_offset, "ref_offset", n, query_offset, "query_offset", m);
+  if (!values_on_host(query)) return;
+  check_offset_values(host_offsets(query_offset), "query_offset", m, "the number of rows of query", m);
+  check_offset_values(host_offsets(ref_offset), "ref_offset", n, "the number of rows of ref", n);
+  check_coordinate_range(query, "query");
+  check_coordinate_range(ref, "ref");
+}
+
+// ---- packed-cloud helpers of the kernels (host and device) ------------------
 
 // [start, end) rows of cloud b, clamped into [0, n] (start <= end).
 template <typename index_t>
@@ -107,57 +231,6 @@ GRT_HD int64_t cloud_of(const index_t* off, int64_t B, int64_t row) {
     }
   }
   return lo;
-}
-
-// ---- argument checks of the sampling ops (both backends) -------------------
-
-constexpr int64_t kKnnMaxK = 128;  // keep equal to grt.ops.knn.MAX_K
-
-inline void check_fps_args(const at::Tensor& points, const at::Tensor& offset, const at::Tensor& new_offset,
-                           int64_t num_samples) {
-  check_rank(points, 2, "points");
-  check_floating(points, "points");
-  GRT_CHECK_VALUE(points.size(1) >= 1, "points must have at least one coordinate column, got shape ", points.sizes());
-  check_offset_meta(offset, "offset", points, "points");
-  check_offset_meta(new_offset, "new_offset", points, "points");
-  GRT_CHECK_TYPE(new_offset.scalar_type() == offset.scalar_type(), "new_offset must have the dtype of offset (",
-                 offset.scalar_type(), "), got ", new_offset.scalar_type());
-  GRT_CHECK_VALUE(new_offset.numel() == offset.numel(), "new_offset has ", new_offset.numel(),
-                  " clouds but offset has ", offset.numel());
-  GRT_CHECK_VALUE(num_samples >= 0, "num_samples must be >= 0, got ", num_samples);
-  if (points.device().is_cpu()) {
-    check_offset_values(offset, points.size(0), "offset");
-    check_offset_values(new_offset, num_samples, "new_offset");
-    const at::Tensor o = offset.to(at::kLong).contiguous(), no = new_offset.to(at::kLong).contiguous();
-    const int64_t *po = o.data_ptr<int64_t>(), *pn = no.data_ptr<int64_t>();
-    for (int64_t b = 0; b < o.numel(); ++b) {
-      const int64_t n = po[b] - (b ? po[b - 1] : 0), m = pn[b] - (b ? pn[b - 1] : 0);
-      GRT_CHECK_VALUE(m <= n, "new_offset asks for more samples than points: cloud ", b, " has ", n,
-                      " points but ", m, " samples requested");
-    }
-  }
-}
-
-inline void check_knn_args(const at::Tensor& query, const at::Tensor& query_offset, const at::Tensor& ref,
-                           const at::Tensor& ref_offset, int64_t k) {
-  check_rank(query, 2, "query");
-  check_floating(query, "query");
-  GRT_CHECK_VALUE(query.size(1) >= 1, "query must have at least one coordinate column, got shape ", query.sizes());
-  check_rank(ref, 2, "ref");
-  check_dtype(ref, query.scalar_type(), "ref");
-  check_same_device(ref, "ref", query, "query");
-  GRT_CHECK_VALUE(ref.size(1) == query.size(1), "ref must have ", query.size(1), " columns like query, got shape ",
-                  ref.sizes());
-  GRT_CHECK_VALUE(k >= 1, "k must be >= 1, got ", k);
-  GRT_CHECK_VALUE(k <= kKnnMaxK, "k must be <= ", kKnnMaxK, " (the largest k the grt kernels support), got ", k);
-  check_offset_meta(query_offset, "query_offset", query, "query");
-  check_offset_meta(ref_offset, "ref_offset", query, "query");
-  GRT_CHECK_VALUE(ref_offset.numel() == query_offset.numel(), "ref_offset has ", ref_offset.numel(),
-                  " clouds but query_offset has ", query_offset.numel());
-  if (query.device().is_cpu()) {
-    check_offset_values(query_offset, query.size(0), "query_offset");
-    check_offset_values(ref_offset, ref.size(0), "ref_offset");
-  }
 }
 
 }  // namespace grt

@@ -5,11 +5,19 @@
 // (TORCH_LIBRARY_IMPL(grt, CUDA, m)); fake kernels and autograd live in
 // src/grt/ops/<op>.py.  Call through torch.ops.grt.<name> (or grt.ops).
 //
-// Conventions (DESIGN.md §1): packed clouds, `offset` = (B,) int32/int64
+// Conventions (docs/ops.md): packed clouds, `offset` = (B,) int32/int64
 // cumulative END index of each cloud, no leading zero, offset[-1] == N.
+// Input validation: csrc/checks.h.  The module grt._C also holds the switch
+// of the device value checks (set_check_device_values / check_device_values).
 
 #include <Python.h>
 #include <torch/library.h>
+
+#include <atomic>
+#include <cstdlib>
+#include <cstring>
+
+#include "checks.h"
 
 TORCH_LIBRARY(grt, m) {
   // Farthest point sampling.
@@ -25,7 +33,7 @@ TORCH_LIBRARY(grt, m) {
   //      ascending, ties to the lower index.
   m.def("knn(Tensor query, Tensor query_offset, Tensor ref, Tensor ref_offset, int k) -> (Tensor, Tensor)");
 
-  // Fused Gaussian / softmax vector attention (DESIGN.md §2).
+  // Fused Gaussian / softmax vector attention (docs/ops.md).
   //   q (N, C), k (M, C), v (M, C), pe (N, K, C), idx (N, K) int64 (-1 = none)
   //   mode: "gaussian" | "softmax"
   //   -> (out (N, C), lse): lse = per-(n, c) log-sum-exp of z over the valid
@@ -42,6 +50,33 @@ TORCH_LIBRARY(grt, m) {
       "-> (Tensor, Tensor, Tensor, Tensor)");
 }
 
+namespace grt {
+namespace {
+bool env_flag(const char* name) {
+  const char* v = std::getenv(name);
+  return v != nullptr && std::strcmp(v, "1") == 0;
+}
+std::atomic<bool> g_device_value_checks{env_flag("GRT_CHECK_DEVICE_VALUES")};
+}  // namespace
+
+bool device_value_checks() { return g_device_value_checks.load(std::memory_order_relaxed); }
+bool set_device_value_checks(bool enabled) { return g_device_value_checks.exchange(enabled); }
+}  // namespace grt
+
+static PyObject* py_set_check_device_values(PyObject*, PyObject* arg) {
+  const int on = PyObject_IsTrue(arg);
+  if (on < 0) return nullptr;
+  return PyBool_FromLong(grt::set_device_value_checks(on != 0));
+}
+
+static PyObject* py_check_device_values(PyObject*, PyObject*) { return PyBool_FromLong(grt::device_value_checks()); }
+
+static PyMethodDef grt_methods[] = {
+    {"set_check_device_values", py_set_check_device_values, METH_O,
+     "Turn value checks of CUDA tensors on or off; returns the previous setting."},
+    {"check_device_values", py_check_device_values, METH_NOARGS, "Whether CUDA tensor values are checked."},
+    {nullptr, nullptr, 0, nullptr}};
+
 // `import grt._C` loads this library and with it the registrations above.
-static struct PyModuleDef grt_module = {PyModuleDef_HEAD_INIT, "_C", "grt operator library", -1, nullptr};
+static struct PyModuleDef grt_module = {PyModuleDef_HEAD_INIT, "_C", "grt operator library", -1, grt_methods};
 PyMODINIT_FUNC PyInit__C(void) { return PyModule_Create(&grt_module); }

@@ -1,5 +1,5 @@
 """grt.ops.fps / sample_offsets: against the pure-PyTorch twin, an independent
-float64 oracle, the semantics of DESIGN.md §2 and every bad input."""
+float64 oracle, the semantics of docs/ops.md and every bad input."""
 
 from __future__ import annotations
 
@@ -286,7 +286,7 @@ def test_fps_direct_op_checks():
 @requires_cuda
 def test_fps_cuda_device_mismatch():
     p, o, n = _good()
-    with pytest.raises(ValueError, match="offset"):
+    with pytest.raises(ValueError, match="points is on cuda:0 but offset is on cpu"):
         grt.ops.fps(p.cuda(), o, n.cuda(), num_samples=8)
     with pytest.raises(ValueError, match="new_offset"):
         grt.ops.fps(p.cuda(), o.cuda(), n, num_samples=8)
@@ -301,6 +301,112 @@ def test_fps_cuda_unchecked_offsets_stay_in_range():
     assert ((idx >= -1) & (idx < p.shape[0])).all()
     assert idx[10] == -1
     assert torch.equal(idx[:10], grt.ops.fps(p, o, torch.tensor([10, 12]))[:10])
+
+
+def test_fps_numpy_scalars_and_python_offsets():
+    p, o, n = _good()
+    want = grt.ops.fps(p, o, n)
+    assert torch.equal(grt.ops.fps(p, o, n, num_samples=np.int64(8)), want)
+    assert torch.equal(grt.ops.fps(p, [10, 16], [5, 8]), want)
+    assert torch.equal(grt.ops.fps(p, np.array([10, 16]), np.array([5, 8], dtype=np.int64)), want)
+    assert torch.equal(grt.ops.fps(p, np.array([10, 16], np.int32), np.array([5, 8], np.int32)), want)
+    with pytest.raises(TypeError, match="num_samples must be an int, got bool"):
+        grt.ops.fps(p, o, n, num_samples=True)
+    for bad in ([10.0, 16.0], {"a": 1}, None, [[10, 16]], ["10", "16"]):
+        with pytest.raises(TypeError, match="offset must be a 1-D int32/int64 tensor"):
+            grt.ops.fps(p, bad, n)
+
+
+def test_fps_batch_vector_as_offset():
+    p, _, n = _good()
+    batch = torch.tensor([0] * 10 + [1] * 6)
+    with pytest.raises(ValueError, match="looks like a per-point batch vector.*grt.packed.offsets_from_batch"):
+        grt.ops.fps(p, batch, n)
+    with pytest.raises(ValueError, match=r"offset\[-1\] must equal .* per-point batch vector"):
+        grt.ops.fps(p, batch, torch.arange(1, 17))  # same B: found from the values
+
+
+@pytest.mark.parametrize("dtype, big", [(torch.float32, 1e19), (torch.float32, math.inf), (torch.float64, 1e160)])
+def test_fps_refuses_overflowing_coordinates(dtype, big):
+    """Squared distances that overflow would make FPS pick arbitrary rows."""
+    points = torch.tensor([[0.0, 0.0], [big, 0.0], [1.0, 1.0]], dtype=dtype)
+    off, new = make_offset([3]), make_offset([2])
+    for fn in (grt.ops.fps, ref.fps):
+        with pytest.raises(ValueError, match="points has a coordinate of magnitude"):
+            fn(points, off, new)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_fps_large_coordinates_in_range(device):
+    """float32 coordinates up to the documented limit give the true farthest points."""
+    limit = math.sqrt(torch.finfo(torch.float32).max / 16)  # D = 2
+    points = torch.tensor([[0.0, 0.0], [0.5, 0.5], [-1.0, 0.25], [1.0, -1.0], [0.9, 0.9]], dtype=torch.float64)
+    points = (points * limit * 0.999).float().to(device)
+    idx = grt.ops.fps(points, make_offset([5], device=device), make_offset([5], device=device)).cpu()
+    assert idx.tolist() == oracle_fps(points.cpu().double().numpy(), [5], [5])
+    assert torch.equal(idx, ref.fps(points.cpu(), make_offset([5]), make_offset([5])))
+
+
+def test_fps_nan_still_allowed_by_range_check():
+    points = torch.tensor([[0.0, 0.0], [float("nan"), 1.0], [3.0, 4.0]])
+    assert grt.ops.fps(points, make_offset([3]), make_offset([3])).tolist() == [0, 2, 1]
+
+
+def test_check_device_values_switch():
+    from grt import _C
+    from grt.ops._checks import set_check_device_values, values_checkable
+
+    previous = set_check_device_values(True)
+    try:
+        assert _C.check_device_values() is True
+        assert set_check_device_values(False) is True and _C.check_device_values() is False
+        assert values_checkable(torch.zeros(1)) and not values_checkable(torch.zeros(1, device="meta"))
+    finally:
+        set_check_device_values(previous)
+
+
+def test_check_device_values_env(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    code = "import grt; from grt import _C; print(_C.check_device_values())"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=dict(os.environ, GRT_CHECK_DEVICE_VALUES="1"), capture_output=True,
+        text=True, timeout=120, check=True,
+    )
+    assert out.stdout.strip() == "True"
+
+
+@requires_cuda
+def test_fps_cuda_device_values_opt_in():
+    from grt.ops._checks import set_check_device_values
+
+    p, o, _ = _good()
+    bad = torch.tensor([11, 12], device="cuda")
+    previous = set_check_device_values(True)
+    try:
+        with pytest.raises(ValueError, match="more samples than points"):
+            grt.ops.fps(p.cuda(), o.cuda(), bad, num_samples=12)
+        with pytest.raises(ValueError, match="points has a coordinate"):
+            grt.ops.fps(torch.full((16, 2), 1e20, device="cuda"), o.cuda(), _good()[2].cuda(), num_samples=8)
+    finally:
+        set_check_device_values(previous)
+
+
+@pytest.mark.slow
+def test_fps_compile_without_num_samples():
+    """fullgraph torch.compile (inductor) of fps without num_samples: a data-dependent size."""
+    points, offset = make_ragged([30, 0, 7, 1], 2, torch.float32, "cpu", seed=8)
+    new_offset = grt.ops.sample_offsets(offset, 0.5)
+
+    def down(points, offset, new_offset):
+        idx = grt.ops.fps(points, offset, new_offset)
+        return idx, points[idx]
+
+    got = torch.compile(down, fullgraph=True, backend="inductor")(points, offset, new_offset)
+    want = down(points, offset, new_offset)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
 
 
 def test_fps_cpu_vector_paths_agree(tmp_path):

@@ -1,5 +1,5 @@
 """grt.ops.knn: against the pure-PyTorch twin, scipy's cKDTree, the padding and
-tie rules of DESIGN.md §2, torch.compile, and every bad input."""
+tie rules of docs/ops.md, torch.compile, and every bad input."""
 
 from __future__ import annotations
 
@@ -99,8 +99,9 @@ def test_knn_grid_ties(device, k):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_knn_empty_clouds(device):
-    query = torch.rand(4, 2, device=device)
-    refs = torch.rand(3, 2, device=device)
+    g = torch.Generator().manual_seed(12)
+    query = torch.rand(4, 2, generator=g).to(device)
+    refs = torch.rand(3, 2, generator=g).to(device)
     qoff, roff = make_offset([0, 2, 2, 0], device=device), make_offset([3, 0, 0, 0], device=device)
     idx, dist2 = grt.ops.knn(query, qoff, refs, roff, 2)
     assert (idx == -1).all() and torch.isinf(dist2).all()
@@ -249,10 +250,76 @@ def test_knn_direct_op_checks():
         torch.ops.grt.knn(q, qo, r.double(), ro, 4)
 
 
+def test_knn_numpy_k_and_python_offsets():
+    q, qo, r, ro = _good()
+    want = grt.ops.knn(q, qo, r, ro, 4)
+    for got in (
+        grt.ops.knn(q, qo, r, ro, np.int64(4)),
+        grt.ops.knn(q, qo.tolist(), r, ro.numpy(), 4),
+        grt.ops.knn(q, tuple(qo.tolist()), r, ro.int().numpy(), np.int32(4)),
+    ):
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    with pytest.raises(TypeError, match="k must be an int, got bool"):
+        grt.ops.knn(q, qo, r, ro, True)
+    with pytest.raises(TypeError, match="k must be an int, got Tensor"):
+        grt.ops.knn(q, qo, r, ro, torch.tensor(4))
+    with pytest.raises(TypeError, match="ref_offset must be a 1-D int32/int64 tensor"):
+        grt.ops.knn(q, qo, r, [10.0, 16.0], 4)
+    with pytest.raises(TypeError, match="ref must be a torch.Tensor"):
+        grt.ops.knn(q, qo, r.numpy(), ro, 4)
+
+
+def test_knn_batch_vector_as_offset():
+    q, qo, r, ro = _good()
+    qbatch = torch.repeat_interleave(torch.arange(2), torch.diff(qo, prepend=qo.new_zeros(1)))
+    rbatch = torch.repeat_interleave(torch.arange(2), torch.diff(ro, prepend=ro.new_zeros(1)))
+    with pytest.raises(ValueError, match="query_offset has one entry per row.*grt.packed.offsets_from_batch"):
+        grt.ops.knn(q, qbatch, r, ro, 4)
+    with pytest.raises(ValueError, match="ref_offset has one entry per row.*grt.packed.offsets_from_batch"):
+        grt.ops.knn(q, qo, r, rbatch, 4)
+    with pytest.raises(ValueError, match=r"query_offset\[-1\].*per-point batch vector"):
+        grt.ops.knn(r, rbatch, r, rbatch, 4)  # same B: found from the values
+
+
+@pytest.mark.parametrize("dtype, big", [(torch.float32, 1e19), (torch.float32, -math.inf), (torch.float64, 1e160)])
+@pytest.mark.parametrize("culprit", ["query", "ref"])
+def test_knn_refuses_overflowing_coordinates(dtype, big, culprit):
+    q, qo, r, ro = (t.to(dtype) if t.is_floating_point() else t for t in _good())
+    (q if culprit == "query" else r)[3, 1] = big
+    for fn in (grt.ops.knn, ref.knn):
+        with pytest.raises(ValueError, match=f"{culprit} has a coordinate of magnitude"):
+            fn(q, qo, r, ro, 4)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_knn_far_neighbour_is_not_padding(device):
+    """A real neighbour at the largest allowed float32 distance keeps a finite dist2."""
+    limit = math.sqrt(torch.finfo(torch.float32).max / 16)  # D = 2
+    refs = torch.tensor([[-limit, -limit], [limit, limit]], dtype=torch.float64).mul(0.999).float().to(device)
+    query = refs[:1].clone()
+    off = make_offset([1], device=device)
+    idx, dist2 = grt.ops.knn(query, off, refs, make_offset([2], device=device), 3)
+    assert idx.cpu().tolist() == [[0, 1, -1]]
+    assert torch.isfinite(dist2[0, :2]).all() and dist2[0, 1] > 1e38 and torch.isinf(dist2[0, 2])
+
+
+@requires_cuda
+def test_knn_cuda_device_values_opt_in():
+    from grt.ops._checks import set_check_device_values
+
+    q, qo, r, ro = (t.cuda() for t in _good())
+    previous = set_check_device_values(True)
+    try:
+        with pytest.raises(ValueError, match="ref_offset must be non-decreasing"):
+            grt.ops.knn(q, qo, r, torch.tensor([12, 10], device="cuda"), 4)
+    finally:
+        set_check_device_values(previous)
+
+
 @requires_cuda
 def test_knn_cuda_device_mismatch():
     q, qo, r, ro = _good()
-    with pytest.raises(ValueError, match="ref"):
+    with pytest.raises(ValueError, match="query is on cuda:0 but ref is on cpu"):
         grt.ops.knn(q.cuda(), qo.cuda(), r, ro.cuda(), 4)
     with pytest.raises(ValueError, match="ref_offset"):
         grt.ops.knn(q.cuda(), qo.cuda(), r.cuda(), ro, 4)

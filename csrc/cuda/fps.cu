@@ -20,7 +20,8 @@
 // lower row.  Distances use __fsub_rn/__fmul_rn/__fadd_rn in the CPU's order:
 // identical indices on both devices.
 //
-// Offsets are read on the device only (no host synchronisation) and every
+// Offsets are read on the device only (no host synchronisation unless the
+// user turned device value checks on, csrc/checks.h) and every
 // segment is clamped into range (csrc/checks.h: segment()); a cloud asked for
 // more samples than it has rows gets -1 in the surplus output slots.
 #include <ATen/ATen.h>
@@ -285,7 +286,7 @@ at::Tensor fps_cuda(const at::Tensor& points, const at::Tensor& offset, const at
                     int64_t num_samples) {
   check_fps_args(points, offset, new_offset, num_samples);
   check_device_type(points, at::kCUDA, "points");
-  GRT_CHECK_VALUE(points.size(0) < INT_MAX, "points has ", points.size(0), " rows; the CUDA kernel supports < 2^31");
+  TORCH_CHECK_VALUE(points.size(0) < INT_MAX, "points has ", points.size(0), " rows; the CUDA kernel supports < 2^31");
   const c10::cuda::CUDAGuard guard(points.device());
   at::Tensor out = at::empty({num_samples}, points.options().dtype(at::kLong));
   const int64_t B = offset.numel();

@@ -169,8 +169,8 @@ std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query, const at::T
                                             const at::Tensor& ref, const at::Tensor& ref_offset, int64_t k) {
   check_knn_args(query, query_offset, ref, ref_offset, k);
   check_device_type(query, at::kCUDA, "query");
-  GRT_CHECK_VALUE(ref.size(0) < INT_MAX && query.size(0) < INT_MAX,
-                  "the CUDA knn kernel supports fewer than 2^31 rows in query and ref");
+  TORCH_CHECK_VALUE(ref.size(0) < INT_MAX && query.size(0) < INT_MAX,
+                    "the CUDA knn kernel supports fewer than 2^31 rows in query and ref");
   const c10::cuda::CUDAGuard guard(query.device());
   at::Tensor idx = at::empty({query.size(0), k}, query.options().dtype(at::kLong));
   at::Tensor dist = at::empty({query.size(0), k}, query.options());

@@ -1,9 +1,11 @@
 """Fused point-cloud operators of grt, over ``torch.ops.grt.*``.
 
-Every function validates its inputs at the boundary (naming the culprit),
-dispatches to the CPU or CUDA kernel, has a fake kernel for ``torch.compile``
-and autograd where differentiable, and a pure-PyTorch twin in
+Every op is validated once, at its C++ entry point (messages name the
+argument; TypeError / ValueError / IndexError by kind of fault), dispatches
+to the CPU or CUDA kernel, has a fake kernel for ``torch.compile`` and
+autograd where differentiable, and a pure-PyTorch twin in
 :mod:`grt.ops.reference` (selected for all ops by :func:`use_reference`).
+Conventions, semantics and the validation policy: docs/ops.md.
 """
 
 from . import _extension  # noqa: F401  (must come first: loads the kernels)

@@ -1,42 +1,42 @@
-"""Input validation shared by every ``grt.ops`` wrapper.
+"""Argument helpers of the ``grt.ops`` wrappers, and the device value-check switch.
 
-Each helper raises a Python exception whose message starts with the argument's
-name: :class:`TypeError` for a wrong Python type or tensor dtype,
-:class:`ValueError` for a wrong rank, shape, device or value.  All helpers
-return their (unchanged) input so they can be chained.
+The C++ entry points validate the sampling ops (``csrc/checks.h``); the
+wrappers use this module only for what C++ cannot do: turn numpy scalars and
+Python lists / numpy arrays into the ints and tensors the schema takes, and
+refuse other Python types with a :class:`TypeError` naming the argument.
+The pure-PyTorch references and the layers of :mod:`grt.nn` use the
+``check_*`` helpers for their own arguments.  Messages start with the
+argument's name: :class:`TypeError` for a wrong Python type or tensor dtype,
+:class:`ValueError` for a wrong rank, shape, device or value.
 
-Offset values and other data-dependent checks
---------------------------------------------
-Checking the *values* of an offset tensor (non-decreasing, ending at ``N``)
-needs them on the host.  The helpers therefore check values only where that is
-free:
-
-* CPU tensors: always checked (an O(B) pass over memory the caller owns).
-* CUDA tensors: NOT checked by default, because reading them back would be a
-  hidden device-to-host synchronisation.  The CUDA kernels are written to be
-  memory safe for any offset values (every segment is clamped into ``[0, N]``),
-  so a bad CUDA offset can give a wrong answer but never an out-of-range
-  access.  Pass ``check_values=True``, or set the environment variable
-  ``GRT_CHECK_DEVICE_VALUES=1`` (or call :func:`set_check_device_values`),
-  to validate CUDA offsets too, at the cost of one synchronisation per check.
-* Under ``torch.compile`` tracing (fake tensors) value checks are skipped.
+Offset values and other data-dependent checks (docs/ops.md)
+-----------------------------------------------------------
+Reading values needs them on the host, so they are checked only where that
+is free: CPU tensors always; CUDA tensors only after
+:func:`set_check_device_values` ``(True)`` or with ``GRT_CHECK_DEVICE_VALUES=1``
+in the environment (one synchronisation per check), because the CUDA kernels
+are memory safe for any offset values (every segment is clamped into range):
+a bad CUDA offset can give a wrong answer but never an out-of-range access.
+Under ``torch.compile`` tracing (fake tensors) value checks are skipped.  The
+switch lives in the compiled library, so the C++ checks and these helpers
+obey the same setting.
 """
 
 from __future__ import annotations
 
-import os
+import operator
 from typing import Iterable, Optional, Sequence
 
 import torch
 
+from grt import _C
+
 __all__ = [
     "check_tensor",
     "check_offset",
-    "check_same_batch",
     "check_int",
     "check_same_device",
-    "check_offset_values",
-    "offset_values",
+    "as_offset",
     "values_checkable",
     "set_check_device_values",
     "is_tracing",
@@ -44,15 +44,10 @@ __all__ = [
 
 INDEX_DTYPES = (torch.int32, torch.int64)
 
-_check_device_values = os.environ.get("GRT_CHECK_DEVICE_VALUES", "0") == "1"
-
 
 def set_check_device_values(enabled: bool) -> bool:
     """Globally enable (``True``) value checks on CUDA tensors; returns the previous setting."""
-    global _check_device_values
-    previous = _check_device_values
-    _check_device_values = bool(enabled)
-    return previous
+    return _C.set_check_device_values(bool(enabled))
 
 
 try:  # private torch APIs, resolved once (these helpers run on every op call)
@@ -88,7 +83,7 @@ def values_checkable(t: torch.Tensor, check_values: Optional[bool] = None) -> bo
         return False
     if check_values:
         return True
-    return t.device.type == "cpu" or _check_device_values
+    return t.device.type == "cpu" or _C.check_device_values()
 
 
 def _same_device(a: torch.device, b: torch.device) -> bool:
@@ -100,10 +95,6 @@ def _same_device(a: torch.device, b: torch.device) -> bool:
         current = torch.cuda.current_device() if a.type == "cuda" else 0
         return (a.index if a.index is not None else current) == (b.index if b.index is not None else current)
     return a.index == b.index
-
-
-def _device_str(d) -> str:
-    return str(torch.device(d))
 
 
 def check_tensor(
@@ -132,7 +123,7 @@ def check_tensor(
     if device is not None:
         want = device.device if isinstance(device, torch.Tensor) else torch.device(device)
         if not _same_device(t.device, want):
-            raise ValueError(f"{name} is on {t.device} but must be on {_device_str(want)} (same device as the other inputs)")
+            raise ValueError(f"{name} is on {t.device} but must be on {want} (same device as the other inputs)")
     if shape is not None:
         if len(shape) != t.dim():
             raise ValueError(f"{name} must have {len(shape)} dimensions, got shape {tuple(t.shape)}")
@@ -148,19 +139,45 @@ def check_same_device(*named: tuple) -> None:
     first_name, first = named[0]
     for name, t in named[1:]:
         if not _same_device(t.device, first.device):
-            raise ValueError(f"{name} is on {t.device} but {first_name} is on {first.device}; they must be on the same device")
+            raise ValueError(
+                f"{first_name} is on {first.device} but {name} is on {t.device}; "
+                f"{first_name} and {name} must be on one device"
+            )
 
 
 def check_int(name: str, value, minimum: Optional[int] = None, maximum: Optional[int] = None) -> int:
-    """Check that ``value`` is a Python int (or a ``torch.SymInt`` while tracing; bools and tensors are refused) within bounds."""
-    if isinstance(value, bool) or not isinstance(value, (int, torch.SymInt)):
+    """``value`` as an int within bounds: a Python or numpy integer (anything with
+    ``__index__``), or a ``torch.SymInt`` while tracing; bools and tensors are refused."""
+    if isinstance(value, torch.SymInt):
+        return value
+    if isinstance(value, (bool, torch.Tensor)) or not hasattr(type(value), "__index__"):
         raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if isinstance(value, int):
-        if minimum is not None and value < minimum:
-            raise ValueError(f"{name} must be >= {minimum}, got {value}")
-        if maximum is not None and value > maximum:
-            raise ValueError(f"{name} must be <= {maximum}, got {value}")
+    value = operator.index(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be <= {maximum}, got {value}")
     return value
+
+
+def as_offset(name: str, offset, like: torch.Tensor) -> torch.Tensor:
+    """``offset`` as a tensor: tensors pass unchanged; a list / tuple / numpy array
+    of ints becomes an int64 (numpy: its own int dtype) tensor on ``like``'s device."""
+    if isinstance(offset, torch.Tensor):
+        return offset
+    if isinstance(offset, (list, tuple)) or type(offset).__module__ == "numpy":
+        try:
+            t = torch.as_tensor(offset)
+        except (TypeError, ValueError, RuntimeError):
+            t = None
+        if t is not None and t.dim() == 1 and t.numel() == 0:
+            t = t.long()  # [] has no dtype: no clouds
+        if t is not None and t.dtype in INDEX_DTYPES and t.dim() == 1:
+            return t.to(like.device)
+    raise TypeError(
+        f"{name} must be a 1-D int32/int64 tensor (or a list / numpy array of ints) of the cumulative end row "
+        f"of each cloud, got {type(offset).__name__}"
+    )
 
 
 def check_offset(
@@ -192,20 +209,11 @@ def check_offset(
             raise ValueError(f"{name} is empty (no clouds) but the data has {n} rows")
         return offset
     if values_checkable(offset, check_values):
-        check_offset_values(name, offset, n)
+        _check_offset_values(name, offset.detach().tolist(), n)
     return offset
 
 
-def offset_values(offset: torch.Tensor) -> list:
-    """The offsets as a Python list of ints (one device-to-host copy for CUDA tensors)."""
-    return offset.detach().tolist()
-
-
-def check_offset_values(name: str, offset, n: Optional[int] = None) -> list:
-    """Value checks of :func:`check_offset` on a host copy; returns the values as a list."""
-    vals = offset_values(offset) if isinstance(offset, torch.Tensor) else list(offset)
-    if not vals:
-        return vals
+def _check_offset_values(name: str, vals: list, n: Optional[int]) -> None:
     if vals[0] < 0:
         raise ValueError(f"{name} must be non-negative; {name}[0] = {vals[0]}")
     for i in range(1, len(vals)):
@@ -216,12 +224,3 @@ def check_offset_values(name: str, offset, n: Optional[int] = None) -> list:
             )
     if n is not None and isinstance(n, int) and vals[-1] != n:
         raise ValueError(f"{name}[-1] must equal the number of rows ({n}), got {vals[-1]}")
-    return vals
-
-
-def check_same_batch(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor) -> None:
-    """Both offsets describe the same number of clouds."""
-    if a.shape[0] != b.shape[0]:
-        raise ValueError(
-            f"{name_a} has {a.shape[0]} clouds but {name_b} has {b.shape[0]}; the offsets must describe the same batch"
-        )

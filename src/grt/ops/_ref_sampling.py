@@ -1,7 +1,8 @@
 """Pure-PyTorch twins of the sampling ops (slow, obviously correct).
 
 Same signatures and semantics as :func:`grt.ops.fps`, :func:`grt.ops.knn` and
-:func:`grt.ops.sample_offsets` (DESIGN.md §2), including the NaN rules:
+:func:`grt.ops.sample_offsets` (docs/ops.md), including the NaN rules and the
+coordinate range (a ``ValueError`` where squared distances could overflow):
 
 * FPS: the running min-distance of a point whose distance to a chosen sample is
   NaN becomes ``-1`` (below every real distance, above "already chosen"), so a
@@ -17,16 +18,22 @@ compiled kernels, so FPS indices agree bit for bit.
 
 from __future__ import annotations
 
+import functools
 import math
+import numbers
+from fractions import Fraction
 from typing import Optional, Tuple
 
 import torch
 
-from ._checks import check_offset, check_tensor, check_int
+from ._checks import check_int, check_offset, check_tensor
 
-__all__ = ["fps", "knn", "sample_offsets", "sqdist_rows"]
+__all__ = ["fps", "knn", "sample_offsets", "sqdist_rows", "ratio_fraction"]
 
 FLOAT_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
+
+MAX_RATIO_DENOMINATOR = 1 << 20
+"""Largest denominator of the fraction a sampling ratio is read as."""
 
 
 def sqdist_rows(points: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
@@ -39,23 +46,64 @@ def sqdist_rows(points: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
     return d
 
 
-def sample_offsets(offset: torch.Tensor, ratio: float) -> torch.Tensor:
-    """``new_offset`` with ``ceil(n_b * ratio)`` samples per cloud (>= 1 if ``n_b > 0``, 0 if empty).
+@functools.lru_cache(maxsize=256)
+def _fraction(text: str) -> Tuple[int, int]:
+    f = Fraction(text).limit_denominator(MAX_RATIO_DENOMINATOR)
+    return f.numerator, f.denominator
 
-    ``offset (B,)`` int32/int64 -> ``(B,)`` same dtype and device.  The count
-    is computed in float64 (``ceil(n_b * ratio - 1e-6)``, so that float64
-    rounding of the product does not add a sample), clamped to ``[1, n_b]`` for non-empty clouds.
+
+def ratio_fraction(ratio) -> Tuple[int, int]:
+    """The fraction ``(p, q)`` that :func:`sample_offsets` reads ``ratio`` as.
+
+    ``ratio`` (a real number in ``(0, 1]``: Python or numpy float or int,
+    :class:`fractions.Fraction`; bools refused) is taken as the decimal it
+    prints as (``str(ratio)``: ``0.1`` and ``np.float32(0.1)`` are one
+    tenth), then as the nearest fraction with denominator ``<= 2**20``: exact
+    for every ratio of up to six decimal places; ``1/3`` gives ``(1, 3)``.
+    """
+    if isinstance(ratio, (bool, torch.Tensor)) or not isinstance(ratio, numbers.Real):
+        raise TypeError(f"ratio must be a float, got {type(ratio).__name__}")
+    if not 0.0 < float(ratio) <= 1.0:  # NaN fails too
+        raise ValueError(f"ratio must be in (0, 1], got {ratio}")
+    return _fraction(str(ratio))
+
+
+def sample_offsets(offset: torch.Tensor, ratio: float) -> torch.Tensor:
+    """Offsets of the FPS samples: ``ceil(n_b * ratio)`` per cloud, computed exactly.
+
+    Args:
+        offset: ``(B,)`` int32/int64 cumulative end index of each cloud.
+        ratio: fraction in ``(0, 1]``, read as the fraction ``p/q`` of
+            :func:`ratio_fraction` (``0.1`` is exactly one tenth, so 30 points
+            give 3 samples although ``30 * 0.1 == 3.0000000000000004``).
+
+    Returns:
+        ``new_offset (B,)``, same dtype and device: cumulative sample counts
+        ``ceil(n_b * p / q)`` in integer arithmetic, at least 1 for a non-empty
+        cloud and 0 for an empty one.  Computed on ``offset``'s device (no
+        synchronisation).
     """
     check_offset("offset", offset)
-    if isinstance(ratio, bool) or not isinstance(ratio, (int, float)):
-        raise TypeError(f"ratio must be a float, got {type(ratio).__name__}")
-    if not (0.0 < float(ratio) <= 1.0) or math.isnan(float(ratio)):
-        raise ValueError(f"ratio must be in (0, 1], got {ratio}")
-    counts = torch.diff(offset, prepend=offset.new_zeros(1)).to(torch.float64)
-    # the 1e-6 absorbs float64 rounding of the product (700 * 0.1 = 70.00000000000001)
-    new = torch.ceil(counts * float(ratio) - 1e-6)
-    new = torch.minimum(torch.clamp(new, min=1.0), counts)  # 0 for empty clouds
-    return torch.cumsum(new.to(torch.int64), 0).to(offset.dtype)
+    p, q = ratio_fraction(ratio)
+    ends = offset.long()
+    counts = torch.diff(ends, prepend=ends.new_zeros(1))
+    new = torch.div(counts * p + (q - 1), q, rounding_mode="floor")
+    new = torch.minimum(new.clamp_(min=1), counts)  # 0 for empty clouds
+    return new.cumsum_(0).to(offset.dtype)
+
+
+def check_coordinate_range(name: str, points: torch.Tensor) -> None:
+    """The range rule of the compiled kernels: ``|x| <= sqrt(finfo.max / (8 D))``
+    (NaN ignored), so that no squared distance overflows to ``+inf``."""
+    if points.numel() == 0:
+        return
+    limit = math.sqrt(torch.finfo(points.dtype).max / (8 * points.shape[1]))
+    largest = float(torch.nan_to_num(points.abs(), nan=0.0, posinf=math.inf).max())
+    if largest > limit:
+        raise ValueError(
+            f"{name} has a coordinate of magnitude {largest:g}; {str(points.dtype).replace('torch.', '')} squared "
+            f"distances in {points.shape[1]}-D stay finite only for |x| <= {limit:g}"
+        )
 
 
 def _bounds(offset: torch.Tensor):
@@ -69,6 +117,7 @@ def fps(points: torch.Tensor, offset: torch.Tensor, new_offset: torch.Tensor, nu
     check_tensor("points", points, ndim=2, dtypes=FLOAT_DTYPES)
     check_offset("offset", offset, points.shape[0], device=points.device, check_values=True)
     check_offset("new_offset", new_offset, num_samples, device=points.device, batch=offset.shape[0], check_values=True)
+    check_coordinate_range("points", points)
     out = []
     for (s, e), (ns, ne) in zip(_bounds(offset), _bounds(new_offset)):
         n, m = e - s, ne - ns
@@ -104,6 +153,8 @@ def knn(
     check_int("k", k, minimum=1)
     check_offset("query_offset", query_offset, query.shape[0], device=query.device, check_values=True)
     check_offset("ref_offset", ref_offset, ref.shape[0], device=query.device, batch=query_offset.shape[0], check_values=True)
+    check_coordinate_range("query", query)
+    check_coordinate_range("ref", ref)
     m = query.shape[0]
     idx = torch.full((m, k), -1, dtype=torch.int64, device=query.device)
     dist2 = torch.full((m, k), math.inf, dtype=query.dtype, device=query.device)

@@ -1,6 +1,6 @@
 """Farthest point sampling over packed clouds (``torch.ops.grt.fps``).
 
-Semantics (DESIGN.md §2): per cloud, the first sample is the cloud's first
+Semantics (docs/ops.md): per cloud, the first sample is the cloud's first
 point; each next sample is the unchosen point with the largest squared
 distance to the chosen set (min-distance buffer starts at ``+inf``; distances
 in the input dtype, accumulated column by column without FMA contraction so
@@ -12,12 +12,15 @@ sample's coordinates are NaN), its running distance is ``-1``: it is picked
 only after every point with a real distance, and then in index order.  Rows
 never repeat and all indices stay in range.
 
-Validation (see :mod:`grt.ops._checks`): ranks, dtypes, devices and batch
-sizes always; offset *values* and per-cloud sample counts on the host for CPU
-tensors.  For CUDA tensors they are trusted (no hidden synchronisation) unless
-``GRT_CHECK_DEVICE_VALUES=1``; the CUDA kernel clamps every segment into range,
-and a cloud asked for more samples than it has points gets ``-1`` in the
-surplus slots, so bad CUDA offsets never cause an out-of-range access.
+Validation lives in the C++ entry point (``csrc/checks.h``): ranks, dtypes,
+devices and batch sizes always; offset values, per-cloud sample counts and the
+coordinate range (``|x| <= sqrt(finfo.max / (8 D))``, so that no squared
+distance overflows) on the host for CPU tensors.  For CUDA tensors the values
+are trusted (no hidden synchronisation) unless ``GRT_CHECK_DEVICE_VALUES=1``
+or :func:`grt.ops._checks.set_check_device_values`; the CUDA kernel clamps
+every segment into range and a cloud asked for more samples than it has
+points gets ``-1`` in the surplus slots, so bad CUDA offsets never cause an
+out-of-range access (too large CUDA coordinates give arbitrary, in-range rows).
 """
 
 from __future__ import annotations
@@ -27,27 +30,24 @@ from typing import Optional
 import torch
 
 from . import _ref_sampling as _ref
-from ._checks import check_int, check_offset, check_offset_values, check_tensor, offset_values, values_checkable
+from ._checks import as_offset, check_int, check_same_device, check_tensor
 from ._state import reference_enabled
 
 __all__ = ["fps", "sample_offsets"]
 
-POINT_DTYPES = (torch.float32, torch.float64)
+sample_offsets = _ref.sample_offsets
+_OP = torch.ops.grt.fps.default
 
 
-def sample_offsets(offset: torch.Tensor, ratio: float) -> torch.Tensor:
-    """Offsets of the FPS samples: ``ceil(n_b * ratio)`` per cloud.
-
-    Args:
-        offset: ``(B,)`` int32/int64 cumulative end index of each cloud.
-        ratio: fraction in ``(0, 1]``.
-
-    Returns:
-        ``new_offset (B,)``, same dtype and device: cumulative sample counts,
-        with at least 1 sample for a non-empty cloud and 0 for an empty one.
-        Computed on ``offset``'s device (no synchronisation).
-    """
-    return _ref.sample_offsets(offset, ratio)
+def _total_samples(new_offset: torch.Tensor):
+    """``new_offset[-1]``: one host read (a sync for CUDA), an unbacked SymInt when compiling."""
+    if new_offset.dim() != 1 or new_offset.shape[0] == 0:
+        return 0  # the op reports a malformed new_offset
+    if torch.compiler.is_compiling():
+        total = new_offset[-1].item()
+        torch._check(total >= 0)
+        return total
+    return int(new_offset[-1])
 
 
 def fps(
@@ -57,48 +57,29 @@ def fps(
 
     Args:
         points: ``(N, D)`` float32/float64 (float64: CPU and CUDA), any ``D >= 1``.
-        offset: ``(B,)`` int32/int64 cumulative end row of each cloud of ``points``.
+        offset: ``(B,)`` int32/int64 cumulative end row of each cloud of ``points``
+            (a list or numpy array is converted to a tensor on ``points``' device).
         new_offset: ``(B,)`` same dtype: cumulative number of samples per cloud
             (e.g. from :func:`sample_offsets`); cloud ``b`` yields
             ``new_offset[b] - new_offset[b-1] <= n_b`` samples.
-        num_samples: ``new_offset[-1]``.  If ``None`` it is read once on the
-            host (a synchronisation for CUDA tensors); pass it to avoid that
-            and inside ``torch.compile``.
+        num_samples: ``new_offset[-1]`` (an int or numpy integer).  If ``None``
+            it is read once on the host (a synchronisation for CUDA tensors;
+            under ``torch.compile`` a data-dependent size); pass it to avoid that.
 
     Returns:
         ``idx (num_samples,)`` int64: global rows of ``points``, cloud by cloud,
         in the order chosen (``idx[new_offset[b-1]] == offset[b-1]``).
     """
-    check_tensor("points", points, ndim=2, dtypes=POINT_DTYPES)
-    if points.shape[1] < 1:
-        raise ValueError(f"points must have at least one coordinate column, got shape {tuple(points.shape)}")
-    n = points.shape[0]
-    check_offset("offset", offset, n, device=points.device)
-    check_offset("new_offset", new_offset, device=points.device, batch=offset.shape[0])
-    if new_offset.dtype != offset.dtype:
-        raise TypeError(f"new_offset must have the dtype of offset ({offset.dtype}), got {new_offset.dtype}")
-    if num_samples is None:
-        num_samples = int(new_offset[-1]) if new_offset.shape[0] > 0 else 0
-    check_int("num_samples", num_samples, minimum=0)
-    if values_checkable(new_offset):
-        new_vals = check_offset_values("new_offset", new_offset, num_samples)
-        if values_checkable(offset):
-            vals = offset_values(offset)
-            for b in range(len(vals)):
-                n_b = vals[b] - (vals[b - 1] if b else 0)
-                m_b = new_vals[b] - (new_vals[b - 1] if b else 0)
-                if m_b > n_b:
-                    raise ValueError(
-                        f"new_offset asks for more samples than points: cloud {b} has {n_b} points "
-                        f"but {m_b} samples requested"
-                    )
+    check_tensor("points", points)
+    offset = as_offset("offset", offset, points)
+    new_offset = as_offset("new_offset", new_offset, points)
+    num_samples = _total_samples(new_offset) if num_samples is None else check_int("num_samples", num_samples)
     if reference_enabled():
         return _ref.fps(points, offset, new_offset, num_samples)
-    return torch.ops.grt.fps(points, offset, new_offset, num_samples)
+    return _OP(points, offset, new_offset, num_samples)
 
 
 @torch.library.register_fake("grt::fps")
 def _fps_fake(points, offset, new_offset, num_samples):
-    torch._check(points.dim() == 2, lambda: "points must be 2-D")
-    torch._check(offset.dim() == 1 and new_offset.dim() == 1, lambda: "offsets must be 1-D")
+    check_same_device(("points", points), ("offset", offset), ("new_offset", new_offset))
     return points.new_empty((num_samples,), dtype=torch.int64)
