@@ -101,13 +101,16 @@ def test_knn_matches_reference(batch, data, k):
 
 @SETTINGS
 @given(
-    sizes=st.lists(st.integers(0, 5000), min_size=1, max_size=8),
-    places=st.integers(1, 6),
+    sizes=st.lists(st.one_of(st.integers(0, 5000), st.integers(0, 2**40)), min_size=1, max_size=8),
+    places=st.integers(1, 9),
     data=st.data(),
     offset_dtype=st.sampled_from([torch.int32, torch.int64]),
 )
 def test_sample_offsets_is_exact_ceil(sizes, places, data, offset_dtype):
-    """Every ratio of up to six decimal places: exactly ceil(n * ratio) for the decimal."""
+    """Every ratio of up to nine decimal places: exactly ceil(n * ratio) for the decimal
+    (int32 offsets: clouds that fit)."""
+    if offset_dtype == torch.int32:
+        sizes = [n % 5000 for n in sizes]
     q = 10**places
     p = data.draw(st.integers(1, q))
     ratio = float(Fraction(p, q))
@@ -145,4 +148,5 @@ def test_sample_offsets_numpy_ratio():
     for bad in (True, np.bool_(True), torch.tensor(0.5), "0.5"):
         with pytest.raises(TypeError, match="ratio"):
             grt.ops.sample_offsets(off, bad)
-    assert math.isclose(float(Fraction(*ratio_fraction(0.123456789))), 0.123456789, rel_tol=1e-9)
+    assert ratio_fraction(0.123456789) == (123456789, 10**9)
+    assert math.isclose(float(Fraction(*ratio_fraction(0.1234567891234))), 0.1234567891234, rel_tol=1e-15)

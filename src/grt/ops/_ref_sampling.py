@@ -32,7 +32,7 @@ __all__ = ["fps", "knn", "sample_offsets", "sqdist_rows", "ratio_fraction"]
 
 FLOAT_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 
-MAX_RATIO_DENOMINATOR = 1 << 20
+MAX_RATIO_DENOMINATOR = (1 << 31) - 1
 """Largest denominator of the fraction a sampling ratio is read as."""
 
 
@@ -58,8 +58,8 @@ def ratio_fraction(ratio) -> Tuple[int, int]:
     ``ratio`` (a real number in ``(0, 1]``: Python or numpy float or int,
     :class:`fractions.Fraction`; bools refused) is taken as the decimal it
     prints as (``str(ratio)``: ``0.1`` and ``np.float32(0.1)`` are one
-    tenth), then as the nearest fraction with denominator ``<= 2**20``: exact
-    for every ratio of up to six decimal places; ``1/3`` gives ``(1, 3)``.
+    tenth), then as the nearest fraction with denominator ``< 2**31``: exact
+    for every ratio of up to nine decimal places; ``1/3`` gives ``(1, 3)``.
     """
     if isinstance(ratio, (bool, torch.Tensor)) or not isinstance(ratio, numbers.Real):
         raise TypeError(f"ratio must be a float, got {type(ratio).__name__}")
@@ -87,7 +87,9 @@ def sample_offsets(offset: torch.Tensor, ratio: float) -> torch.Tensor:
     p, q = ratio_fraction(ratio)
     ends = offset.long()
     counts = torch.diff(ends, prepend=ends.new_zeros(1))
-    new = torch.div(counts * p + (q - 1), q, rounding_mode="floor")
+    # n = a q + r: ceil(n p / q) = a p + ceil(r p / q), exact in int64 (r p < q p < 2**62)
+    whole, rest = torch.div(counts, q, rounding_mode="floor"), torch.remainder(counts, q)
+    new = whole * p + torch.div(rest * p + (q - 1), q, rounding_mode="floor")
     new = torch.minimum(new.clamp_(min=1), counts)  # 0 for empty clouds
     return new.cumsum_(0).to(offset.dtype)
 
