@@ -15,7 +15,7 @@
 // Values (offsets, per-cloud sample counts, coordinate range) are read on the
 // host once per call for CPU tensors.  CUDA values are trusted (no hidden
 // synchronisation) unless device value checks are on (GRT_CHECK_DEVICE_VALUES=1
-// or grt.ops._checks.set_check_device_values(True)); trusted offsets stay
+// or grt.ops.set_check_device_values(True)); trusted offsets stay
 // memory safe because `segment()` clamps every cloud into [0, n].
 //
 // Host code only, apart from the two GRT_HD helpers at the end; compiles as

@@ -9,6 +9,7 @@ Conventions, semantics and the validation policy: docs/ops.md.
 """
 
 from . import _extension  # noqa: F401  (must come first: loads the kernels)
+from ._checks import set_check_device_values
 from ._state import reference_enabled, use_reference
 from .fps import fps, sample_offsets
 from .knn import knn
@@ -22,5 +23,6 @@ __all__ = [
     "gaussian_vector_attention",
     "use_reference",
     "reference_enabled",
+    "set_check_device_values",
     "reference",
 ]

@@ -37,6 +37,7 @@ __all__ = [
     "check_int",
     "check_same_device",
     "as_offset",
+    "check_offset_values",
     "values_checkable",
     "set_check_device_values",
     "is_tracing",
@@ -209,11 +210,12 @@ def check_offset(
             raise ValueError(f"{name} is empty (no clouds) but the data has {n} rows")
         return offset
     if values_checkable(offset, check_values):
-        _check_offset_values(name, offset.detach().tolist(), n)
+        check_offset_values(name, offset.detach().tolist(), n)
     return offset
 
 
-def _check_offset_values(name: str, vals: list, n: Optional[int]) -> None:
+def check_offset_values(name: str, vals: list, n: Optional[int] = None) -> None:
+    """Value checks of :func:`check_offset` on the non-empty list ``vals``."""
     if vals[0] < 0:
         raise ValueError(f"{name} must be non-negative; {name}[0] = {vals[0]}")
     for i in range(1, len(vals)):

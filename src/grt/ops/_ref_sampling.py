@@ -26,7 +26,7 @@ from typing import Optional, Tuple
 
 import torch
 
-from ._checks import check_int, check_offset, check_tensor
+from ._checks import check_int, check_offset, check_offset_values, check_tensor, is_tracing
 
 __all__ = ["fps", "knn", "sample_offsets", "sqdist_rows", "ratio_fraction"]
 
@@ -83,15 +83,35 @@ def sample_offsets(offset: torch.Tensor, ratio: float) -> torch.Tensor:
         cloud and 0 for an empty one.  Computed on ``offset``'s device (no
         synchronisation).
     """
-    check_offset("offset", offset)
     p, q = ratio_fraction(ratio)
+    if offset_values := _host_offsets(offset):
+        out, start, total = [], 0, 0
+        for end in offset_values:
+            n, start = end - start, end
+            total += min(max(_ceil_ratio(n, p, q), 1), n)
+            out.append(total)
+        return torch.tensor(out, dtype=offset.dtype)
     ends = offset.long()
     counts = torch.diff(ends, prepend=ends.new_zeros(1))
-    # n = a q + r: ceil(n p / q) = a p + ceil(r p / q), exact in int64 (r p < q p < 2**62)
-    whole, rest = torch.div(counts, q, rounding_mode="floor"), torch.remainder(counts, q)
-    new = whole * p + torch.div(rest * p + (q - 1), q, rounding_mode="floor")
-    new = torch.minimum(new.clamp_(min=1), counts)  # 0 for empty clouds
-    return new.cumsum_(0).to(offset.dtype)
+    return torch.minimum(_ceil_ratio(counts, p, q).clamp_(min=1), counts).cumsum_(0).to(offset.dtype)
+
+
+def _ceil_ratio(n, p: int, q: int):
+    """``ceil(n * p / q)`` exactly, for Python ints and int64 tensors alike: with
+    ``n = a q + r`` it is ``a p + ceil(r p / q)``, and ``r p < q p < 2**62``."""
+    return (n // q) * p + ((n % q) * p + q - 1) // q
+
+
+def _host_offsets(offset) -> list:
+    """The checked values of a CPU ``offset`` as a list (read once); ``[]`` where
+    they stay on the device (CUDA, tracing) or there are none."""
+    check_offset("offset", offset, check_values=False)
+    if offset.device.type != "cpu" or is_tracing() or offset.shape[0] == 0:
+        check_offset("offset", offset)  # device values: only if the user opted in
+        return []
+    values = offset.tolist()
+    check_offset_values("offset", values)
+    return values
 
 
 def check_coordinate_range(name: str, points: torch.Tensor) -> None:

@@ -17,7 +17,7 @@ devices and batch sizes always; offset values, per-cloud sample counts and the
 coordinate range (``|x| <= sqrt(finfo.max / (8 D))``, so that no squared
 distance overflows) on the host for CPU tensors.  For CUDA tensors the values
 are trusted (no hidden synchronisation) unless ``GRT_CHECK_DEVICE_VALUES=1``
-or :func:`grt.ops._checks.set_check_device_values`; the CUDA kernel clamps
+or :func:`grt.ops.set_check_device_values`; the CUDA kernel clamps
 every segment into range and a cloud asked for more samples than it has
 points gets ``-1`` in the surplus slots, so bad CUDA offsets never cause an
 out-of-range access (too large CUDA coordinates give arbitrary, in-range rows).
