@@ -6,6 +6,7 @@
 * ``make_offset(sizes, dtype, device)``: end offsets of clouds of the given sizes.
 * ``make_ragged(sizes, dim, ...)``: random packed clouds ``(points, offset)``.
 * ``RAGGED_SIZES``: a batch with empty, 1-point, tiny and radar-sized clouds.
+* ``slow_test(why)``: marks a test ``slow`` and skips it unless ``GRT_SLOW_TESTS=1``.
 
 The factories are also fixtures (``ragged``, ``offset_of``) so test modules
 need not import this file.
@@ -13,6 +14,7 @@ need not import this file.
 
 from __future__ import annotations
 
+import os
 from typing import Sequence, Tuple
 
 import pytest
@@ -32,6 +34,16 @@ def _cuda_ready() -> bool:
 
 CUDA_READY = _cuda_ready()
 requires_cuda = pytest.mark.skipif(not CUDA_READY, reason="needs a CUDA GPU and grt built with CUDA kernels")
+
+def slow_test(why: str):
+    """Decorator: a ``slow`` test that runs only with ``GRT_SLOW_TESTS=1`` (``why`` says what is slow)."""
+
+    def mark(test):
+        skip = pytest.mark.skipif(os.environ.get("GRT_SLOW_TESTS") != "1", reason=f"{why}; set GRT_SLOW_TESTS=1")
+        return pytest.mark.slow(skip(test))
+
+    return mark
+
 
 DEVICES = [pytest.param("cpu", id="cpu"), pytest.param("cuda", id="cuda", marks=requires_cuda)]
 """Parametrise with ``@pytest.mark.parametrize("device", DEVICES)``."""

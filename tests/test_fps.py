@@ -12,7 +12,7 @@ import torch
 import grt
 from grt.ops import reference as ref
 
-from conftest import CUDA_READY, DEVICES, RAGGED_SIZES, make_offset, make_ragged, requires_cuda
+from conftest import CUDA_READY, DEVICES, RAGGED_SIZES, make_offset, make_ragged, requires_cuda, slow_test
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -394,7 +394,23 @@ def test_fps_cuda_device_values_opt_in():
         set_check_device_values(previous)
 
 
-@pytest.mark.slow
+@requires_cuda
+def test_cuda_sampling_ops_do_not_sync():
+    """Default policy: CUDA offsets and coordinates are trusted, so neither op
+    (num_samples given) nor sample_offsets synchronises with the host."""
+    points, offset = make_ragged([40, 0, 9], 2, torch.float32, "cuda", seed=2)
+    new_offset = grt.ops.sample_offsets(offset, 0.5)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        new_offset = grt.ops.sample_offsets(offset, 0.5)
+        idx = grt.ops.fps(points, offset, new_offset, num_samples=25)
+        grt.ops.knn(points[idx], new_offset, points, offset, 4)
+    finally:
+        torch.cuda.set_sync_debug_mode(0)
+
+
+@slow_test("cold inductor C++ compile takes ~90 s on a loaded 2-core machine")
 def test_fps_compile_without_num_samples():
     """fullgraph torch.compile (inductor) of fps without num_samples: a data-dependent size."""
     points, offset = make_ragged([30, 0, 7, 1], 2, torch.float32, "cpu", seed=8)
