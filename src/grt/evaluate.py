@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Dict, Iterable, Optional, Sequence
 
 import numpy as np
 import torch
+
+from ._io import atomic_write_text
+from .data.labels import IGNORE_INDEX
 
 __all__ = [
     "confusion_matrix",
@@ -41,9 +43,8 @@ __all__ = [
     "write_metrics",
     "evaluate_model",
     "PAPER_COLUMN_NAMES",
+    "NonFiniteOutputError",
 ]
-
-IGNORE_INDEX = -100
 
 # Short column titles in the paper's Table I, keyed by grt.data.CLASS_NAMES.
 PAPER_COLUMN_NAMES = {
@@ -89,6 +90,15 @@ def confusion_matrix(
     return flat.reshape(num_classes, num_classes)
 
 
+def _all_reduce_sum(t: torch.Tensor) -> torch.Tensor:
+    """Sum ``t`` over all ranks in place (no-op without a process group)."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return t
+
+
 class ConfusionMatrix:
     """Accumulates a confusion matrix over many batches (int64, on ``device``)."""
 
@@ -106,10 +116,7 @@ class ConfusionMatrix:
 
     def all_reduce(self) -> "ConfusionMatrix":
         """Sum the matrices of all ranks in place (no-op without a process group)."""
-        import torch.distributed as dist
-
-        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-            dist.all_reduce(self.matrix, op=dist.ReduceOp.SUM)
+        _all_reduce_sum(self.matrix)
         return self
 
     def compute(self, class_names: Optional[Sequence[str]] = None) -> dict:
@@ -270,13 +277,11 @@ def _json_clean(x):
 
 def write_metrics(metrics: dict, path) -> Path:
     """Write ``metrics`` as JSON (NaN -> null), atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(_json_clean(metrics), f, indent=2)
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, json.dumps(_json_clean(metrics), indent=2))
+
+
+class NonFiniteOutputError(RuntimeError):
+    """The model produced NaN/inf logits, so its metrics would be meaningless."""
 
 
 @torch.no_grad()
@@ -298,32 +303,46 @@ def evaluate_model(
     ``normalizer`` (a ``grt.data.FeatureNormalizer``) is applied to the
     features; ``on_batch(batch, pred_cpu)`` is called per batch if given
     (``pred_cpu``: ``(N,)`` int64 CPU tensor), e.g. to collect predictions.
+
+    Raises :class:`NonFiniteOutputError` (on every rank) if any logit of the
+    split is NaN or infinite -- non-finite weights or inputs -- instead of
+    returning metrics of garbage predictions.  The count is kept on the device
+    and read once at the end (no extra synchronisation per batch).
     """
     was_training = model.training
     model.eval()
     cmat = ConfusionMatrix(num_classes, ignore_index, device=device)
+    non_finite = torch.zeros((), dtype=torch.int64, device=device)
     it = loader
     if progress:
         from tqdm import tqdm
 
         it = tqdm(loader, desc="eval", leave=False, dynamic_ncols=True)
-    for batch in it:
-        feats = batch["features"]
-        if normalizer is not None:  # applied on the host, where the normaliser lives
-            feats = normalizer(feats)
-        points = batch["points"].to(device, non_blocking=True)
-        feats = feats.to(device, non_blocking=True)
-        offset = batch["offset"].to(device, non_blocking=True)
-        labels = batch["labels"].to(device, non_blocking=True)
-        if amp_dtype is not None and torch.device(device).type == "cuda":
-            with torch.autocast("cuda", dtype=amp_dtype):
+    try:
+        for batch in it:
+            feats = batch["features"]
+            if normalizer is not None:  # applied on the host, where the normaliser lives
+                feats = normalizer(feats)
+            points = batch["points"].to(device, non_blocking=True)
+            feats = feats.to(device, non_blocking=True)
+            offset = batch["offset"].to(device, non_blocking=True)
+            labels = batch["labels"].to(device, non_blocking=True)
+            if amp_dtype is not None and torch.device(device).type == "cuda":
+                with torch.autocast("cuda", dtype=amp_dtype):
+                    logits = model(points, feats, offset)
+            else:
                 logits = model(points, feats, offset)
-        else:
-            logits = model(points, feats, offset)
-        pred = logits.argmax(dim=1)
-        cmat.update(pred, labels)
-        if on_batch is not None:
-            on_batch(batch, pred.cpu())
+            non_finite += (~torch.isfinite(logits)).any(dim=1).sum()
+            pred = logits.argmax(dim=1)
+            cmat.update(pred, labels)
+            if on_batch is not None:
+                on_batch(batch, pred.cpu())
+    finally:
+        model.train(was_training)
+    bad = int(_all_reduce_sum(non_finite))
+    if bad:
+        raise NonFiniteOutputError(
+            f"the model gave NaN/inf logits for {bad} points of the split: its weights or inputs are not "
+            "finite, so no metrics are reported")
     cmat.all_reduce()
-    model.train(was_training)
     return cmat

@@ -5,10 +5,17 @@ Viewer format (``radar_scenes.evaluation``, schema 1 = semantic segmentation)::
 
     {"schema": 1,
      "label_mapping": {raw label_id (0..11): training class or null},
-     "new_label_names": {training class: name},
+     "new_label_names": {training class: NAME},
      "predictions": {detection uuid: predicted training class}}
 
-JSON object keys are strings, so the ints above appear as ``"0"``, ``"1"``...;
+``NAME`` is the official name of the class in the RadarScenes tools (the
+member name of their ``ClassificationLabel``: ``CAR``, ``PEDESTRIAN``,
+``PEDESTRIAN_GROUP``, ``TWO_WHEELER``, ``LARGE_VEHICLE``, ``STATIC``), by which
+the official viewer picks each class's colour; grt's class names are these in
+lower case (``grt.data.CLASS_NAMES``), see ``docs/data.md``.
+:func:`read_viewer_predictions` maps the official names back to grt's, so a
+file written for ``CLASS_NAMES`` reads back as ``CLASS_NAMES``.  JSON object
+keys are strings, so the ints above appear as ``"0"``, ``"1"``...;
 :func:`read_viewer_predictions` turns them back into ints.
 
 ``grt.data.RadarScenes`` builds disjoint clouds, so each detection is
@@ -19,32 +26,38 @@ kept is the one from the first cloud, in split order, that contains it.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Dict, Iterable, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
+from ._io import atomic_write_text
+from .data.labels import CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, RAW_TO_CLASS
+
 __all__ = [
     "load_model",
     "write_viewer_predictions",
     "read_viewer_predictions",
     "viewer_label_mapping",
+    "official_class_name",
     "predict_split",
 ]
 
 SCHEMA_SEMSEG = 1
 
 
+def official_class_name(name: str) -> str:
+    """The RadarScenes tools' name of a grt class (``"large_vehicle"`` -> ``"LARGE_VEHICLE"``)."""
+    return str(name).upper()
+
+
 def viewer_label_mapping(class_names: Sequence[str]) -> Tuple[Dict[int, Optional[int]], Dict[int, str]]:
     """``(label_mapping, new_label_names)`` for the viewer: raw RadarScenes
     ``label_id`` -> training class (``None`` for ignored raw classes), and
-    training class -> name."""
-    from .data.labels import IGNORE_INDEX, RAW_TO_CLASS
-
+    training class -> official class name."""
     mapping = {int(raw): (None if int(c) == IGNORE_INDEX else int(c)) for raw, c in enumerate(RAW_TO_CLASS)}
-    names = {i: str(n) for i, n in enumerate(class_names)}
+    names = {i: official_class_name(n) for i, n in enumerate(class_names)}
     return mapping, names
 
 
@@ -64,18 +77,13 @@ def write_viewer_predictions(path, predictions: Dict[str, int], class_names: Seq
         "new_label_names": {str(k): v for k, v in names.items()},
         "predictions": {_uuid_str(k): int(v) for k, v in predictions.items()},
     }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(doc, f, ensure_ascii=True)
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, json.dumps(doc, ensure_ascii=True))
 
 
 def read_viewer_predictions(path):
     """Read a viewer prediction file -> ``(predictions {uuid: int},
-    label_mapping {int: int | None}, new_label_names {int: str})``.
+    label_mapping {int: int | None}, new_label_names {int: str})``; official
+    class names come back as grt's (``"CAR"`` -> ``"car"``), others unchanged.
     Raises ``ValueError`` if it is not a schema-1 prediction file."""
     with open(path) as f:
         doc = json.load(f)
@@ -85,18 +93,26 @@ def read_viewer_predictions(path):
         raise ValueError(f"{str(path)!r}: schema {doc['schema']} is not semantic segmentation (1)")
     preds = {str(k): int(v) for k, v in doc["predictions"].items()}
     mapping = {int(k): (None if v is None else int(v)) for k, v in doc.get("label_mapping", {}).items()}
-    names = {int(k): str(v) for k, v in doc.get("new_label_names", {}).items()}
+    ours = {official_class_name(n): n for n in CLASS_NAMES}
+    names = {int(k): ours.get(str(v), str(v)) for k, v in doc.get("new_label_names", {}).items()}
     return preds, mapping, names
 
 
 def load_model(checkpoint, device):
     """Rebuild the model of a checkpoint -> ``(model in eval mode, normalizer,
-    state dict)``.  Raises ``grt.checkpoint.CheckpointError`` on a bad file."""
+    state dict)``.  Raises ``grt.checkpoint.CheckpointError`` on a bad file,
+    including NaN/inf weights and a normaliser with a non-finite mean or a
+    std that is not positive (its predictions would be garbage)."""
     from .checkpoint import CheckpointError, load_checkpoint
     from .data import FeatureNormalizer
+    from .predictor import first_non_finite
     from .train import build_model
 
     state = load_checkpoint(checkpoint, map_location="cpu")
+    bad = first_non_finite(state["model"].items())
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {str(checkpoint)!r}: weight {bad} holds NaN or inf values "
+                              "(the run diverged); it cannot be evaluated")
     try:
         model = build_model(state["model_config"])
     except TypeError as exc:
@@ -108,59 +124,76 @@ def load_model(checkpoint, device):
             f"checkpoint {str(checkpoint)!r}: weights do not fit its model config ({str(exc).splitlines()[0]})"
         ) from None
     model.to(device).eval()
-    normalizer = FeatureNormalizer.from_state_dict(state["normalizer"]) if state.get("normalizer") is not None else None
+    normalizer = None
+    if state.get("normalizer") is not None:
+        normalizer = FeatureNormalizer.from_state_dict(state["normalizer"])
+        if not (torch.isfinite(normalizer.mean).all() and torch.isfinite(normalizer.std).all()
+                and (normalizer.std > 0).all()):
+            raise CheckpointError(f"checkpoint {str(checkpoint)!r}: feature normaliser has a non-finite mean/std "
+                                  f"or a std <= 0 (std {normalizer.std.tolist()}); it cannot be evaluated")
     return model, normalizer, state
 
 
-@torch.no_grad()
+def _as_predictor(model, normalizer, device, class_names):
+    from .predictor import Predictor
+
+    if isinstance(model, Predictor):
+        return model
+    features = getattr(normalizer, "names", None) or FEATURE_NAMES
+    return Predictor(model, normalizer, feature_names=features, class_names=tuple(class_names) or CLASS_NAMES,
+                     device=device)
+
+
 def predict_split(
     model,
     loader: Iterable[dict],
     *,
-    device,
+    device=None,
     normalizer=None,
-    num_classes: int = 6,
-    ignore_index: int = -100,
+    num_classes: int = len(CLASS_NAMES),
+    ignore_index: int = IGNORE_INDEX,
     plot_dir=None,
     num_plots: int = 4,
     plot_every: int = 1,
     class_names: Sequence[str] = (),
     progress: bool = False,
 ):
-    """Predict every cloud of ``loader``; returns ``(predictions {uuid: class},
-    ConfusionMatrix over all points, list of written PNG paths)``.
+    """Predict every cloud of ``loader`` with a :class:`grt.Predictor` (``model``
+    is one, or a network that is wrapped in one with ``normalizer`` and
+    ``device``); returns ``(predictions {uuid: class}, ConfusionMatrix over all
+    points, list of written PNG paths)``.
 
     The first ``num_plots`` clouds whose index is a multiple of ``plot_every``
     are drawn with ``grt.data.plot_cloud`` (ground truth beside prediction)
     into ``plot_dir``.
     """
     from .data import plot_cloud
-    from .evaluate import evaluate_model
+    from .evaluate import ConfusionMatrix
 
+    predictor = _as_predictor(model, normalizer, device, class_names)
+    cmat = ConfusionMatrix(num_classes, ignore_index)
     predictions: Dict[str, int] = {}
     pngs = []
-    counter = [0]
+    counter = 0
+    if progress:
+        from tqdm import tqdm
 
-    def on_batch(batch, pred):
-        offsets = batch["offset"].tolist()
+        loader = tqdm(loader, desc="predict", leave=False, dynamic_ncols=True)
+    for batch in loader:
+        pred = predictor.predict_batch(batch["points"], batch["features"], batch["offset"])
+        cmat.update(pred, batch["labels"])
         start = 0
-        for b, end in enumerate(offsets):
+        for b, end in enumerate(batch["offset"].tolist()):
             p = pred[start:end].numpy()
             for u, c in zip(batch["uuids"][b], p):
-                key = _uuid_str(u)
-                if key not in predictions:
-                    predictions[key] = int(c)
-            i = counter[0]
-            if plot_dir is not None and len(pngs) < num_plots and i % max(1, plot_every) == 0:
+                predictions.setdefault(_uuid_str(u), int(c))
+            if plot_dir is not None and len(pngs) < num_plots and counter % max(1, plot_every) == 0:
                 seq = batch["sequence"][b] if "sequence" in batch else "?"
                 ts = batch["timestamp"][b] if "timestamp" in batch else "?"
-                path = Path(plot_dir) / f"cloud_{i:05d}_{seq}_{ts}.png"
+                path = Path(plot_dir) / f"cloud_{counter:05d}_{seq}_{ts}.png"
                 plot_cloud(batch["points"][start:end].numpy(), batch["labels"][start:end].numpy(), path,
                            pred=p, title=f"{seq} @ {ts}")
                 pngs.append(path)
-            counter[0] += 1
+            counter += 1
             start = end
-
-    cm = evaluate_model(model, loader, num_classes=num_classes, device=device, normalizer=normalizer,
-                        ignore_index=ignore_index, on_batch=on_batch, progress=progress)
-    return predictions, cm, pngs
+    return predictions, cmat, pngs

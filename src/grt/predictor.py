@@ -1,0 +1,429 @@
+"""Deployment inference: :class:`Predictor`, labels per detection from raw radar data.
+
+Usage::
+
+    pred = grt.Predictor.from_checkpoint("run/best.pt", device="cuda")
+    labels = pred.predict(points, features)            # one cloud -> (n,) class indices
+    labels, probs = pred.predict(points, features, return_probs=True)
+    labels = pred.predict_batch(points, features, offset)   # packed clouds
+    frame = pred.push_scan(sensor_id, x_seq, y_seq, vr_compensated, rcs, pose)  # live stream
+
+Inputs are numpy arrays or torch tensors (any float dtype, any device);
+``features`` are RAW, in the checkpoint's order ``pred.feature_names`` (the
+feature normaliser of the checkpoint is applied inside).  Outputs follow the
+input: numpy in -> numpy out, a tensor in -> a tensor on the input's device.
+Labels index ``pred.class_names``.  NaN/inf inputs, wrong shapes and malformed
+offsets raise ``ValueError``/``TypeError`` naming the argument.
+
+How it runs
+-----------
+* CPU: eager ``torch.inference_mode`` forward, no padding.
+* CUDA (``static_shapes=True``, the default there): every batch is padded to a
+  *bucket* of rows (the next size of the series 64, 96, 128, 192, 256, 384, ...)
+  by appending one padding cloud, so the tensors have a static shape.  The
+  per-level sample counts (``num_samples=`` of the model's forward) are
+  computed on the host from the host offsets, so the forward never reads a
+  device value.  The first batch of a (bucket, clouds, sample counts) key is
+  captured as a CUDA graph (after a warm-up on a side stream); later batches
+  with that key only copy their rows into the static buffers and replay the
+  graph.  Clouds never exchange information in the network, so the padding
+  cloud does not change any real point's logits (up to floating-point
+  reassociation in batched matrix products).  With ratio 1/2 a bucket has at
+  most 5 sample-count patterns per number of clouds; :meth:`Predictor.warmup`
+  captures the graphs ahead of time.  At most :attr:`Predictor.max_graphs`
+  graphs are kept (oldest dropped first); graphs share one memory pool, so a
+  predictor must be used from one thread (one CUDA stream) at a time.
+  ``static_shapes=True`` on the CPU runs the same padding eagerly (what the
+  tests use to check the padding).
+
+Streaming (:meth:`Predictor.push_scan`) keeps the accumulation window of
+``grt.data.RadarScenes``: scans join a group in arrival order, a scan of a
+sensor already in the group replaces the older one, and once the group holds
+one scan of each of the four sensors it is emitted as a frame and a new, empty
+group starts (the grouping is ``grt.data.build_clouds`` itself).  The frame's
+points are moved into the car frame of its newest scan, exactly as the reader
+does; a frame with a non-finite value in a used field is skipped, counted in
+:attr:`Predictor.num_skipped` and warned about, like the reader's skipped
+clouds.  See ``docs/data.md`` for the rule and ``docs/ops.md`` for the packed
+layout (``offset`` = cumulative END row of each cloud).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Iterable, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .data.labels import CLASS_NAMES, FEATURE_NAMES
+from .data.radarscenes import SENSOR_IDS, build_clouds
+from .ops._checks import check_offset_values
+
+__all__ = ["Predictor", "Frame", "bucket_size"]
+
+#: Smallest bucket (rows) of the static-shape path.
+MIN_BUCKET = 64
+
+
+def bucket_size(n: int) -> int:
+    """Rows of the bucket holding ``n`` rows: the smallest of 64, 96, 128, 192, 256, 384, ... that is ``>= n``
+    (each size 1.5x or 1.33x the previous, so padding wastes at most a third)."""
+    b = MIN_BUCKET
+    while b < n:
+        b = b * 3 // 2 if b & (b - 1) == 0 else b * 4 // 3
+    return b
+
+
+@dataclass
+class Frame:
+    """One emitted frame of :meth:`Predictor.push_scan`, rows oldest scan first.
+
+    ``points`` (n, 2) float32 in the car frame of the newest scan, ``features``
+    (n, F) float32 the model's raw input (``Predictor.feature_names``),
+    ``labels`` (n,) int64, ``probs`` (n, C) float32 or ``None``,
+    ``sensor_ids`` / ``scan_sizes``: sensor and detection count of each scan,
+    oldest first; ``timestamp``: the newest scan's (as pushed, may be ``None``).
+    """
+
+    points: np.ndarray
+    features: np.ndarray
+    labels: np.ndarray
+    probs: Optional[np.ndarray]
+    sensor_ids: tuple
+    scan_sizes: tuple
+    timestamp: Optional[int]
+
+
+@dataclass
+class _Scan:
+    sensor_id: int
+    x_seq: np.ndarray
+    y_seq: np.ndarray
+    vr_compensated: np.ndarray
+    rcs: np.ndarray
+    pose: np.ndarray
+    timestamp: Optional[int]
+
+
+def _car_frame(x_seq: np.ndarray, y_seq: np.ndarray, pose: np.ndarray):
+    # Same arithmetic as grt.data.RadarScenes.load (float64, then float32);
+    # to be replaced by the reader's public function (see the report).
+    px, py, yaw = pose
+    dx, dy = x_seq - px, y_seq - py
+    c, s = np.cos(yaw), np.sin(yaw)
+    return (c * dx + s * dy).astype(np.float32), (-s * dx + c * dy).astype(np.float32)
+
+
+def _float_rows(name: str, x, cols: int, rows: Optional[int] = None) -> torch.Tensor:
+    """``x`` as a float32 ``(n, cols)`` tensor (on its own device), finite, or a clear error."""
+    if isinstance(x, torch.Tensor):
+        t = x.detach()
+    elif isinstance(x, (np.ndarray, list, tuple)):
+        a = np.asarray(x)
+        if a.dtype.kind not in "iuf":
+            raise TypeError(f"{name} must hold real numbers, got dtype {a.dtype}")
+        with np.errstate(over="ignore"):  # values beyond float32 become inf and are refused below
+            t = torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+    else:
+        raise TypeError(f"{name} must be a numpy array or a torch tensor, got {type(x).__name__}")
+    if t.dtype == torch.bool or t.is_complex():
+        raise TypeError(f"{name} must be a real-valued array, got dtype {t.dtype}")
+    if t.dim() != 2 or t.shape[1] != cols:
+        raise ValueError(f"{name} must have shape (n, {cols}), got {tuple(t.shape)}")
+    if rows is not None and t.shape[0] != rows:
+        raise ValueError(f"{name} has {t.shape[0]} rows but points has {rows}")
+    t = t.to(torch.float32)
+    finite = torch.isfinite(t).all(dim=1)
+    if not bool(finite.all()):
+        row = int((~finite).nonzero()[0])
+        raise ValueError(f"{name} holds NaN or inf values (first in row {row}); predictions need finite inputs")
+    return t
+
+
+def _host_offset(offset, n: int) -> torch.Tensor:
+    """``offset`` (list, numpy or tensor of ints) as a checked CPU int64 tensor."""
+    t = torch.as_tensor(offset.detach().cpu() if isinstance(offset, torch.Tensor) else np.asarray(offset))
+    if t.dim() != 1 or t.is_floating_point() or t.dtype == torch.bool or t.is_complex():
+        raise ValueError(f"offset must be a 1-D sequence of ints (cumulative end row of each cloud), "
+                         f"got shape {tuple(t.shape)} and dtype {t.dtype}")
+    if t.numel() == 0 and n:
+        raise ValueError(f"offset is empty (no clouds) but points has {n} rows")
+    t = t.to(torch.int64)
+    check_offset_values("offset", t, n)
+    return t
+
+
+def _padding_points(size: int, dim: int, device) -> torch.Tensor:
+    """Distinct points on a 1 m grid: the coordinates of the padding cloud's rows."""
+    i = torch.arange(size, dtype=torch.float32, device=device)
+    pts = torch.zeros(size, dim, device=device)
+    pts[:, 0] = i % 32
+    pts[:, 1] = torch.div(i, 32, rounding_mode="floor")
+    return pts
+
+
+class _StaticBatch:
+    """Fixed-size input buffers of one bucket key and, on CUDA, the CUDA graph of the forward."""
+
+    def __init__(self, infer, size: int, batch: int, num_samples: list, point_dim: int, channels: int,
+                 device: torch.device, pool):
+        self._infer, self._num_samples, self._pool = infer, num_samples, pool
+        self._pad = _padding_points(size, point_dim, device)
+        self.points = self._pad.clone()
+        self.features = torch.zeros(size, channels, device=device)
+        self.offset = torch.zeros(batch, dtype=torch.int64, device=device)
+        self._graph = None
+        self._outputs = None
+
+    def _load(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor) -> None:
+        n = points.shape[0]
+        self.points[:n].copy_(points)
+        self.points[n:].copy_(self._pad[n:])
+        self.features[:n].copy_(features)
+        self.features[n:].zero_()
+        self.offset.copy_(offset)
+
+    def _forward(self):
+        return self._infer(self.points, self.features, self.offset, self._num_samples)
+
+    def _capture(self) -> None:
+        side = torch.cuda.Stream(self.points.device)
+        side.wait_stream(torch.cuda.current_stream(self.points.device))
+        with torch.cuda.stream(side):  # warm-up: lazy initialisation stays out of the graph
+            for _ in range(2):
+                self._forward()
+        torch.cuda.current_stream(self.points.device).wait_stream(side)
+        self._graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self._graph, pool=self._pool):
+            self._outputs = self._forward()
+
+    def __call__(self, points, features, offset):
+        """``(logits, labels)`` of all ``size`` rows (static buffers on CUDA: read before the next call)."""
+        self._load(points, features, offset)
+        if self.points.device.type != "cuda":
+            return self._forward()
+        if self._graph is None:
+            self._capture()
+        self._graph.replay()
+        return self._outputs
+
+
+def _resolve_device(device) -> torch.device:
+    if device is None or device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={str(device)!r} but CUDA is not available")
+    return device
+
+
+def first_non_finite(named_tensors) -> Optional[str]:
+    """Name of the first floating-point tensor of ``(name, tensor)`` pairs holding NaN/inf, else ``None``."""
+    for name, t in named_tensors:
+        if isinstance(t, torch.Tensor) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            return name
+    return None
+
+
+class Predictor:
+    """Labels per detection from a trained GRT (see the module docstring).
+
+    Args:
+        model: a ``grt.nn.GaussianRadarTransformer`` (moved to ``device``, put in eval mode).
+        normalizer: the checkpoint's ``grt.data.FeatureNormalizer`` or ``None``.
+        feature_names: the model's input columns, in order (default: ``x, y, v, rcs``).
+        class_names: names of the output classes (default: ``grt.data.CLASS_NAMES``).
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``None``/``"auto"`` (CUDA if available).
+        static_shapes: pad to buckets (CUDA graphs on CUDA); default: on for CUDA, off for CPU.
+    """
+
+    #: CUDA graphs kept at most (the oldest is dropped first).
+    max_graphs = 64
+
+    def __init__(self, model: torch.nn.Module, normalizer=None, *, feature_names: Sequence[str] = FEATURE_NAMES,
+                 class_names: Sequence[str] = CLASS_NAMES, device=None, static_shapes: Optional[bool] = None):
+        self.device = _resolve_device(device)
+        bad = first_non_finite(model.state_dict().items())
+        if bad is not None:
+            raise ValueError(f"model: {bad} holds NaN or inf values; a non-finite model cannot predict")
+        self.model = model.to(self.device).eval()
+        self.feature_names = tuple(feature_names)
+        self.class_names = tuple(class_names)
+        self.point_dim = int(model.point_dim)
+        channels = int(model.in_channels)
+        if len(self.feature_names) != channels:
+            raise ValueError(f"feature_names has {len(self.feature_names)} names but the model takes "
+                             f"{channels} input features")
+        self._mean = self._std = None
+        if normalizer is not None:
+            self._mean = normalizer.mean.to(self.device, torch.float32)
+            self._std = normalizer.std.to(self.device, torch.float32)
+            if self._mean.numel() != channels or not bool((self._std > 0).all()):
+                raise ValueError("normalizer must have one mean/std per input feature and std > 0")
+        self.static_shapes = self.device.type == "cuda" if static_shapes is None else bool(static_shapes)
+        self._static: dict = {}
+        self._pool = torch.cuda.graph_pool_handle() if self.device.type == "cuda" and self.static_shapes else None
+        self._window: list = []
+        #: frames of :meth:`push_scan` dropped for non-finite values
+        self.num_skipped = 0
+
+    @classmethod
+    def from_checkpoint(cls, path, device=None, *, static_shapes: Optional[bool] = None) -> "Predictor":
+        """A predictor for a checkpoint written by ``grt train`` (``best.pt`` / ``last.pt``).
+
+        Raises ``grt.checkpoint.CheckpointError`` for a missing, corrupt or
+        non-finite checkpoint."""
+        from .predict import load_model
+
+        device = _resolve_device(device)
+        model, normalizer, state = load_model(path, device)
+        features = state.get("features") or state["train_config"]["features"]
+        return cls(model, normalizer, feature_names=features, class_names=state["class_names"], device=device,
+                   static_shapes=static_shapes)
+
+    # ------------------------------------------------------------------ forward
+    def _infer(self, points, features, offset, num_samples):
+        if self._mean is not None:
+            features = (features - self._mean) / self._std
+        logits = self.model(points, features, offset, num_samples=num_samples)
+        return logits, logits.argmax(dim=1)
+
+    def _static_batch(self, size: int, offset: torch.Tensor) -> _StaticBatch:
+        counts = self.model.sample_counts(offset)  # host offsets: no device read
+        key = (size, offset.numel(), tuple(counts))
+        runner = self._static.pop(key, None)
+        if runner is None:
+            while len(self._static) >= self.max_graphs:
+                self._static.pop(next(iter(self._static)))
+            runner = _StaticBatch(self._infer, size, offset.numel(), counts, self.point_dim,
+                                  len(self.feature_names), self.device, self._pool)
+        self._static[key] = runner  # (re)inserted as the most recently used
+        return runner
+
+    def _run(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor):
+        """``(logits, labels)`` of the real rows, on the predictor's device (fresh tensors)."""
+        n = points.shape[0]
+        if n == 0:
+            return torch.zeros(0, len(self.class_names), device=self.device), torch.zeros(
+                0, dtype=torch.int64, device=self.device)
+        if not self.static_shapes:
+            counts = self.model.sample_counts(offset)
+            return self._infer(points.to(self.device), features.to(self.device), offset.to(self.device), counts)
+        size = bucket_size(n)
+        padded = torch.cat([offset, offset.new_full((1,), size)])
+        logits, labels = self._static_batch(size, padded)(points, features, padded)
+        return logits[:n].clone(), labels[:n].clone()
+
+    @staticmethod
+    def _like(t: torch.Tensor, ref):
+        return t.to(ref.device) if isinstance(ref, torch.Tensor) else t.cpu().numpy()
+
+    @torch.inference_mode()
+    def _predict(self, points, features, offset, return_probs: bool):
+        pts = _float_rows("points", points, self.point_dim)
+        feats = _float_rows("features", features, len(self.feature_names), rows=pts.shape[0])
+        offset = _host_offset([pts.shape[0]] if offset is None else offset, pts.shape[0])
+        logits, labels = self._run(pts, feats, offset)
+        if not return_probs:
+            return self._like(labels, points)
+        return self._like(labels, points), self._like(torch.softmax(logits, dim=1), points)
+
+    def predict_batch(self, points, features, offset, *, return_probs: bool = False):
+        """Labels of packed clouds: ``points (N, D)``, raw ``features (N, F)``, ``offset (B,)``
+        (cumulative end rows, as ``grt.data.collate`` gives) -> ``labels (N,)`` int64
+        (and ``probs (N, C)`` float32 with ``return_probs=True``)."""
+        return self._predict(points, features, offset, return_probs)
+
+    def predict(self, points, features, *, return_probs: bool = False):
+        """Labels of one cloud: ``points (n, D)``, raw ``features (n, F)`` -> ``labels (n,)``
+        (and ``probs (n, C)`` with ``return_probs=True``)."""
+        return self._predict(points, features, None, return_probs)
+
+    def predict_proba(self, points, features):
+        """Class probabilities ``(n, C)`` of one cloud."""
+        return self.predict(points, features, return_probs=True)[1]
+
+    def warmup(self, sizes: Iterable[int], clouds: int = 1) -> None:
+        """Run (and on CUDA capture) the forward once for batches of ``clouds`` clouds of
+        each total size in ``sizes``, so later calls of those shapes only replay."""
+        g = torch.Generator().manual_seed(0)
+        for n in sizes:
+            n = int(n)
+            ends = torch.linspace(0, n, clouds + 1)[1:].round().to(torch.int64)
+            points = torch.rand(n, self.point_dim, generator=g) * 50
+            features = torch.randn(n, len(self.feature_names), generator=g)
+            self.predict_batch(points, features, ends)
+
+    # ------------------------------------------------------------------ streaming
+    def reset(self) -> None:
+        """Forget the scans of the open accumulation window."""
+        self._window = []
+
+    def push_scan(self, sensor_id: int, x_seq, y_seq, vr_compensated, rcs, pose, *,
+                  timestamp: Optional[int] = None, return_probs: bool = False) -> Optional[Frame]:
+        """Add one radar scan; returns a :class:`Frame` when it completes the window, else ``None``.
+
+        Args:
+            sensor_id: 1..4 (RadarScenes' ``sensor_id``).
+            x_seq, y_seq: ``(n,)`` detection positions in the sequence frame (m).
+            vr_compensated: ``(n,)`` ego-motion compensated radial velocity (m/s).
+            rcs: ``(n,)`` radar cross section (dBsm).
+            pose: ``(x_seq, y_seq, yaw_seq)`` of the car at this scan (odometry).
+            timestamp: optional int; must not decrease from scan to scan.
+            return_probs: also fill ``Frame.probs``.
+        """
+        scan = self._make_scan(sensor_id, x_seq, y_seq, vr_compensated, rcs, pose, timestamp)
+        self._window.append(scan)
+        groups = build_clouds([s.sensor_id for s in self._window])
+        if len(groups) == 0:
+            latest = {s.sensor_id: s for s in self._window}  # what the open group holds
+            self._window = [s for s in self._window if latest[s.sensor_id] is s]
+            return None
+        scans = [self._window[j] for j in sorted(groups[0])]
+        self._window = []
+        return self._frame(scans, return_probs)
+
+    def _make_scan(self, sensor_id, x_seq, y_seq, vr_compensated, rcs, pose, timestamp) -> _Scan:
+        if isinstance(sensor_id, bool) or not isinstance(sensor_id, (int, np.integer)) or \
+                int(sensor_id) not in SENSOR_IDS:
+            raise ValueError(f"sensor_id must be one of {SENSOR_IDS}, got {sensor_id!r}")
+        cols = {}
+        for name, a in (("x_seq", x_seq), ("y_seq", y_seq), ("vr_compensated", vr_compensated), ("rcs", rcs)):
+            a = np.asarray(a.detach().cpu() if isinstance(a, torch.Tensor) else a)
+            if a.ndim != 1 or a.dtype.kind not in "iuf":
+                raise ValueError(f"{name} must be a 1-D array of numbers, got shape {a.shape} and dtype {a.dtype}")
+            cols[name] = a
+        if len({len(a) for a in cols.values()}) != 1:
+            raise ValueError("x_seq, y_seq, vr_compensated and rcs must have one value per detection, got lengths "
+                             f"{[len(a) for a in cols.values()]}")
+        pose = np.asarray(pose, dtype=np.float64).reshape(-1)
+        if pose.shape != (3,):
+            raise ValueError(f"pose must be (x_seq, y_seq, yaw_seq), got {pose.shape[0]} values")
+        if timestamp is not None and self._window and self._window[-1].timestamp is not None \
+                and int(timestamp) < self._window[-1].timestamp:
+            raise ValueError(f"timestamp {timestamp} is older than the previous scan's "
+                             f"({self._window[-1].timestamp}); scans must be pushed in time order")
+        return _Scan(int(sensor_id), cols["x_seq"].astype(np.float64), cols["y_seq"].astype(np.float64),
+                     cols["vr_compensated"].astype(np.float32), cols["rcs"].astype(np.float32), pose,
+                     None if timestamp is None else int(timestamp))
+
+    def _frame(self, scans: list, return_probs: bool) -> Optional[Frame]:
+        newest = scans[-1]
+        x, y = _car_frame(np.concatenate([s.x_seq for s in scans]), np.concatenate([s.y_seq for s in scans]),
+                          newest.pose)
+        cols = {"x": x, "y": y, "v": np.concatenate([s.vr_compensated for s in scans]),
+                "rcs": np.concatenate([s.rcs for s in scans])}
+        points = np.stack([x, y], axis=1)
+        features = np.stack([cols[f] for f in self.feature_names], axis=1).astype(np.float32, copy=False)
+        if not (np.isfinite(points).all() and np.isfinite(features).all()):
+            self.num_skipped += 1
+            warnings.warn(f"Predictor.push_scan: skipped a frame with NaN/inf in a used field "
+                          f"({self.num_skipped} skipped so far)", stacklevel=3)
+            return None
+        out = self.predict(points, features, return_probs=return_probs)
+        labels, probs = out if return_probs else (out, None)
+        return Frame(points=points, features=features, labels=labels, probs=probs,
+                     sensor_ids=tuple(s.sensor_id for s in scans), scan_sizes=tuple(len(s.x_seq) for s in scans),
+                     timestamp=newest.timestamp)
