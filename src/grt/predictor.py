@@ -113,7 +113,8 @@ def _car_frame(x_seq: np.ndarray, y_seq: np.ndarray, pose: np.ndarray):
     px, py, yaw = pose
     dx, dy = x_seq - px, y_seq - py
     c, s = np.cos(yaw), np.sin(yaw)
-    return (c * dx + s * dy).astype(np.float32), (-s * dx + c * dy).astype(np.float32)
+    with np.errstate(invalid="ignore", over="ignore"):  # non-finite frames are skipped by the caller
+        return (c * dx + s * dy).astype(np.float32), (-s * dx + c * dy).astype(np.float32)
 
 
 def _float_rows(name: str, x, cols: int, rows: Optional[int] = None) -> torch.Tensor:

@@ -1,0 +1,289 @@
+"""Tests of grt.Predictor: labels equal the model's argmax, bucket padding leaves
+real points' outputs unchanged, push_scan reproduces the reader's clouds,
+checkpoints load through it, bad input gets a clear error; on a GPU the CUDA
+graph path agrees with the CPU."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from conftest import make_offset, requires_cuda
+from grt.checkpoint import CheckpointError, save_checkpoint
+from grt.data import CLASS_NAMES, FEATURE_NAMES, FeatureNormalizer, RadarScenes
+from grt.nn import GaussianRadarTransformer
+from grt.predictor import Predictor, bucket_size
+
+TINY = dict(widths=(8, 16, 16, 16, 16), num_neighbors=4, sampling_neighbors=3)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _model(seed=0):
+    torch.manual_seed(seed)
+    return GaussianRadarTransformer(**TINY).eval()
+
+
+def _normalizer():
+    return FeatureNormalizer([1.0, -2.0, 0.5, -10.0], [20.0, 15.0, 2.0, 8.0], FEATURE_NAMES)
+
+
+def _cloud(n, seed=0):
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-50, 50, size=(n, 2)).astype(np.float32)
+    features = np.concatenate([points, rng.normal(0, 2, (n, 1)), rng.normal(-10, 8, (n, 1))], 1).astype(np.float32)
+    return points, features
+
+
+def _reference_logits(model, norm, points, features, offset):
+    with torch.no_grad():
+        return model(torch.as_tensor(points), norm(torch.as_tensor(features)), torch.as_tensor(offset))
+
+
+def test_bucket_sizes():
+    assert [bucket_size(n) for n in (0, 1, 64, 65, 96, 97, 129, 600, 768, 769)] == \
+        [64, 64, 64, 96, 96, 128, 192, 768, 768, 1024]
+    for n in range(1, 5000, 37):  # the smallest bucket >= n, wasting at most a third
+        b = bucket_size(n)
+        assert b >= n and (b <= 64 or n > b * 2 // 3)
+
+
+def test_labels_equal_model_argmax_numpy_and_torch():
+    model, norm = _model(), _normalizer()
+    pred = Predictor(model, norm, device="cpu")
+    points, features = _cloud(300, seed=1)
+    ref = _reference_logits(model, norm, points, features, [300])
+    labels, probs = pred.predict(points, features, return_probs=True)
+    assert isinstance(labels, np.ndarray) and labels.dtype == np.int64 and labels.shape == (300,)
+    np.testing.assert_array_equal(labels, ref.argmax(1).numpy())
+    np.testing.assert_allclose(probs, torch.softmax(ref, 1).numpy(), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(pred.predict_proba(points, features), probs)
+    t = pred.predict(torch.from_numpy(points).double(), torch.from_numpy(features))
+    assert isinstance(t, torch.Tensor) and t.device.type == "cpu" and torch.equal(t, ref.argmax(1))
+    assert pred.predict(np.zeros((0, 2)), np.zeros((0, 4))).shape == (0,)
+
+
+def test_batch_equals_model_and_clouds_stay_independent():
+    model, norm = _model(1), _normalizer()
+    pred = Predictor(model, norm, device="cpu")
+    sizes = (5, 0, 120, 1, 64)
+    points, features = _cloud(sum(sizes), seed=2)
+    offset = make_offset(sizes)
+    ref = _reference_logits(model, norm, points, features, offset)
+    labels = pred.predict_batch(points, features, offset.tolist())
+    np.testing.assert_array_equal(labels, ref.argmax(1).numpy())
+    a, b = 125, 126  # the 1-point cloud alone gives the same label as inside the batch
+    assert pred.predict(points[a:b], features[a:b])[0] == labels[a]
+
+
+@pytest.mark.parametrize("sizes", [(1,), (7,), (63,), (64,), (65,), (100,), (300,), (17, 0, 40), (96, 33)])
+def test_bucket_padding_keeps_real_outputs(sizes):
+    model, norm = _model(2), _normalizer()
+    eager = Predictor(model, norm, device="cpu", static_shapes=False)
+    padded = Predictor(model, norm, device="cpu", static_shapes=True)
+    points, features = _cloud(sum(sizes), seed=sum(sizes))
+    offset = make_offset(sizes)
+    l0, p0 = eager.predict_batch(points, features, offset, return_probs=True)
+    l1, p1 = padded.predict_batch(points, features, offset, return_probs=True)
+    np.testing.assert_allclose(p1, p0, rtol=0, atol=2e-5)
+    top2 = np.sort(p0, axis=1)[:, -2:]
+    clear = top2[:, 1] - top2[:, 0] > 1e-4  # labels may only differ at near-ties
+    np.testing.assert_array_equal(l1[clear], l0[clear])
+    assert clear.mean() > 0.9
+    (key,) = padded._static  # one bucket key: padded rows, clouds + the padding cloud, sample counts
+    assert key[0] == bucket_size(sum(sizes)) and key[1] == len(sizes) + 1
+
+
+def test_bad_input_names_the_argument():
+    pred = Predictor(_model(), _normalizer(), device="cpu")
+    points, features = _cloud(20)
+    bad = features.copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(ValueError, match=r"features holds NaN or inf values \(first in row 3\)"):
+        pred.predict(points, bad)
+    with pytest.raises(ValueError, match="points holds NaN or inf"):
+        pred.predict(points.astype(np.float64) * 1e39, features)  # beyond float32
+    with pytest.raises(ValueError, match=r"features must have shape \(n, 4\)"):
+        pred.predict(points, features[:, :3])
+    with pytest.raises(ValueError, match="features has 19 rows but points has 20"):
+        pred.predict(points, features[:19])
+    with pytest.raises(TypeError, match="points must be a numpy array or a torch tensor"):
+        pred.predict("cloud", features)
+    with pytest.raises(TypeError, match="points must hold real numbers"):
+        pred.predict(points.astype(bool), features)
+    with pytest.raises(ValueError, match="offset must be non-decreasing"):
+        pred.predict_batch(points, features, [15, 5, 20])
+    with pytest.raises(ValueError, match=r"offset\[-1\] must equal the number of rows \(20\)"):
+        pred.predict_batch(points, features, [5, 19])
+    with pytest.raises(ValueError, match="offset must be a 1-D sequence of ints"):
+        pred.predict_batch(points, features, [5.0, 20.0])
+    with pytest.raises(ValueError, match="feature_names has 2 names"):
+        Predictor(_model(), feature_names=("x", "y"), device="cpu")
+    nan_model = _model()
+    with torch.no_grad():
+        nan_model.head[-1].bias[0] = float("inf")
+    with pytest.raises(ValueError, match=r"model: head\.3\.bias holds NaN or inf"):
+        Predictor(nan_model, device="cpu")
+
+
+def _checkpoint(path, net, norm, **over):
+    state = {"model": net.state_dict(), "model_config": net.config(), "epoch": 1,
+             "class_names": list(CLASS_NAMES), "features": list(FEATURE_NAMES),
+             "normalizer": norm.state_dict(), "train_config": {"features": list(FEATURE_NAMES)}}
+    state.update(over)
+    return save_checkpoint(path, state)
+
+
+def test_from_checkpoint_and_refused_checkpoints(tmp_path):
+    model, norm = _model(3), _normalizer()
+    pred = Predictor.from_checkpoint(_checkpoint(tmp_path / "ok.pt", model, norm), device="cpu")
+    assert pred.feature_names == FEATURE_NAMES and pred.class_names == CLASS_NAMES and not pred.static_shapes
+    points, features = _cloud(90, seed=3)
+    ref = _reference_logits(model, norm, points, features, [90])
+    np.testing.assert_array_equal(pred.predict(points, features), ref.argmax(1).numpy())
+
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    weights["stem.weight"][0, 0] = float("nan")
+    with pytest.raises(CheckpointError, match="stem.weight holds NaN or inf"):
+        Predictor.from_checkpoint(_checkpoint(tmp_path / "nan.pt", model, norm, model=weights), device="cpu")
+    zero_std = dict(norm.state_dict(), std=[1.0, 0.0, 1.0, 1.0])
+    with pytest.raises(CheckpointError, match="std <= 0"):
+        Predictor.from_checkpoint(_checkpoint(tmp_path / "std.pt", model, norm, normalizer=zero_std),
+                                  device="cpu")
+
+
+def test_cli_eval_and_predict_refuse_non_finite_checkpoints(tmp_path, capsys):
+    from grt.cli import main
+
+    (tmp_path / "data" / "data").mkdir(parents=True)
+    (tmp_path / "data" / "data" / "sequences.json").write_text(json.dumps({"sequences": {}}))
+    model, norm = _model(), _normalizer()
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    weights["head.3.weight"].fill_(float("inf"))
+    nan_ckpt = _checkpoint(tmp_path / "nan.pt", model, norm, model=weights)
+    std_ckpt = _checkpoint(tmp_path / "std.pt", model, norm, normalizer=dict(norm.state_dict(), std=[0, 1, 1, 1]))
+    for ckpt, why in ((nan_ckpt, "NaN or inf"), (std_ckpt, "std <= 0")):
+        for cmd in (["eval"], ["predict", "--out", str(tmp_path / "out")]):
+            rc = main([*cmd, "--data", str(tmp_path / "data"), "--checkpoint", str(ckpt), "--device", "cpu"])
+            err = capsys.readouterr().err
+            assert rc == 2 and why in err and len(err.strip().splitlines()) == 1, err
+
+
+# --------------------------------------------------------------------------- streaming
+
+
+@pytest.fixture(scope="module")
+def one_sequence(tmp_path_factory):
+    from grt.data import synthetic
+
+    return synthetic.generate(tmp_path_factory.mktemp("stream"), sequences=1, seed=5, duration=4.0, workers=1)
+
+
+def _scans(seq_dir):
+    """The scans of a sequence in time order: (sensor_id, rows of radar_data, odometry pose, timestamp)."""
+    scenes = json.loads((seq_dir / "scenes.json").read_text())["scenes"]
+    with h5py.File(seq_dir / "radar_data.h5", "r") as f:
+        rd, odo = f["radar_data"][...], f["odometry"][...]
+    for ts in sorted(scenes, key=int):
+        s = scenes[ts]
+        a, b = s["radar_indices"]
+        o = odo[s["odometry_index"]]
+        yield int(s["sensor_id"]), rd[a:b], (o["x_seq"], o["y_seq"], o["yaw_seq"]), int(ts)
+
+
+def test_push_scan_reproduces_the_readers_clouds(one_sequence):
+    data = one_sequence / "data"
+    name = next(p.name for p in data.iterdir() if p.name.startswith("sequence_"))
+    reader = RadarScenes(one_sequence, split="all", sequences=[name], cache_dir=data.parent / "cache")
+    model, norm = _model(4), _normalizer()
+    pred = Predictor(model, norm, device="cpu")
+    frames = []
+    with pytest.warns(UserWarning, match="skipped a frame") if reader.num_skipped else contextlib.nullcontext():
+        for sensor, rows, pose, ts in _scans(data / name):
+            frame = pred.push_scan(sensor, rows["x_seq"], rows["y_seq"], rows["vr_compensated"], rows["rcs"], pose,
+                                   timestamp=ts)
+            if frame is not None:
+                frames.append(frame)
+    assert len(reader) > 5 and len(frames) == len(reader) and pred.num_skipped == reader.num_skipped
+    for i, frame in enumerate(frames):
+        item = reader[i]
+        assert frame.timestamp == item["timestamp"] and sum(frame.scan_sizes) == len(item["points"])
+        assert sorted(frame.sensor_ids) == [1, 2, 3, 4]
+        np.testing.assert_array_equal(frame.points, item["points"])
+        np.testing.assert_array_equal(frame.features, item["features"])
+        np.testing.assert_array_equal(frame.labels, pred.predict(item["points"], item["features"]))
+        assert frame.probs is None
+
+
+def test_push_scan_window_rule_and_errors():
+    pred = Predictor(_model(), _normalizer(), device="cpu")
+    rng = np.random.default_rng(0)
+
+    def push(sensor, n=5, ts=None, **kw):
+        x, y = rng.uniform(-20, 20, (2, n))
+        return pred.push_scan(sensor, x, y, rng.normal(size=n), rng.normal(size=n), (1.0, 2.0, 0.3),
+                              timestamp=ts, **kw)
+
+    # sensor 1 twice: the newer scan replaces the older one; the frame holds one scan per sensor
+    assert push(1, 3) is None and push(2) is None and push(1, 4) is None and push(3) is None
+    frame = push(4, 6, return_probs=True)
+    assert frame.sensor_ids == (2, 1, 3, 4) and frame.scan_sizes == (5, 4, 5, 6)
+    assert frame.probs.shape == (20, 6) and np.allclose(frame.probs.sum(1), 1, atol=1e-5)
+    assert push(4) is None  # a new, empty window
+    pred.reset()
+    assert [push(s) for s in (1, 2, 3)] == [None] * 3 and push(4) is not None
+
+    with pytest.raises(ValueError, match=r"sensor_id must be one of \(1, 2, 3, 4\)"):
+        push(5)
+    with pytest.raises(ValueError, match="one value per detection"):
+        pred.push_scan(1, [0.0, 1.0], [0.0], [0.0], [0.0], (0, 0, 0))
+    with pytest.raises(ValueError, match="pose must be"):
+        pred.push_scan(1, [0.0], [0.0], [0.0], [0.0], (0, 0))
+    push(1, ts=100)
+    with pytest.raises(ValueError, match="older than the previous scan"):
+        push(2, ts=99)
+    pred.reset()
+    with pytest.warns(UserWarning, match="skipped a frame"):
+        for s in (1, 2, 3, 4):
+            x = np.full(3, np.inf) if s == 2 else np.zeros(3)
+            assert pred.push_scan(s, x, np.zeros(3), np.zeros(3), np.zeros(3), (0, 0, 0)) is None
+    assert pred.num_skipped == 1
+
+
+# --------------------------------------------------------------------------- CUDA graphs (GPU only)
+
+
+@requires_cuda
+def test_cuda_graph_predictor_agrees_with_cpu():
+    model, norm = _model(5), _normalizer()
+    cpu = Predictor(model, norm, device="cpu")
+    gpu = Predictor(_model(5), norm, device="cuda")
+    assert gpu.static_shapes
+    for n in (600, 601, 640, 599, 600, 33):  # same bucket, other sample-count patterns, replays
+        points, features = _cloud(n, seed=n)
+        l0, p0 = cpu.predict(points, features, return_probs=True)
+        l1, p1 = gpu.predict(points, features, return_probs=True)
+        np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-4)
+        top2 = np.sort(p0, axis=1)[:, -2:]
+        clear = top2[:, 1] - top2[:, 0] > 1e-3
+        np.testing.assert_array_equal(l1[clear], l0[clear])
+        t = gpu.predict(torch.from_numpy(points).cuda(), torch.from_numpy(features).cuda())
+        assert t.device.type == "cuda" and np.array_equal(t.cpu().numpy(), l1)
+    # bucket 768 in 3 sample-count patterns (600: n % 16 == 8, 601 and 599: odd, 640: n % 16 == 0), 33 -> 64
+    assert len(gpu._static) == 4
+    sizes = (300, 0, 250, 7)
+    points, features = _cloud(sum(sizes), seed=9)
+    l0 = cpu.predict_batch(points, features, make_offset(sizes))
+    l1 = gpu.predict_batch(points, features, make_offset(sizes))
+    assert (l0 == l1).mean() > 0.99
