@@ -146,6 +146,8 @@ def _float_rows(name: str, x, cols: int, rows: Optional[int] = None) -> torch.Te
 def _host_offset(offset, n: int) -> torch.Tensor:
     """``offset`` (list, numpy or tensor of ints) as a checked CPU int64 tensor."""
     t = torch.as_tensor(offset.detach().cpu() if isinstance(offset, torch.Tensor) else np.asarray(offset))
+    if t.numel() == 0:  # np.asarray([]) is float64
+        t = t.to(torch.int64)
     if t.dim() != 1 or t.is_floating_point() or t.dtype == torch.bool or t.is_complex():
         raise ValueError(f"offset must be a 1-D sequence of ints (cumulative end row of each cloud), "
                          f"got shape {tuple(t.shape)} and dtype {t.dtype}")
@@ -304,7 +306,8 @@ class Predictor:
         return runner
 
     def _run(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor):
-        """``(logits, labels)`` of the real rows, on the predictor's device (fresh tensors)."""
+        """``(logits, labels)`` of the real rows on the predictor's device; on CUDA views of the
+        graph's static outputs, valid until the next call."""
         n = points.shape[0]
         if n == 0:
             return torch.zeros(0, len(self.class_names), device=self.device), torch.zeros(
@@ -315,11 +318,12 @@ class Predictor:
         size = bucket_size(n)
         padded = torch.cat([offset, offset.new_full((1,), size)])
         logits, labels = self._static_batch(size, padded)(points, features, padded)
-        return logits[:n].clone(), labels[:n].clone()
+        return logits[:n], labels[:n]
 
     @staticmethod
     def _like(t: torch.Tensor, ref):
-        return t.to(ref.device) if isinstance(ref, torch.Tensor) else t.cpu().numpy()
+        """A copy of ``t`` as the user's input came: a tensor on its device, or a numpy array."""
+        return t.to(ref.device, copy=True) if isinstance(ref, torch.Tensor) else t.cpu().numpy()
 
     @torch.inference_mode()
     def _predict(self, points, features, offset, return_probs: bool):
