@@ -28,9 +28,10 @@ How it runs
   with that key only copy their rows into the static buffers and replay the
   graph.  Clouds never exchange information in the network, so the padding
   cloud does not change any real point's logits (up to floating-point
-  reassociation in batched matrix products).  With ratio 1/2 a bucket has at
-  most 5 sample-count patterns per number of clouds; :meth:`Predictor.warmup`
-  captures the graphs ahead of time.  At most :attr:`Predictor.max_graphs`
+  reassociation in batched matrix products).  For one cloud, with the
+  paper's ratio 1/2 and 4 stages, a bucket has at most 5 sample-count
+  patterns (by the cloud's size modulo 16), so at most 5 graphs;
+  :meth:`Predictor.warmup` captures graphs ahead of time.  At most :attr:`Predictor.max_graphs`
   graphs are kept (oldest dropped first); graphs share one memory pool, so a
   predictor must be used from one thread (one CUDA stream) at a time.
   ``static_shapes=True`` on the CPU runs the same padding eagerly (what the
