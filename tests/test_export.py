@@ -78,7 +78,7 @@ def test_export_round_trip_matches_eager(checkpoint, tmp_path):
                                    rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.skipif(not os.environ.get("GRT_TEST_AOTI"), reason="AOTInductor compiles for minutes; GRT_TEST_AOTI=1")
+@pytest.mark.skipif(not os.environ.get("GRT_SLOW_TESTS"), reason="AOTInductor compiles for minutes; set GRT_SLOW_TESTS=1")
 @NEEDS_SYMBOLIC_COUNTS
 def test_aoti_package_matches_eager(checkpoint, tmp_path):
     path, model, norm = checkpoint
