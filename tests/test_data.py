@@ -3,16 +3,21 @@
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import shutil
+import subprocess
+import sys
+import warnings
 
 import h5py
 import numpy as np
 import pytest
 import torch
 
-from grt.data import (CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, FeatureNormalizer, RadarScenes, RadarScenesError,
-                      build_clouds, collate, plot_cloud, split_of, synthetic, transforms)
+from grt.data import (CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, DataWarning, FeatureNormalizer, RadarScenes,
+                      RadarScenesError, build_clouds, collate, default_cache_dir, plot_cloud, split_of, synthetic,
+                      transforms)
 
 STATIC = CLASS_NAMES.index("static")
 # the generated sequences' first scans precede the odometry (NaN x_seq): the reader warns about them
@@ -43,9 +48,10 @@ HB_CLOUDS = [[1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12]]  # scan 0 replaced by 
 HB_EMPTY_SCAN = 7
 
 
-def write_handbuilt(data_dir, number=1, category="train", nan_field=None, nan_scan=6, seed=0):
+def write_handbuilt(data_dir, number=1, category="train", nan_field=None, nan_scan=6, seed=0, bad_value=np.nan):
     """Write ``sequence_<number>`` by hand (not through the generator), with field
-    widths and order unlike the generator's.  Returns the ground truth."""
+    widths and order unlike the generator's; ``bad_value`` in the first row of
+    ``nan_scan`` of ``nan_field`` if given.  Returns the ground truth."""
     rng = np.random.default_rng(seed)
     name = f"sequence_{number}"
     d = data_dir / name
@@ -69,7 +75,7 @@ def write_handbuilt(data_dir, number=1, category="train", nan_field=None, nan_sc
     rows["uuid"] = [f"det-{k:04d}".encode() for k in range(n)]
     rows["track_id"] = [b"" if k % 12 == 11 else f"trk-{k % 12}".encode() for k in range(n)]
     if nan_field is not None:
-        rows[nan_field][starts[nan_scan]] = np.nan
+        rows[nan_field][starts[nan_scan]] = bad_value
     odo = np.zeros(len(ts), [("timestamp", "<u8"), ("x_seq", "<f4"), ("y_seq", "<f8"), ("yaw_seq", "<f8"),
                              ("vx", "<f8"), ("yaw_rate", "<f8")])
     odo["timestamp"] = ts
@@ -168,6 +174,7 @@ def test_handbuilt_clouds_geometry_labels(handbuilt, tmp_path):
         ds[3]
 
 
+@pytest.mark.parametrize("bad_value", [np.nan, np.inf, -np.inf, 3e38, -2e6], ids=str)
 @pytest.mark.parametrize("nan_field,features,skipped", [
     ("vr_compensated", FEATURE_NAMES, 1),
     ("vr_compensated", ("x", "y", "rcs"), 0),  # v not used: nothing to skip
@@ -175,16 +182,20 @@ def test_handbuilt_clouds_geometry_labels(handbuilt, tmp_path):
     ("x_seq", ("v",), 1),  # coordinates are always used
     ("y_seq", FEATURE_NAMES, 1),
 ])
-def test_nan_clouds_skipped_with_warning(tmp_path, nan_field, features, skipped):
+def test_nan_clouds_skipped_with_warning(tmp_path, nan_field, features, skipped, bad_value):
     data = tmp_path / "data"
     data.mkdir()
-    gt = write_handbuilt(data, nan_field=nan_field, nan_scan=6)  # scan 6 is in cloud 1
+    gt = write_handbuilt(data, nan_field=nan_field, nan_scan=6, bad_value=bad_value)  # scan 6 is in cloud 1
     write_sequences_json(data, {gt["name"]: "train"})
     if skipped:
-        with pytest.warns(UserWarning, match="skipped 1 of 3 clouds"):
+        with pytest.warns(DataWarning, match="skipped 1 of 3 clouds") as rec:
             ds = RadarScenes(tmp_path, "train", features=features, cache_dir=_cache(tmp_path), progress=False)
+        assert len(rec) == 1 and issubclass(rec[0].category, UserWarning)
+        field = "x_seq/y_seq/pose" if nan_field in ("x_seq", "y_seq") else nan_field
+        assert ds.skipped_by_field == {field: 1} and f"1 for {field}" in str(rec[0].message)
     else:
         ds = RadarScenes(tmp_path, "train", features=features, cache_dir=_cache(tmp_path), progress=False)
+        assert ds.skipped_by_field == {}
     assert ds.num_skipped == skipped and len(ds) == 3 - skipped
     ts = [ds[i]["timestamp"] for i in range(len(ds))]
     if skipped:
@@ -211,6 +222,83 @@ def test_index_cache_reused_and_invalidated(handbuilt, tmp_path, monkeypatch):
         f.write("\n ")
     RadarScenes(root, "train", cache_dir=cache, progress=False)
     assert len(calls) == 1
+
+
+@pytest.mark.parametrize("field,value", [("yaw_seq", np.inf), ("x_seq", 5e7), ("y_seq", np.nan)])
+def test_implausible_pose_skips_the_cloud(tmp_path, field, value):
+    data = tmp_path / "data"
+    data.mkdir()
+    gt = write_handbuilt(data)
+    with h5py.File(data / gt["name"] / "radar_data.h5", "r+") as f:
+        odo = f["odometry"][...]
+        odo[field][8] = value  # the odometry row of cloud 1's newest scan
+        f["odometry"][...] = odo
+    write_sequences_json(data, {gt["name"]: "train"})
+    with pytest.warns(DataWarning, match="skipped 1 of 3 clouds"):
+        ds = RadarScenes(tmp_path, "train", cache_dir=_cache(tmp_path), progress=False)
+    assert [ds[i]["timestamp"] for i in range(len(ds))] == [gt["ts"][4], gt["ts"][12]]
+
+
+def test_bad_label_id_names_sequence_and_file(handbuilt, tmp_path):
+    root, gt = handbuilt
+    h5 = root / "data" / gt["name"] / "radar_data.h5"
+    with h5py.File(h5, "r+") as f:
+        rows = f["radar_data"][...]
+        rows["label_id"][5] = 12
+        f["radar_data"][...] = rows
+    with pytest.raises(RadarScenesError, match=r"label_id must be in 0\.\.11, got \[12\]") as e:
+        RadarScenes(root, "train", cache_dir=_cache(tmp_path), progress=False)
+    assert gt["name"] in str(e.value) and str(h5) in str(e.value)
+
+
+def test_index_cache_sees_an_in_place_rewrite(handbuilt, tmp_path):
+    """Same size, mtime set back: the ctime / digest in the key still catch the change."""
+    root, gt = handbuilt
+    cache = _cache(tmp_path)
+    assert RadarScenes(root, "train", cache_dir=cache, progress=False).num_skipped == 0
+    h5 = root / "data" / gt["name"] / "radar_data.h5"
+    st = h5.stat()
+    with h5py.File(h5, "r+") as f:
+        rows = f["radar_data"][...]
+        rows["x_seq"][gt["starts"][6]] = np.inf  # scan 6 is in cloud 1
+        f["radar_data"][...] = rows
+    os.utime(h5, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert h5.stat().st_size == st.st_size and h5.stat().st_mtime_ns == st.st_mtime_ns
+    with pytest.warns(DataWarning, match="skipped 1 of 3"):
+        assert len(RadarScenes(root, "train", cache_dir=cache, progress=False)) == 2
+
+
+def test_default_cache_is_outside_the_data_set(handbuilt, tmp_path, monkeypatch):
+    root, _ = handbuilt
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    before = sorted(p.relative_to(root) for p in root.rglob("*"))
+    RadarScenes(root, "train", progress=False)
+    assert sorted(p.relative_to(root) for p in root.rglob("*")) == before  # nothing written into the data set
+    where = default_cache_dir(root / "data")
+    assert where.parent == tmp_path / "xdg" / "grt" / "index" and list(where.glob("*.index.npz"))
+    assert default_cache_dir(tmp_path) != where  # one folder per data set
+
+
+def test_unwritable_cache_warns_once(tmp_path):
+    data = tmp_path / "rs" / "data"
+    data.mkdir(parents=True)
+    names = [write_handbuilt(data, number=k)["name"] for k in (1, 2)]
+    write_sequences_json(data, {n: "train" for n in names})
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_text("")
+    with pytest.warns(DataWarning, match="index cache off") as rec:
+        ds = RadarScenes(tmp_path / "rs", "train", cache_dir=blocker / "cache", progress=False)
+    assert len(rec) == 1 and len(ds) == 6
+
+
+def test_data_warning_prints_as_one_line():
+    line = warnings.formatwarning("skipped 2 clouds", DataWarning, "/x/radarscenes.py", 12, "warnings.warn(...)")
+    assert line == "DataWarning: skipped 2 clouds\n"
+    other = warnings.formatwarning("plain", UserWarning, "/x/y.py", 12, "warnings.warn(...)")
+    assert "/x/y.py:12" in other and "warnings.warn(...)" in other  # other warnings keep their format
+    code = "import warnings, grt.data; warnings.warn('skipped 1 of 3 clouds', grt.data.DataWarning)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stderr == "DataWarning: skipped 1 of 3 clouds\n"
 
 
 def test_root_or_data_dir_and_bad_arguments(handbuilt, tmp_path):

@@ -9,10 +9,13 @@
 """
 
 from .labels import CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, RAW_TO_CLASS, map_labels
-from .radarscenes import RadarScenes, RadarScenesError, build_clouds, split_of
+from .radarscenes import (DataWarning, RadarScenes, RadarScenesError, build_clouds, default_cache_dir,
+                          install_warning_format, split_of)
 from .collate import FeatureNormalizer, collate, offset2batch, batch2offset
 from .plot import plot_cloud
 from . import transforms  # noqa: F401
+
+install_warning_format()  # grt's data warnings print as one line
 
 
 def __getattr__(name):
@@ -26,7 +29,7 @@ def __getattr__(name):
 
 __all__ = [
     "CLASS_NAMES", "FEATURE_NAMES", "IGNORE_INDEX", "RAW_TO_CLASS", "map_labels",
-    "RadarScenes", "RadarScenesError", "build_clouds", "split_of",
+    "RadarScenes", "RadarScenesError", "DataWarning", "build_clouds", "default_cache_dir", "split_of",
     "collate", "FeatureNormalizer", "offset2batch", "batch2offset",
     "plot_cloud", "synthetic", "transforms",
 ]

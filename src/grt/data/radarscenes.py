@@ -1,6 +1,6 @@
 """Reader for RadarScenes (real or synthetic): one item = one GRT input cloud.
 
-Layout read (see ``RADARSCENES.md``)::
+Layout read (see ``docs/data.md``)::
 
     <root>/data/sequences.json
     <root>/data/sensors.json                      (optional for reading)
@@ -17,16 +17,27 @@ scan: ``(x_seq, y_seq)`` minus the position of that scan's odometry row
 (``scenes.json`` ``odometry_index``), rotated by ``-yaw_seq``.  Clouds with a
 NaN in a used field (``x_seq``/``y_seq`` and the pose always, ``vr_compensated``
 if ``"v"`` is a requested feature, ``rcs`` if ``"rcs"`` is) are skipped, and
-the number skipped is reported with a warning.
+the number skipped is reported with one :class:`DataWarning`.  "NaN" here means
+any value that is not finite or lies beyond :data:`PLAUSIBLE_LIMITS` (``|x_seq|,
+|y_seq| <= 1e6`` m, ``|vr_compensated| <= 1e3`` m/s, ``|rcs| <= 1e3`` dBsm, pose
+``|x|, |y| <= 1e6`` m, ``|yaw| <= 1e4`` rad): such a value is a corrupt file,
+not a measurement, and would overflow float32 squared distances downstream.
+A ``label_id`` outside ``0..11`` raises :class:`RadarScenesError` naming the
+sequence and the file.
 
 Scaling to the real data set (158 sequences, ~800k scans): the index of the
 clouds of each sequence (row ranges of its four scans, pose, NaN flags) is
 built once from ``scenes.json`` and a few columns of ``radar_data`` and cached
-in an ``.npz`` file keyed by the size and mtime of both files (in
-``cache_dir``, else ``<data>/.grt_cache`` if writable, else
-``~/.cache/grt/``).  HDF5 files are opened lazily, once per process (so each
-DataLoader worker opens its own handles; the dataset pickles without them),
-and an item reads only the contiguous span of rows of its four scans.
+in an ``.npz`` file per sequence, in ``cache_dir`` or by default in
+:func:`default_cache_dir` (``$XDG_CACHE_HOME/grt/index/<hash of the data
+folder>``, ``~/.cache/grt/...`` without ``XDG_CACHE_HOME``) -- never inside
+the data set.  A cache entry is used only while both files have the same
+size, mtime, ctime and inode and the same digest of their first and last 64
+KiB: an in-place rewrite changes the ctime (which no program can set back),
+a replaced file has a new inode, and the digest covers file systems whose
+time stamps are coarse.  HDF5 files are opened lazily, once per process (so
+each DataLoader worker opens its own handles; the dataset pickles without
+them), and an item reads only the contiguous span of rows of its four scans.
 """
 
 from __future__ import annotations
@@ -41,23 +52,54 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 import torch.utils.data
 
+from .._io import atomic_path
 from .labels import FEATURE_NAMES, SPLITS, VAL_SEQUENCES, map_labels
 
-__all__ = ["RadarScenes", "RadarScenesError", "build_clouds", "split_of", "find_data_dir"]
+__all__ = ["RadarScenes", "RadarScenesError", "DataWarning", "PLAUSIBLE_LIMITS", "build_clouds", "split_of",
+           "find_data_dir", "default_cache_dir"]
 
 SENSOR_IDS = (1, 2, 3, 4)
 RADAR_FIELDS = ("timestamp", "sensor_id", "x_seq", "y_seq", "vr_compensated", "rcs",
                 "label_id", "uuid", "track_id")
 ODOMETRY_FIELDS = ("timestamp", "x_seq", "y_seq", "yaw_seq")
-_INDEX_VERSION = 2
-# bits of the per-cloud NaN mask
+_INDEX_VERSION = 3
+# bits of the per-cloud mask of unusable values, and the fields behind each
 _NAN_XY, _NAN_V, _NAN_RCS = 1, 2, 4
+_MASK_FIELDS = {_NAN_XY: "x_seq/y_seq/pose", _NAN_V: "vr_compensated", _NAN_RCS: "rcs"}
+#: Largest plausible magnitude per field (radar_data and odometry); beyond it, or
+#: not finite, a value makes its cloud unusable (see the module docstring).
+PLAUSIBLE_LIMITS = {"x_seq": 1e6, "y_seq": 1e6, "vr_compensated": 1e3, "rcs": 1e3, "yaw_seq": 1e4}
+# bytes at the head and the tail of a file that its cache key digests
+_KEY_BYTES = 1 << 16
 
 
 class RadarScenesError(RuntimeError):
     """A RadarScenes file is truncated, malformed or inconsistent.
 
     The message names the sequence and the file."""
+
+
+class DataWarning(UserWarning):
+    """Something in the data was skipped or could not be cached; printed as one line
+    (``DataWarning: <message>``, no source line) once :mod:`grt.data` is imported."""
+
+
+def install_warning_format() -> None:
+    """Make :func:`warnings.formatwarning` print a :class:`DataWarning` as one line.
+
+    Other categories keep the format they had; installing twice changes nothing.
+    """
+    base = warnings.formatwarning
+    if getattr(base, "_grt_data_warning", False):
+        return
+
+    def formatwarning(message, category, filename, lineno, line=None):
+        if issubclass(category, DataWarning):
+            return f"{category.__name__}: {message}\n"
+        return base(message, category, filename, lineno, line)
+
+    formatwarning._grt_data_warning = True
+    warnings.formatwarning = formatwarning
 
 
 def find_data_dir(root: str | os.PathLike) -> Path:
@@ -121,8 +163,18 @@ def build_clouds(sensor_ids: Sequence[int], sensors: Sequence[int] = SENSOR_IDS)
 
 
 def _file_key(path: Path) -> list:
+    """Cache key of one file: size, mtime, ctime, inode and a digest of its head and tail."""
     st = path.stat()
-    return [st.st_size, st.st_mtime_ns]
+    with open(path, "rb") as f:
+        head = f.read(_KEY_BYTES)
+        f.seek(max(st.st_size - _KEY_BYTES, 0))
+        tail = f.read(_KEY_BYTES)
+    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, hashlib.sha1(head + tail).hexdigest()]
+
+
+def _implausible(a: np.ndarray, field: str) -> np.ndarray:
+    """``True`` where ``a`` is not finite or beyond ``PLAUSIBLE_LIMITS[field]``."""
+    return ~(np.abs(a.astype(np.float64)) <= PLAUSIBLE_LIMITS[field])
 
 
 def _as_str(a: np.ndarray) -> np.ndarray:
@@ -171,8 +223,8 @@ def _index_sequence(seq_dir: Path, name: str) -> dict:
                     raise RadarScenesError(f"{name}: {h5_path} has no dataset {dname!r}")
             rd = f["radar_data"]
             n_rows = rd.shape[0]
-            cols = _read_fields(rd, ("timestamp", "sensor_id", "x_seq", "y_seq", "vr_compensated", "rcs"),
-                                name, h5_path)
+            cols = _read_fields(rd, ("timestamp", "sensor_id", "x_seq", "y_seq", "vr_compensated", "rcs",
+                                     "label_id"), name, h5_path)
             odo = _read_fields(f["odometry"], ODOMETRY_FIELDS, name, h5_path)
             # the item reader needs these too: check now, not in a worker
             missing = [x for x in RADAR_FIELDS if x not in (rd.dtype.names or ())]
@@ -209,25 +261,30 @@ def _index_sequence(seq_dir: Path, name: str) -> dict:
     unknown = sorted(set(np.unique(scan_sensor).tolist()) - set(SENSOR_IDS))
     if unknown:
         raise RadarScenesError(f"{name}: {scenes_path} has scans of unknown sensors {unknown}")
+    try:
+        map_labels(cols["label_id"])
+    except ValueError as e:
+        raise RadarScenesError(f"{name}: {h5_path} radar_data: {e}") from None
 
-    # per-scan NaN counts through cumulative sums over rows
-    def scan_has_nan(*arrays):
+    # per-scan counts of unusable values through cumulative sums over rows
+    def scan_is_bad(*fields):
         flag = np.zeros(n_rows, dtype=bool)
-        for a in arrays:
-            flag |= np.isnan(a.astype(np.float64))
+        for field in fields:
+            flag |= _implausible(cols[field], field)
         cs = np.concatenate([[0], np.cumsum(flag)])
         return (cs[scan_rows[:, 1]] - cs[scan_rows[:, 0]]) > 0
 
-    nan_xy = scan_has_nan(cols["x_seq"], cols["y_seq"])
-    nan_v = scan_has_nan(cols["vr_compensated"])
-    nan_rcs = scan_has_nan(cols["rcs"])
+    nan_xy = scan_is_bad("x_seq", "y_seq")
+    nan_v = scan_is_bad("vr_compensated")
+    nan_rcs = scan_is_bad("rcs")
 
     clouds = build_clouds(scan_sensor)  # (n, 4) scan indices
     newest = clouds.max(axis=1) if len(clouds) else np.zeros(0, np.int64)
-    pose = np.stack([odo[k].astype(np.float64)[scan_odo[newest]] for k in ("x_seq", "y_seq", "yaw_seq")],
-                    axis=1).reshape(-1, 3)
+    pose_fields = ("x_seq", "y_seq", "yaw_seq")
+    pose = np.stack([odo[k].astype(np.float64)[scan_odo[newest]] for k in pose_fields], axis=1).reshape(-1, 3)
+    bad_pose = np.stack([_implausible(pose[:, j], k) for j, k in enumerate(pose_fields)], axis=1).any(axis=1)
     mask = np.zeros(len(clouds), dtype=np.uint8)
-    mask[nan_xy[clouds].any(axis=1) | ~np.isfinite(pose).all(axis=1)] |= _NAN_XY
+    mask[nan_xy[clouds].any(axis=1) | bad_pose] |= _NAN_XY
     mask[nan_v[clouds].any(axis=1)] |= _NAN_V
     mask[nan_rcs[clouds].any(axis=1)] |= _NAN_RCS
     # keep the scans of a cloud in time order (oldest first)
@@ -242,44 +299,52 @@ def _index_sequence(seq_dir: Path, name: str) -> dict:
     }
 
 
-def _default_cache_root(data_dir: Path) -> Path:
-    cand = data_dir / ".grt_cache"
-    try:
-        cand.mkdir(exist_ok=True)
-        probe = cand / f".probe{os.getpid()}"
-        probe.touch()
-        probe.unlink()
-        return cand
-    except OSError:
-        h = hashlib.sha1(str(data_dir.resolve()).encode()).hexdigest()[:12]
-        return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "grt" / h
+def default_cache_dir(data_dir: str | os.PathLike) -> Path:
+    """Where the index of the data set in ``data_dir`` is cached unless ``cache_dir`` says otherwise:
+    ``$XDG_CACHE_HOME/grt/index/<16 hex digits of the resolved data_dir>`` (``~/.cache`` without
+    ``XDG_CACHE_HOME``), outside the data set."""
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "grt" / "index" / hashlib.sha1(str(Path(data_dir).resolve()).encode()).hexdigest()[:16]
 
 
-def load_index(seq_dir: Path, name: str, cache_root: Path | None) -> dict:
-    """The cloud index of one sequence, from the cache when its key matches."""
-    h5_path, scenes_path = seq_dir / "radar_data.h5", seq_dir / "scenes.json"
-    for p in (scenes_path, h5_path):
-        if not p.is_file():
-            raise FileNotFoundError(f"{name}: missing file {p}")
-    key = json.dumps([_INDEX_VERSION, _file_key(h5_path), _file_key(scenes_path)])
-    cache = None if cache_root is None else cache_root / f"{name}.index.npz"
-    if cache is not None and cache.is_file():
+class IndexCache:
+    """The per-sequence cloud indices of one data set, cached as ``.npz`` files in ``root``.
+
+    ``root=None`` caches nothing.  The first failed write warns once and turns the
+    cache off for the rest of this load (a read-only or full disk is not an error).
+    """
+
+    def __init__(self, root: Path | None):
+        self.root = root
+
+    def get(self, seq_dir: Path, name: str) -> dict:
+        """The cloud index of one sequence, from the cache when its key matches."""
+        h5_path, scenes_path = seq_dir / "radar_data.h5", seq_dir / "scenes.json"
+        for p in (scenes_path, h5_path):
+            if not p.is_file():
+                raise FileNotFoundError(f"{name}: missing file {p}")
+        key = json.dumps([_INDEX_VERSION, _file_key(h5_path), _file_key(scenes_path)])
+        cache = None if self.root is None else self.root / f"{name}.index.npz"
+        if cache is not None and cache.is_file():
+            try:
+                with np.load(cache, allow_pickle=False) as z:
+                    if str(z["key"]) == key:
+                        return {k: z[k] for k in z.files if k != "key"}
+            except (OSError, ValueError, KeyError):
+                pass  # unreadable cache: rebuild
+        idx = _index_sequence(seq_dir, name)
+        if cache is not None:
+            self._save(cache, key, idx)
+        return idx
+
+    def _save(self, cache: Path, key: str, idx: dict) -> None:
         try:
-            with np.load(cache, allow_pickle=False) as z:
-                if str(z["key"]) == key:
-                    return {k: z[k] for k in z.files if k != "key"}
-        except (OSError, ValueError, KeyError):
-            pass  # unreadable cache: rebuild
-    idx = _index_sequence(seq_dir, name)
-    if cache is not None:
-        try:
-            cache_root.mkdir(parents=True, exist_ok=True)
-            tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp.npz")
-            np.savez(tmp, key=np.array(key), **idx)
-            os.replace(tmp, cache)
+            with atomic_path(cache) as tmp:
+                with open(tmp, "wb") as f:
+                    np.savez(f, key=np.array(key), **idx)
         except OSError as e:
-            warnings.warn(f"RadarScenes: could not write index cache {cache}: {e}")
-    return idx
+            warnings.warn(f"RadarScenes: index cache off, cannot write {cache}: {e}", DataWarning)
+            self.root = None
 
 
 class RadarScenes(torch.utils.data.Dataset):
@@ -293,7 +358,8 @@ class RadarScenes(torch.utils.data.Dataset):
         features: names from :data:`FEATURE_NAMES` (any subset, any order) giving
             the columns of ``item["features"]``; ``"v"`` is ``vr_compensated``.
         transform: optional callable ``item -> item`` applied in ``__getitem__``.
-        cache_dir: where the per-sequence cloud index is cached (see module doc).
+        cache_dir: where the per-sequence cloud index is cached (default:
+            :func:`default_cache_dir`, outside the data set; see the module doc).
         sequences: optional iterable of sequence names (``"sequence_3"``) or
             numbers to restrict to (intersected with the split).
         progress: show a tqdm bar while indexing (default: only on a terminal).
@@ -305,8 +371,10 @@ class RadarScenes(torch.utils.data.Dataset):
         ``uuids`` (n,) str, detection uuids; ``track_ids`` (n,) str (``""`` = no
         object); ``sequence`` str; ``timestamp`` int (newest scan, microseconds).
 
-    Attributes: ``sequence_names``, ``num_skipped`` (clouds dropped for NaN),
-    ``cloud_sequence`` / ``cloud_timestamp`` (per item).
+    Attributes: ``sequence_names``, ``num_skipped`` (clouds dropped for a NaN,
+    infinite or implausible value in a used field), ``skipped_by_field``
+    (``{"x_seq/y_seq/pose" | "vr_compensated" | "rcs": clouds}``, a cloud may
+    count under several), ``cloud_sequence`` / ``cloud_timestamp`` (per item).
     """
 
     def __init__(self, root, split: str = "train", features: Sequence[str] = FEATURE_NAMES,
@@ -340,17 +408,16 @@ class RadarScenes(torch.utils.data.Dataset):
         self.sequence_names = sorted(names, key=sequence_number)
         self.categories = {n: cats[n] for n in self.sequence_names}
 
-        cache_root = Path(cache_dir) if cache_dir is not None else _default_cache_root(self.data_dir)
+        cache = IndexCache(Path(cache_dir) if cache_dir is not None else default_cache_dir(self.data_dir))
         from tqdm.auto import tqdm
 
         need = _NAN_XY | (_NAN_V if "v" in features else 0) | (_NAN_RCS if "rcs" in features else 0)
-        rows, ts, pose, seq = [], [], [], []
-        total = 0
+        rows, ts, pose, seq, masks = [], [], [], [], []
         for k, name in enumerate(tqdm(self.sequence_names, desc=f"indexing RadarScenes {split}",
                                       unit="seq", disable=(not progress) if progress is not None else None)):
-            idx = load_index(self.data_dir / name, name, cache_root)
+            idx = cache.get(self.data_dir / name, name)
             keep = (idx["nan_mask"] & need) == 0
-            total += len(keep)
+            masks.append(idx["nan_mask"] & need)
             rows.append(idx["rows"][keep])
             ts.append(idx["timestamp"][keep])
             pose.append(idx["pose"][keep])
@@ -360,14 +427,19 @@ class RadarScenes(torch.utils.data.Dataset):
         self.cloud_timestamp = cat(ts, (0,), np.int64)
         self._pose = cat(pose, (0, 3), np.float64)
         self.cloud_sequence = cat(seq, (0,), np.int32)
-        self.num_skipped = total - len(self._rows)
-        if self.num_skipped:
-            warnings.warn(f"RadarScenes({split!r}): skipped {self.num_skipped} of {total} clouds "
-                          "with NaN in a used field (x_seq/y_seq/pose"
-                          + (", vr_compensated" if "v" in features else "")
-                          + (", rcs" if "rcs" in features else "") + ")")
+        self._report_skipped(cat(masks, (0,), np.uint8))
         self._handles: dict = {}  # sequence name -> open h5py.File, least recently used first
         self._pid = None
+
+    def _report_skipped(self, mask: np.ndarray) -> None:
+        """Set ``num_skipped`` / ``skipped_by_field`` from the per-cloud masks of used fields; warn once."""
+        self.skipped_by_field = {f: int((mask & bit != 0).sum()) for bit, f in _MASK_FIELDS.items()
+                                 if (mask & bit).any()}
+        self.num_skipped = int((mask != 0).sum())
+        if self.num_skipped:
+            why = ", ".join(f"{n} for {f}" for f, n in self.skipped_by_field.items())
+            warnings.warn(f"RadarScenes({self.split!r}): skipped {self.num_skipped} of {len(mask)} clouds with a "
+                          f"NaN, infinite or implausible value in a used field ({why})", DataWarning)
 
     #: at most this many HDF5 files are open at once per process
     max_open_files = 32
