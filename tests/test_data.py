@@ -22,7 +22,7 @@ from grt.data import (CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, DataWarning, Fea
 STATIC = CLASS_NAMES.index("static")
 # the generated sequences' first scans precede the odometry (NaN x_seq): the reader warns about them
 pytestmark = pytest.mark.filterwarnings(r"ignore:RadarScenes\(.*skipped:UserWarning")
-# the label mapping of RADARSCENES.md, written out independently of grt.data.labels
+# the label mapping of docs/data.md, written out independently of grt.data.labels
 EXPECTED_LABEL = {0: 0, 1: 4, 2: 4, 3: 4, 4: 4, 5: 3, 6: 3, 7: 1, 8: 2, 9: IGNORE_INDEX, 10: IGNORE_INDEX, 11: 5}
 
 

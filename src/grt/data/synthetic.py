@@ -3,9 +3,11 @@
 ``generate(out_dir, sequences=12, seed=0)`` writes a complete tree::
 
     <out_dir>/data/sequences.json, sensors.json
-    <out_dir>/data/sequence_<k>/radar_data.h5, scenes.json      (no camera images)
+    <out_dir>/data/sequence_<k>/radar_data.h5, scenes.json
+    <out_dir>/data/sequence_<k>/camera/<timestamp>.jpg         (placeholders, one per 4 scans)
 
-that :class:`grt.data.RadarScenes` (or any reader of the real files) reads.
+that :class:`grt.data.RadarScenes`, the official ``radar_scenes`` package (its
+``Sequence`` and viewer) or any reader of the real files reads (``docs/data.md``).
 Command line: ``grt synth --out DIR [--sequences N] [--seed S] [--plot]`` or
 ``python -m grt.data.synthetic --out DIR ...``.
 
@@ -34,12 +36,12 @@ What is simulated, per sequence (deterministic per ``seed``):
   standing ego car and cross traffic at its junction, rare dogs (``animal``)
   and other objects.  Detections lie on the sides of the object's box that
   face the sensor; their number per scan follows the class's count-vs-range
-  curve of RADARSCENES.md (cars ~12 at 1 m, ~2 at 40 m);
+  curve of ``docs/data.md`` (cars ~12 at 1 m, ~2 at 40 m);
 * measurements: range (sigma 4 cm) and azimuth noise (growing towards the FoV
   edge), RCS by class and distance, raw radial velocity ``vr`` from the true
   relative motion of target and sensor (so crossing objects show little
   Doppler) plus noise and pedestrian micro-Doppler, ``vr_compensated`` from
-  ``vr`` with the odometry (exactly the RADARSCENES.md formula), multipath
+  ``vr`` with the odometry (exactly the formula of ``docs/data.md``), multipath
   ghosts of moving objects mirrored in facades/guard rails and random
   clutter -- all labelled static;
 * frames: ``x_cc, y_cc`` from the measured range/azimuth and the mounting;
@@ -76,6 +78,7 @@ points matters.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import time
@@ -84,6 +87,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_path, atomic_write_text
 from .labels import DEFAULT_MOUNTINGS, VAL_SEQUENCES
 
 __all__ = ["generate", "add_arguments", "run", "sequence_plan", "RADAR_DTYPE", "ODOMETRY_DTYPE"]
@@ -105,6 +109,7 @@ CYCLE_S = 0.074
 SCAN_GAP_S = 0.015
 ODO_DT = 0.01
 LANE = 3.5
+SCANS_PER_IMAGE = 4
 _OCC_BIN = np.deg2rad(0.5)
 _SOLID_KINDS = (1, 7, 8)  # static scatterer kinds that hide what is behind: parked cars, facades, corners
 _SCENARIOS = ("urban", "junction", "arterial", "urban", "junction")
@@ -112,7 +117,7 @@ _SCENARIOS = ("urban", "junction", "arterial", "urban", "junction")
 CAR, LARGE, TRUCK, BUS, TRAIN, BICYCLE, MOTO, PED, GROUP, ANIMAL, OTHER, STATIC = range(12)
 _SOLID_LABELS = (CAR, LARGE, TRUCK, BUS, TRAIN)  # moving objects that hide what is behind them
 
-# detections per object per scan: n(r) = a * max(r, 1) ** -b  (RADARSCENES.md); for a pedestrian group
+# detections per object per scan: n(r) = a * max(r, 1) ** -b  (docs/data.md); for a pedestrian group
 # it is per member, decaying faster: far away the sensor no longer resolves the members
 _COUNT_CURVE = {CAR: (20.0, 0.62), LARGE: (26.0, 0.65), TRUCK: (26.0, 0.65), BUS: (26.0, 0.65),
                 TRAIN: (26.0, 0.65), BICYCLE: (4.0, 0.3), MOTO: (4.5, 0.33), PED: (3.5, 0.27),
@@ -861,8 +866,31 @@ def sequence_plan(n: int) -> list[tuple[int, str]]:
     return sorted(plan)
 
 
+def placeholder_image() -> bytes:
+    """A small JPEG (64 x 48, a grey gradient) that stands in for every camera image."""
+    from PIL import Image  # Pillow comes with matplotlib
+
+    ramp = np.linspace(40, 200, 64, dtype=np.uint8)
+    pixels = np.repeat(np.broadcast_to(ramp, (48, 64))[..., None], 3, axis=2)
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(pixels)).save(buf, format="JPEG", quality=70)
+    return buf.getvalue()
+
+
+def _write_camera(seq_dir: Path, timestamps, image: bytes) -> list[str]:
+    """Placeholder camera images ``camera/<timestamp>.jpg``, one per ``SCANS_PER_IMAGE``
+    scans (one sensor cycle, ~13.5 Hz) at the time of the first; returns each scan's
+    ``image_name``: the latest image taken at or before it (the official tools open
+    the image of every scene they show)."""
+    names = [f"{timestamps[j - j % SCANS_PER_IMAGE]}.jpg" for j in range(len(timestamps))]
+    for n in dict.fromkeys(names):
+        with atomic_path(seq_dir / "camera" / n) as tmp:
+            tmp.write_bytes(image)
+    return names
+
+
 def _write_sequence(args):
-    out_dir, number, category, seed_seq, duration, scenario = args
+    out_dir, number, category, seed_seq, duration, scenario, image = args
     rng = np.random.default_rng(seed_seq)
     seq = _Sequence(rng, number, category, duration, scenario)
     radar, odo, scans, t_odo_rows = seq.simulate(DEFAULT_MOUNTINGS)
@@ -876,11 +904,9 @@ def _write_sequence(args):
     d.mkdir(parents=True, exist_ok=True)
     import h5py
 
-    tmp = d / "radar_data.h5.tmp"
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(d / "radar_data.h5") as tmp, h5py.File(tmp, "w") as f:
         f.create_dataset("radar_data", data=radar)
         f.create_dataset("odometry", data=odo)
-    os.replace(tmp, d / "radar_data.h5")
     sensors = np.array([s[1] for s in scans])
     scenes = {}
     last_of = {}
@@ -893,6 +919,7 @@ def _write_sequence(args):
         if p is not None:
             next_same[p] = j
     ts = [int(x) for x in scan_us]
+    images = _write_camera(d, ts, image)  # before scenes.json, which names them
     for j, (t, sid, a, b, k) in enumerate(scans):
         scenes[str(ts[j])] = {
             "sensor_id": int(sid),
@@ -902,12 +929,12 @@ def _write_sequence(args):
             "next_timestamp_same_sensor": ts[next_same[j]] if next_same[j] is not None else None,
             "odometry_timestamp": int(odo["timestamp"][k]),
             "odometry_index": int(k),
-            "image_name": None,
+            "image_name": images[j],
             "radar_indices": [int(a), int(b)],
         }
-    with open(d / "scenes.json", "w") as f:
-        json.dump({"sequence_name": name, "category": category, "first_timestamp": ts[0],
-                   "last_timestamp": ts[-1], "scenes": scenes}, f)
+    atomic_write_text(d / "scenes.json", json.dumps({"sequence_name": name, "category": category,
+                                                     "first_timestamp": ts[0], "last_timestamp": ts[-1],
+                                                     "scenes": scenes}))
     length = (ts[-1] - ts[0]) / 1e6
     lab = radar["label_id"]
     return name, {"category": category, "n_scenes": len(scans), "length": round(length, 3),
@@ -938,6 +965,7 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
     children = root.spawn(len(plan))
     meta_rng = np.random.default_rng([seed, 7919])
     jobs = []
+    image = placeholder_image()
     start = {c: int(meta_rng.integers(len(_SCENARIOS))) for c in ("train", "validation")}
     count = {"train": 0, "validation": 0}
     for (number, cat), child in zip(plan, children):
@@ -945,7 +973,7 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
         scenario = _SCENARIOS[(start[cat] + count[cat]) % len(_SCENARIOS)]
         count[cat] += 1
         dur = duration if duration is not None else float(meta_rng.uniform(20, 30))
-        jobs.append((data, number, cat, child, dur, str(scenario)))
+        jobs.append((data, number, cat, child, dur, str(scenario), image))
     workers = workers or min(2, os.cpu_count() or 1)
     t0 = time.time()
     if workers > 1 and len(jobs) > 1:
@@ -954,11 +982,9 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
     else:
         results = [_write_sequence(j) for j in jobs]
     seqs = {name: m for name, m, _ in results}
-    with open(data / "sequences.json", "w") as f:
-        json.dump({"n_sequences": len(seqs), "sequences": seqs}, f, indent=1)
-    with open(data / "sensors.json", "w") as f:
-        json.dump({f"radar_{k}": {"id": k, "x": v[0], "y": v[1], "yaw": v[2]} for k, v in DEFAULT_MOUNTINGS.items()},
-                  f, indent=1)
+    atomic_write_text(data / "sequences.json", json.dumps({"n_sequences": len(seqs), "sequences": seqs}, indent=1))
+    atomic_write_text(data / "sensors.json", json.dumps(
+        {f"radar_{k}": {"id": k, "x": v[0], "y": v[1], "yaw": v[2]} for k, v in DEFAULT_MOUNTINGS.items()}, indent=1))
     if verbose:
         rows = sum(r["rows"] for _, _, r in results)
         counts = np.sum([r["label_counts"] for _, _, r in results], axis=0)
@@ -997,14 +1023,14 @@ def run(args) -> Path:
 def plot_example(root, path=None, index=None) -> Path:
     """Render one cloud of the data set at ``root`` (default: a busy one of the
     first sequence) to ``path`` (default ``<root>/synth_cloud.png``)."""
-    from .plot import plot_cloud
-    from .radarscenes import RadarScenes
-    from .labels import STATIC
-
     import warnings
 
+    from .labels import STATIC
+    from .plot import plot_cloud
+    from .radarscenes import DataWarning, RadarScenes
+
     with warnings.catch_warnings():  # the first scans of each sequence precede the odometry: expected
-        warnings.simplefilter("ignore", UserWarning)
+        warnings.simplefilter("ignore", DataWarning)
         ds = RadarScenes(root, split="all", progress=False)
     if index is None:
         best, index = -1, 0
