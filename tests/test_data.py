@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from grt.data import (CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, DataWarning, FeatureNormalizer, RadarScenes,
-                      RadarScenesError, build_clouds, collate, default_cache_dir, plot_cloud, split_of, synthetic,
-                      transforms)
+                      RadarScenesError, build_clouds, collate, default_cache_dir, plot_cloud, split_of, spread_indices,
+                      synthetic, transforms)
 
 STATIC = CLASS_NAMES.index("static")
 # the generated sequences' first scans precede the odometry (NaN x_seq): the reader warns about them
@@ -594,6 +594,25 @@ def test_feature_normalizer(synth, tmp_path):
         norm(torch.zeros(3, 2))
     with pytest.raises(RuntimeError, match="not fitted"):
         FeatureNormalizer()(f)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 7, 100])
+@pytest.mark.parametrize("m", [None, 0, 1, 2, 5, 99, 100, 1000])
+def test_spread_indices(n, m):
+    ids = spread_indices(n, m)
+    assert ids.dtype == np.int64 and len(ids) == (n if m is None else min(n, m))
+    assert len(np.unique(ids)) == len(ids) and (np.diff(ids) > 0).all() and ((ids >= 0) & (ids < n)).all()
+    if len(ids) >= 2:
+        assert ids[0] == 0 and ids[-1] == n - 1
+        gaps = np.diff(ids)
+        assert gaps.max() - gaps.min() <= 1  # evenly spread
+    if n and m:  # the idiom it replaces
+        assert ids.tolist() == np.unique(np.linspace(0, n - 1, m).round().astype(np.int64)).tolist()
+
+
+def test_spread_indices_negative():
+    with pytest.raises(ValueError, match="m must be >= 0"):
+        spread_indices(5, -1)
 
 
 # ----------------------------------------------------------------------------- augmentation

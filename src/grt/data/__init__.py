@@ -5,7 +5,9 @@
 * :func:`collate` / :class:`FeatureNormalizer` -- packed batches and feature scaling;
 * :mod:`grt.data.transforms` -- train-time augmentation (``train_transform``);
 * :mod:`grt.data.synthetic` -- ``generate(out_dir, sequences, seed)``, ``grt synth``;
-* :func:`plot_cloud` -- bird's-eye-view PNG of a cloud.
+* :func:`plot_cloud` -- bird's-eye-view PNG of a cloud;
+* :func:`spread_indices` -- ``m`` indices spread evenly over ``range(n)`` (subsets of a data set);
+* :class:`DataWarning` -- what the reader skipped, printed as one line.
 """
 
 from .labels import CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, RAW_TO_CLASS, map_labels
@@ -14,6 +16,7 @@ from .radarscenes import (DataWarning, RadarScenes, RadarScenesError, build_clou
 from .collate import FeatureNormalizer, collate, offset2batch, batch2offset
 from .plot import plot_cloud
 from . import transforms  # noqa: F401
+from .transforms import spread_indices
 
 install_warning_format()  # grt's data warnings print as one line
 
@@ -31,5 +34,5 @@ __all__ = [
     "CLASS_NAMES", "FEATURE_NAMES", "IGNORE_INDEX", "RAW_TO_CLASS", "map_labels",
     "RadarScenes", "RadarScenesError", "DataWarning", "build_clouds", "default_cache_dir", "split_of",
     "collate", "FeatureNormalizer", "offset2batch", "batch2offset",
-    "plot_cloud", "synthetic", "transforms",
+    "plot_cloud", "spread_indices", "synthetic", "transforms",
 ]

@@ -83,6 +83,7 @@ import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -596,237 +597,239 @@ class _Sequence:
 
     def simulate(self, mountings):
         rng = self.rng
-        n_scan = len(self.scan_t)
         pos, head, vel, act = self.object_states(self.scan_t)
-        labels = np.array([o["label"] for o in self.objects], dtype=np.int64)
-        n_obj = len(self.objects)
-        tracks = np.empty(n_obj, dtype="S36")
-        own = _uuids(rng, n_obj)
-        for m, o in enumerate(self.objects):
-            tracks[m] = o["track"] if o["track"] is not None else own[m]
-        templates = [_box_template(o["L"], o["W"], 40) for o in self.objects]
-        tpl_pts = np.stack([tp[0] for tp in templates]) if n_obj else np.zeros((0, 40, 2))
-        tpl_nrm = np.stack([tp[1] for tp in templates]) if n_obj else np.zeros((0, 40, 2))
-        ca = np.array([_COUNT_CURVE[l][0] for l in labels])
-        cb = np.array([_COUNT_CURVE[l][1] for l in labels])
-        rcs_a = np.array([_RCS_CURVE[l][0] for l in labels])
-        rcs_b = np.array([_RCS_CURVE[l][1] for l in labels])
-        rcs_s = np.array([_RCS_CURVE[l][2] for l in labels])
-        self._solid_obj = np.isin(labels, _SOLID_LABELS)
-        self._ped_obj = np.isin(labels, (PED, GROUP, ANIMAL, OTHER))
-
-        t_odo_rows = np.arange(self.odo_start, self.t_odo[-1] - 0.2, ODO_DT)
+        self.table = _ObjectTable.of(self.objects, rng)
+        self.t_odo_rows = np.arange(self.odo_start, self.t_odo[-1] - 0.2, ODO_DT)
         out, scans = [], []
         row = 0
-        for j in range(n_scan):
-            t = self.scan_t[j]
+        for j, t in enumerate(self.scan_t):
             sid = int(self.scan_sensor[j])
-            det = self._scan(t, sid, mountings[sid], pos[j], head[j], vel[j], act[j], labels, tracks, tpl_pts,
-                             tpl_nrm, ca, cb, rcs_a, rcs_b, rcs_s, t_odo_rows)
-            k = int(np.clip(np.round((t - self.odo_start) / ODO_DT), 0, len(t_odo_rows) - 1))
-            scans.append((t, sid, row, row + len(det), k))
+            det = self._scan(self._scan_context(t, sid, mountings[sid], pos[j], head[j], vel[j], act[j]))
+            scans.append((t, sid, row, row + len(det), self._odometry_row(t)))
             row += len(det)
             out.append(det)
         radar = np.concatenate(out) if out else np.zeros(0, RADAR_DTYPE)
         radar["uuid"] = _uuids(rng, len(radar))
-        odo = np.zeros(len(t_odo_rows), ODOMETRY_DTYPE)
-        odo["x_seq"] = np.interp(t_odo_rows, self.t_odo, self.odo_xy[:, 0])
-        odo["y_seq"] = np.interp(t_odo_rows, self.t_odo, self.odo_xy[:, 1])
-        odo["yaw_seq"] = np.interp(t_odo_rows, self.t_odo, self.odo_yaw)
-        odo["vx"] = np.interp(t_odo_rows, self.t_odo, self.odo_vx)
-        odo["yaw_rate"] = np.interp(t_odo_rows, self.t_odo, self.odo_yaw_rate)
-        return radar, odo, scans, t_odo_rows
+        t_rows = self.t_odo_rows
+        odo = np.zeros(len(t_rows), ODOMETRY_DTYPE)
+        odo["x_seq"] = np.interp(t_rows, self.t_odo, self.odo_xy[:, 0])
+        odo["y_seq"] = np.interp(t_rows, self.t_odo, self.odo_xy[:, 1])
+        odo["yaw_seq"] = np.interp(t_rows, self.t_odo, self.odo_yaw)
+        odo["vx"] = np.interp(t_rows, self.t_odo, self.odo_vx)
+        odo["yaw_rate"] = np.interp(t_rows, self.t_odo, self.odo_yaw_rate)
+        return radar, odo, scans, t_rows
 
-    def _scan(self, t, sid, mount, pos, head, vel, act, labels, tracks, tpl_pts, tpl_nrm, ca, cb,
-              rcs_a, rcs_b, rcs_s, t_odo_rows):
-        rng = self.rng
-        solid_obj, ped_obj = self._solid_obj, self._ped_obj
+    def _odometry_row(self, t: float) -> int:
+        """Index of the odometry row written for a scan at time ``t`` (the nearest one)."""
+        return int(np.clip(np.round((t - self.odo_start) / ODO_DT), 0, len(self.t_odo_rows) - 1))
+
+    # -- one scan: its stages over a _ScanContext ------------------------------------
+    def _scan_context(self, t, sid, mount, pos, head, vel, act) -> "_ScanContext":
         ex, ey, eyaw, _, _, s_e = self.ego_at(t)
         # odometry row of this scan: vx / yaw_rate used for the compensation
-        k = int(np.clip(np.round((t - self.odo_start) / ODO_DT), 0, len(t_odo_rows) - 1))
-        t_row = t_odo_rows[k]
-        vx_o = float(np.interp(t_row, self.t_odo, self.odo_vx))
-        w_o = float(np.interp(t_row, self.t_odo, self.odo_yaw_rate))
+        t_row = self.t_odo_rows[self._odometry_row(t)]
         mx, my, myaw = mount
         ce, se = np.cos(eyaw), np.sin(eyaw)
-        sp = np.array([ex + ce * mx - se * my, ey + se * mx + ce * my])  # sensor position, global
-        sh = eyaw + myaw  # sensor boresight, global
         vx_t = float(np.interp(t, self.t_odo, self.odo_vx))
         w_t = float(np.interp(t, self.t_odo, self.odo_yaw_rate))
         v_s_car = np.array([vx_t - w_t * my, w_t * mx])  # true sensor velocity, car frame
-        v_s = np.array([ce * v_s_car[0] - se * v_s_car[1], se * v_s_car[0] + ce * v_s_car[1]])
+        return _ScanContext(
+            t=t, sid=sid, mount=mount, ego=(ex, ey, ce, se), s_e=s_e,
+            sp=np.array([ex + ce * mx - se * my, ey + se * mx + ce * my]),  # sensor position, global
+            sh=eyaw + myaw,  # sensor boresight, global
+            v_s=np.array([ce * v_s_car[0] - se * v_s_car[1], se * v_s_car[0] + ce * v_s_car[1]]),
+            vx_o=float(np.interp(t_row, self.t_odo, self.odo_vx)),
+            w_o=float(np.interp(t_row, self.t_odo, self.odo_yaw_rate)),
+            pos=pos, head=head, vel=vel, act=act)
 
-        P, V, RCS, LAB, TRK = [], [], [], [], []
+    def _scan(self, ctx: "_ScanContext") -> np.ndarray:
+        """The detections of one scan: static scene, moving objects, occlusion between them,
+        clutter, then measurement noise and the frames of the written fields."""
+        st = self._static_in_view(ctx)
+        mv = self._objects_in_view(ctx)
+        occ = self._occlusion(st, mv)
+        self._static_detections(ctx, st, occ)
+        if mv is not None:
+            self._object_detections(ctx, mv, occ)
+        self._clutter(ctx)
+        return self._measure(ctx)
 
-        # --- static scatterers in the field of view, facing the sensor ---
-        lo, hi = _window(myaw)
-        a, b = np.searchsorted(self.st_s, [s_e + lo, s_e + hi])
+    def _static_in_view(self, ctx) -> "_StaticView":
+        """Static scatterers in the field of view that face the sensor (or reflect in all directions)."""
+        lo, hi = _window(ctx.mount[2])
+        a, b = np.searchsorted(self.st_s, [ctx.s_e + lo, ctx.s_e + hi])
         xy = self.st_xy[a:b]
-        rel = xy - sp
+        rel = xy - ctx.sp
         r = np.hypot(rel[:, 0], rel[:, 1])
-        az = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - sh)
+        az = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - ctx.sh)
         m = (r > 0.5) & (r < MAX_RANGE) & (np.abs(az) < FOV)
         nrm = self.st_normal[a:b]
         cos_inc = -(nrm[:, 0] * rel[:, 0] + nrm[:, 1] * rel[:, 1]) / np.maximum(r, 1e-6)
         omni = (nrm == 0).all(axis=1)
         m &= omni | (cos_inc > 0.05)
         idx = np.flatnonzero(m)
-        r_, az_ = r[idx], az[idx]
-        solid_st = self.st_solid[a:b][idx]
+        return _StaticView(xy=xy[idx], rcs=self.st_rcs[a:b][idx], r=r[idx], az=az[idx],
+                           solid=self.st_solid[a:b][idx], omni=omni[idx], cos_inc=cos_inc[idx])
 
-        # --- moving objects: their box scatterers facing the sensor ---
-        if len(labels):
-            rel_c = pos - sp
-            rc = np.hypot(rel_c[:, 0], rel_c[:, 1])
-            cand = np.flatnonzero(act & (rc < MAX_RANGE + 8) & (rc > 0.5))
-        else:
-            cand = np.zeros(0, np.int64)
-        if len(cand):
-            ch, shh = np.cos(head[cand]), np.sin(head[cand])
-            ch, shh = ch[:, None], shh[:, None]
-            tp, tn = tpl_pts[cand], tpl_nrm[cand]
-            gp = np.stack([ch * tp[..., 0] - shh * tp[..., 1], shh * tp[..., 0] + ch * tp[..., 1]], -1) \
-                + pos[cand][:, None, :]
-            gn = np.stack([ch * tn[..., 0] - shh * tn[..., 1], shh * tn[..., 0] + ch * tn[..., 1]], -1)
-            rel = gp - sp
-            r = np.hypot(rel[..., 0], rel[..., 1])
-            az = _wrap(np.arctan2(rel[..., 1], rel[..., 0]) - sh)
-            facing = (gn * rel).sum(-1) < 0
-            infov = facing & (np.abs(az) < FOV) & (r < MAX_RANGE) & (r > 0.3)
-            solid_mv = solid_obj[cand][:, None] & infov
-        else:
-            solid_mv = r = az = None
+    def _objects_in_view(self, ctx) -> "_ObjectView | None":
+        """The box scatterers of the active moving objects near the sensor; ``None`` if there are none."""
+        if not len(self.table.labels):
+            return None
+        rel_c = ctx.pos - ctx.sp
+        rc = np.hypot(rel_c[:, 0], rel_c[:, 1])
+        cand = np.flatnonzero(ctx.act & (rc < MAX_RANGE + 8) & (rc > 0.5))
+        if not len(cand):
+            return None
+        ch, shh = np.cos(ctx.head[cand])[:, None], np.sin(ctx.head[cand])[:, None]
+        tp, tn = self.table.tpl_pts[cand], self.table.tpl_nrm[cand]
+        gp = np.stack([ch * tp[..., 0] - shh * tp[..., 1], shh * tp[..., 0] + ch * tp[..., 1]], -1) \
+            + ctx.pos[cand][:, None, :]
+        gn = np.stack([ch * tn[..., 0] - shh * tn[..., 1], shh * tn[..., 0] + ch * tn[..., 1]], -1)
+        rel = gp - ctx.sp
+        r = np.hypot(rel[..., 0], rel[..., 1])
+        az = _wrap(np.arctan2(rel[..., 1], rel[..., 0]) - ctx.sh)
+        facing = (gn * rel).sum(-1) < 0
+        infov = facing & (np.abs(az) < FOV) & (r < MAX_RANGE) & (r > 0.3)
+        return _ObjectView(cand=cand, rc=rc[cand], gp=gp, gn=gn, rel=rel, r=r, az=az, facing=facing, infov=infov)
 
-        # --- occlusion: an azimuth buffer (0.5 deg) of the nearest solid surface (facades, parked
-        # and moving vehicles); what lies more than 1 m behind it is hidden with probability 0.85
-        # (the rest reaches the sensor under vehicles, through gaps, by diffraction)
+    def _occlusion(self, st, mv) -> "_Occlusion":
+        """An azimuth buffer (0.5 deg) of the nearest solid surface (facades, parked and moving
+        vehicles); what lies more than 1 m behind it is hidden with probability 0.85 (the rest
+        reaches the sensor under vehicles, through gaps, by diffraction)."""
         n_bins = int(np.ceil(2 * FOV / _OCC_BIN))
         buf = np.full(n_bins + 1, np.inf)
-        bin_st = ((az_ + FOV) / _OCC_BIN).astype(np.int64)
-        np.minimum.at(buf, bin_st[solid_st], r_[solid_st])
-        if solid_mv is not None:
-            bin_mv = np.clip(((az + FOV) / _OCC_BIN).astype(np.int64), 0, n_bins)
-            np.minimum.at(buf, bin_mv[solid_mv], r[solid_mv])
-        hidden_st = (r_ > buf[bin_st] + 1.0) & (rng.random(len(r_)) < 0.85)
+        bin_st = ((st.az + FOV) / _OCC_BIN).astype(np.int64)
+        np.minimum.at(buf, bin_st[st.solid], st.r[st.solid])
+        bin_mv = None
+        if mv is not None:
+            solid_mv = self.table.solid[mv.cand][:, None] & mv.infov
+            bin_mv = np.clip(((mv.az + FOV) / _OCC_BIN).astype(np.int64), 0, n_bins)
+            np.minimum.at(buf, bin_mv[solid_mv], mv.r[solid_mv])
+        hidden_st = (st.r > buf[bin_st] + 1.0) & (self.rng.random(len(st.r)) < 0.85)
+        return _Occlusion(buf=buf, bin_mv=bin_mv, hidden_st=hidden_st)
 
-        # --- static detections: Swerling-1 probability from the SNR ---
-        inc_gain = np.where(omni[idx], 1.0, 0.25 + 0.75 * np.abs(cos_inc[idx]) ** 2)
-        u = (xy[idx] - sp) / r_[:, None]
-        vr_raw = -(u @ v_s)
+    def _static_detections(self, ctx, st, occ) -> None:
+        """Static detections: Swerling-1 probability from the SNR, the strongest per resolution cell."""
+        rng = self.rng
+        inc_gain = np.where(st.omni, 1.0, 0.25 + 0.75 * np.abs(st.cos_inc) ** 2)
+        u = (st.xy - ctx.sp) / st.r[:, None]
+        vr_raw = -(u @ ctx.v_s)
         # clutter-limited zero-Doppler cells: the CFAR threshold is higher where all the static
         # world piles up (everything, when the ego car stands)
-        snr_db = (self.st_rcs[a:b][idx] + 10 * np.log10(inc_gain) + 20 * np.log10(np.cos(az_) ** 2 + 0.05)
-                  - 40 * np.log10(np.maximum(r_, 1.0)) + 90.0 - 8.0 * (np.abs(vr_raw) < 0.3))
+        snr_db = (st.rcs + 10 * np.log10(inc_gain) + 20 * np.log10(np.cos(st.az) ** 2 + 0.05)
+                  - 40 * np.log10(np.maximum(st.r, 1.0)) + 90.0 - 8.0 * (np.abs(vr_raw) < 0.3))
         snr = 10 ** (snr_db / 10)
         pd = 1e-4 ** (1.0 / (1.0 + snr))
-        hit = (rng.random(len(idx)) < pd) & ~hidden_st
-        idx, r_, snr_db, vr_raw = idx[hit], r_[hit], snr_db[hit], vr_raw[hit]
+        hit = np.flatnonzero((rng.random(len(st.r)) < pd) & ~occ.hidden_st)
+        r_, snr_db, vr_raw = st.r[hit], snr_db[hit], vr_raw[hit]
         # resolution cells (0.15 m range x 0.1 m/s Doppler): keep the strongest scatterer per cell
         cell = np.round(r_ / 0.15).astype(np.int64) * 100000 + np.round(vr_raw / 0.1).astype(np.int64)
         o = np.argsort(-snr_db, kind="stable")
         _, first = np.unique(cell[o], return_index=True)
         keep = o[first]
         n_st = len(keep)
-        P.append(xy[idx[keep]])
-        V.append(np.zeros((n_st, 2)))
-        RCS.append(self.st_rcs[a:b][idx[keep]] + 6.0 * np.log10(np.maximum(r_[keep], 1.0)) + rng.normal(0, 3, n_st))
-        LAB.append(np.full(n_st, STATIC))
-        TRK.append(np.full(n_st, b"", dtype="S36"))
+        ctx.add(st.xy[hit[keep]], np.zeros((n_st, 2)),
+                st.rcs[hit[keep]] + 6.0 * np.log10(np.maximum(r_[keep], 1.0)) + rng.normal(0, 3, n_st),
+                np.full(n_st, STATIC), np.full(n_st, b"", dtype="S36"))
 
-        # --- moving detections: count from the class curve, on the visible, unoccluded sides ---
-        if len(cand):
-            visible = infov & ~((r > buf[bin_mv] + 1.0) & (rng.random(r.shape) < 0.85))
-            n_face = np.maximum(facing.sum(1), 1)
-            n_fov = visible.sum(1)
-            rcen = np.maximum(rc[cand], 1.0)
-            expect = ca[cand] * rcen ** (-cb[cand]) * n_fov / n_face * np.cos(np.minimum(np.abs(az).min(1), FOV)) ** 0.5
-            cnt = np.minimum(rng.poisson(expect), n_fov)
-            # choose which facing scatterers respond: weighted towards specular ones (Gumbel top-k)
-            spec = np.abs((gn * rel).sum(-1)) / np.maximum(r, 1e-6)
-            key = np.where(visible, np.log(0.15 + spec ** 2) + rng.gumbel(size=r.shape), -np.inf)
-            rank = np.argsort(np.argsort(-key, axis=1), axis=1)
-            sel = rank < cnt[:, None]
-            ci, ki = np.nonzero(sel)
-            obj = cand[ci]
-            n_mv = len(obj)
-            P.append(gp[ci, ki])
-            vv = vel[obj].copy()
-            # micro-Doppler: limbs of pedestrians, wheels of vehicles
-            is_ped = ped_obj[obj]
-            spd = np.hypot(vv[:, 0], vv[:, 1])
-            jitter = np.where(is_ped, 0.45, 0.08 + 0.02 * spd)
-            u = rel[ci, ki] / r[ci, ki][:, None]
-            vv += u * rng.normal(0, jitter)[:, None]
-            V.append(vv)
-            rr = np.maximum(r[ci, ki], 1.0)
-            RCS.append(rcs_a[obj] + rcs_b[obj] * np.log10(rr) + rng.normal(0, rcs_s[obj]))
-            LAB.append(labels[obj])
-            TRK.append(tracks[obj])
-            # multipath ghosts: the object mirrored in the facade / guard rail on its side -> static
-            g = rng.random(n_mv) < 0.06
-            if g.any():
-                pr, hr = self.road.frame(s_e)
-                nr = np.array([-np.sin(hr), np.cos(hr)])
-                gpnt = gp[ci[g], ki[g]]
-                dt_ = (gpnt - pr) @ nr
-                side = np.where(dt_ >= 0, 1, -1)
-                dw = np.where(side > 0, self.wall_d[1], self.wall_d[-1])
-                ok = np.abs(dt_) < np.abs(dw)
-                gpos = gpnt + (2 * (dw - dt_))[:, None] * nr
-                gvel = vel[obj[g]] - 2 * (vel[obj[g]] @ nr)[:, None] * nr
-                P.append(gpos[ok])
-                V.append(gvel[ok])
-                RCS.append((RCS[-1][g] - rng.uniform(5, 12, g.sum()))[ok])
-                LAB.append(np.full(ok.sum(), STATIC))
-                TRK.append(np.full(ok.sum(), b"", dtype="S36"))
+    def _object_detections(self, ctx, mv, occ) -> None:
+        """Detections of the moving objects: a count from the class curve on the visible,
+        unoccluded sides, micro-Doppler, RCS by class and range, and multipath ghosts."""
+        rng, tb = self.rng, self.table
+        cand, r = mv.cand, mv.r
+        visible = mv.infov & ~((r > occ.buf[occ.bin_mv] + 1.0) & (rng.random(r.shape) < 0.85))
+        n_face = np.maximum(mv.facing.sum(1), 1)
+        n_fov = visible.sum(1)
+        rcen = np.maximum(mv.rc, 1.0)
+        edge = np.cos(np.minimum(np.abs(mv.az).min(1), FOV)) ** 0.5
+        expect = tb.ca[cand] * rcen ** (-tb.cb[cand]) * n_fov / n_face * edge
+        cnt = np.minimum(rng.poisson(expect), n_fov)
+        # choose which facing scatterers respond: weighted towards specular ones (Gumbel top-k)
+        spec = np.abs((mv.gn * mv.rel).sum(-1)) / np.maximum(r, 1e-6)
+        key = np.where(visible, np.log(0.15 + spec ** 2) + rng.gumbel(size=r.shape), -np.inf)
+        rank = np.argsort(np.argsort(-key, axis=1), axis=1)
+        ci, ki = np.nonzero(rank < cnt[:, None])
+        obj = cand[ci]
+        vv = ctx.vel[obj].copy()
+        # micro-Doppler: limbs of pedestrians, wheels of vehicles
+        spd = np.hypot(vv[:, 0], vv[:, 1])
+        jitter = np.where(tb.ped[obj], 0.45, 0.08 + 0.02 * spd)
+        u = mv.rel[ci, ki] / r[ci, ki][:, None]
+        vv += u * rng.normal(0, jitter)[:, None]
+        rr = np.maximum(r[ci, ki], 1.0)
+        rcs = tb.rcs_a[obj] + tb.rcs_b[obj] * np.log10(rr) + rng.normal(0, tb.rcs_s[obj])
+        ctx.add(mv.gp[ci, ki], vv, rcs, tb.labels[obj], tb.tracks[obj])
+        self._ghosts(ctx, mv.gp[ci, ki], ctx.vel[obj], rcs)
 
-        # --- clutter: random false alarms, some with spurious Doppler ---
+    def _ghosts(self, ctx, points, vel, rcs) -> None:
+        """Multipath ghosts: some object detections mirrored in the facade / guard rail on
+        their side of the road, labelled static."""
+        rng = self.rng
+        g = rng.random(len(points)) < 0.06
+        if not g.any():
+            return
+        pr, hr = self.road.frame(ctx.s_e)
+        nr = np.array([-np.sin(hr), np.cos(hr)])
+        gpnt = points[g]
+        dt_ = (gpnt - pr) @ nr
+        side = np.where(dt_ >= 0, 1, -1)
+        dw = np.where(side > 0, self.wall_d[1], self.wall_d[-1])
+        ok = np.abs(dt_) < np.abs(dw)
+        gpos = gpnt + (2 * (dw - dt_))[:, None] * nr
+        gvel = vel[g] - 2 * (vel[g] @ nr)[:, None] * nr
+        ctx.add(gpos[ok], gvel[ok], (rcs[g] - rng.uniform(5, 12, g.sum()))[ok],
+                np.full(ok.sum(), STATIC), np.full(ok.sum(), b"", dtype="S36"))
+
+    def _clutter(self, ctx) -> None:
+        """Random false alarms, some with spurious Doppler, labelled static."""
+        rng = self.rng
         n_cl = rng.poisson(3.0)
         rcl = MAX_RANGE * rng.random(n_cl) ** 1.5
-        acl = sh + rng.uniform(-FOV, FOV, n_cl)
-        P.append(sp + rcl[:, None] * np.stack([np.cos(acl), np.sin(acl)], -1))
+        acl = ctx.sh + rng.uniform(-FOV, FOV, n_cl)
         vcl = np.zeros((n_cl, 2))
         spur = rng.random(n_cl) < 0.3
         vcl[spur] = np.stack([np.cos(acl[spur]), np.sin(acl[spur])], -1) * rng.uniform(-15, 15, spur.sum())[:, None]
-        V.append(vcl)
-        RCS.append(rng.normal(-20, 5, n_cl))
-        LAB.append(np.full(n_cl, STATIC))
-        TRK.append(np.full(n_cl, b"", dtype="S36"))
+        ctx.add(ctx.sp + rcl[:, None] * np.stack([np.cos(acl), np.sin(acl)], -1), vcl, rng.normal(-20, 5, n_cl),
+                np.full(n_cl, STATIC), np.full(n_cl, b"", dtype="S36"))
 
-        P = np.concatenate(P)
-        V = np.concatenate(V)
-        rel = P - sp
+    def _measure(self, ctx) -> np.ndarray:
+        """Measurement noise on range, azimuth and Doppler; the sensor's field of view; the
+        written fields in the sensor, car and sequence frames, listed by azimuth."""
+        rng = self.rng
+        P, V = np.concatenate(ctx.P), np.concatenate(ctx.V)
+        rel = P - ctx.sp
         r_true = np.hypot(rel[:, 0], rel[:, 1])
-        az_true = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - sh)
+        az_true = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - ctx.sh)
         inside = (r_true > 0.3) & (r_true < MAX_RANGE) & (np.abs(az_true) < FOV)
-        P, V, r_true, az_true = P[inside], V[inside], r_true[inside], az_true[inside]
-        rcs = np.concatenate(RCS)[inside]
-        lab = np.concatenate(LAB)[inside]
-        trk = np.concatenate(TRK)[inside]
-        n = len(P)
+        V, r_true, az_true = V[inside], r_true[inside], az_true[inside]
+        rcs = np.concatenate(ctx.RCS)[inside]
+        lab = np.concatenate(ctx.LAB)[inside]
+        trk = np.concatenate(ctx.TRK)[inside]
+        n = len(r_true)
         u = rel[inside] / r_true[:, None]
-        vr_true = ((V - v_s) * u).sum(1)  # radial velocity of target relative to sensor
-        # measurement noise
+        vr_true = ((V - ctx.v_s) * u).sum(1)  # radial velocity of target relative to sensor
         rng_m = r_true + rng.normal(0, 0.04, n)
         az_m = az_true + rng.normal(0, 1, n) * np.deg2rad(0.25 + 0.9 * (az_true / FOV) ** 2)
         vr_m = vr_true + rng.normal(0, 0.11, n)
         seen = (np.abs(az_m) < FOV) & (rng_m > 0.3) & (rng_m < MAX_RANGE)  # the sensor reports its FoV only
         rng_m, az_m, vr_m, rcs, lab, trk = rng_m[seen], az_m[seen], vr_m[seen], rcs[seen], lab[seen], trk[seen]
         n = len(rng_m)
+        mx, my, myaw = ctx.mount
+        ex, ey, ce, se = ctx.ego
         phi = az_m + myaw
-        vr_comp = vr_m + (vx_o - w_o * my) * np.cos(phi) + (w_o * mx) * np.sin(phi)
+        vr_comp = vr_m + (ctx.vx_o - ctx.w_o * my) * np.cos(phi) + (ctx.w_o * mx) * np.sin(phi)
         x_cc = mx + rng_m * np.cos(phi)
         y_cc = my + rng_m * np.sin(phi)
         x_seq = ex + ce * x_cc - se * y_cc
         y_seq = ey + se * x_cc + ce * y_cc
-        if t < self.odo_start:  # no odometry yet: no global position, no compensation
+        if ctx.t < self.odo_start:  # no odometry yet: no global position, no compensation
             x_seq = np.full(n, np.nan)
             y_seq = np.full(n, np.nan)
             vr_comp = np.full(n, np.nan)
         o = np.argsort(az_m, kind="stable")  # detections listed by azimuth, as a sensor would
         det = np.zeros(n, RADAR_DTYPE)
         det["timestamp"] = 0  # filled by the writer
-        det["sensor_id"] = sid
+        det["sensor_id"] = ctx.sid
         det["range_sc"] = rng_m[o]
         det["azimuth_sc"] = az_m[o]
         det["rcs"] = np.maximum(rcs, -30.6)[o] if n else rcs
@@ -839,6 +842,108 @@ class _Sequence:
         det["track_id"] = trk[o]
         det["label_id"] = lab[o]
         return det
+
+
+# ----------------------------------------------------------------------------
+# what the stages of one scan share
+# ----------------------------------------------------------------------------
+@dataclass
+class _ObjectTable:
+    """Per-object constants of a sequence's moving objects (index = object)."""
+
+    labels: np.ndarray  # raw label ids
+    tracks: np.ndarray  # S36 track ids (a pedestrian group's members share one)
+    tpl_pts: np.ndarray  # (M, 40, 2) box scatterers, object frame
+    tpl_nrm: np.ndarray  # (M, 40, 2) their outward normals
+    ca: np.ndarray  # count curve n(r) = ca * r ** -cb
+    cb: np.ndarray
+    rcs_a: np.ndarray  # RCS curve a + b * log10(r) + N(0, s)
+    rcs_b: np.ndarray
+    rcs_s: np.ndarray
+    solid: np.ndarray  # vehicles: hide what is behind them
+    ped: np.ndarray  # pedestrians, groups, animals, others: strong micro-Doppler
+
+    @classmethod
+    def of(cls, objects: list, rng: np.random.Generator) -> "_ObjectTable":
+        labels = np.array([o["label"] for o in objects], dtype=np.int64)
+        tracks = np.empty(len(objects), dtype="S36")
+        own = _uuids(rng, len(objects))
+        for m, o in enumerate(objects):
+            tracks[m] = o["track"] if o["track"] is not None else own[m]
+        templates = [_box_template(o["L"], o["W"], 40) for o in objects]
+        tpl = [np.stack([tp[k] for tp in templates]) if objects else np.zeros((0, 40, 2)) for k in (0, 1)]
+        curve = lambda table, k: np.array([table[lab][k] for lab in labels])  # noqa: E731
+        return cls(labels=labels, tracks=tracks, tpl_pts=tpl[0], tpl_nrm=tpl[1],
+                   ca=curve(_COUNT_CURVE, 0), cb=curve(_COUNT_CURVE, 1),
+                   rcs_a=curve(_RCS_CURVE, 0), rcs_b=curve(_RCS_CURVE, 1), rcs_s=curve(_RCS_CURVE, 2),
+                   solid=np.isin(labels, _SOLID_LABELS), ped=np.isin(labels, (PED, GROUP, ANIMAL, OTHER)))
+
+
+@dataclass
+class _ScanContext:
+    """One scan of one sensor: its time and sensor, the ego motion, the objects' states at
+    that time, and the detections (true position, velocity, RCS, label, track) that the
+    stages append before :meth:`_Sequence._measure` turns them into measured rows."""
+
+    t: float
+    sid: int
+    mount: tuple  # (x, y, yaw) in the car frame
+    ego: tuple  # ego (x, y, cos yaw, sin yaw), global
+    s_e: float  # ego road arc length
+    sp: np.ndarray  # sensor position, global
+    sh: float  # sensor boresight, global
+    v_s: np.ndarray  # true sensor velocity, global
+    vx_o: float  # odometry row's vx / yaw_rate, used for the compensation
+    w_o: float
+    pos: np.ndarray  # objects (M, 2), (M,), (M, 2), (M,) at t
+    head: np.ndarray
+    vel: np.ndarray
+    act: np.ndarray
+    P: list = field(default_factory=list)
+    V: list = field(default_factory=list)
+    RCS: list = field(default_factory=list)
+    LAB: list = field(default_factory=list)
+    TRK: list = field(default_factory=list)
+
+    def add(self, points, vel, rcs, labels, tracks) -> None:
+        """Append true detections: positions (n, 2), velocities (n, 2), RCS, raw labels, track ids."""
+        for lst, x in zip((self.P, self.V, self.RCS, self.LAB, self.TRK), (points, vel, rcs, labels, tracks)):
+            lst.append(x)
+
+
+@dataclass
+class _StaticView:
+    """Static scatterers a sensor may see in one scan (facing it, in its field of view)."""
+
+    xy: np.ndarray
+    rcs: np.ndarray  # base RCS
+    r: np.ndarray
+    az: np.ndarray
+    solid: np.ndarray
+    omni: np.ndarray
+    cos_inc: np.ndarray
+
+
+@dataclass
+class _ObjectView:
+    """Box scatterers of the candidate moving objects in one scan: (C,) objects x (C, 40)."""
+
+    cand: np.ndarray  # object indices
+    rc: np.ndarray  # range of each object's centre
+    gp: np.ndarray  # scatterer positions / normals, global
+    gn: np.ndarray
+    rel: np.ndarray  # scatterer - sensor
+    r: np.ndarray
+    az: np.ndarray
+    facing: np.ndarray
+    infov: np.ndarray
+
+
+@dataclass
+class _Occlusion:
+    buf: np.ndarray  # nearest solid range per azimuth bin
+    bin_mv: np.ndarray | None  # bin of each object scatterer
+    hidden_st: np.ndarray  # static scatterers hidden
 
 
 # ----------------------------------------------------------------------------

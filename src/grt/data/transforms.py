@@ -36,11 +36,25 @@ import numpy as np
 from .labels import FEATURE_NAMES, IGNORE_INDEX, STATIC
 
 __all__ = ["Compose", "RandomScale", "RandomRotation", "RandomJitter", "InstanceBank", "InstanceAugmentation",
-           "train_transform"]
+           "train_transform", "spread_indices"]
 
 _ROW_KEYS = ("points", "features", "labels", "uuids", "track_ids")
 # the ego car's footprint in the car frame (rear axle at the origin): [x_min, y_min], [x_max, y_max]
 _EGO_BOX = (np.array([-1.1, -1.0]), np.array([4.0, 1.0]))
+
+
+def spread_indices(n: int, m: int | None) -> np.ndarray:
+    """``min(n, m)`` distinct indices into ``range(n)``, spread evenly (first and last
+    included), sorted, int64; all of ``range(n)`` when ``m`` is ``None`` or ``>= n``.
+
+    The one rule for "a subset of ``m`` clouds of a data set" (instance bank,
+    feature statistics, limited splits).  ``m < 0`` raises ``ValueError``.
+    """
+    if m is not None and m < 0:
+        raise ValueError(f"m must be >= 0, got {m}")
+    if m is None or m >= n:
+        return np.arange(n, dtype=np.int64)
+    return np.linspace(0, n - 1, m).round().astype(np.int64)
 
 
 class _Random:
@@ -196,9 +210,7 @@ class InstanceBank:
     def from_dataset(cls, dataset, max_items: int | None = 2000, min_points: int = 1) -> "InstanceBank":
         """Collect instances from up to ``max_items`` clouds spread evenly over
         ``dataset`` (uses ``dataset.load`` if present, i.e. without augmentation)."""
-        n = len(dataset)
-        ids = np.arange(n) if max_items is None or max_items >= n else \
-            np.unique(np.linspace(0, n - 1, max_items).round().astype(np.int64))
+        ids = spread_indices(len(dataset), max_items)
         get = getattr(dataset, "load", None) or dataset.__getitem__
         out = []
         for i in ids:
