@@ -725,7 +725,16 @@ def test_plot_cloud(tmp_path, moving_item):
     _, item = moving_item
     p = plot_cloud(item["points"], item["labels"], tmp_path / "a.png", title="t")
     assert p.read_bytes()[:4] == b"\x89PNG"
-    q = plot_cloud(item["points"], item["labels"], tmp_path / "b.png", pred=np.full(len(item["labels"]), STATIC))
+    q = plot_cloud(item["points"], item["labels"], tmp_path / "b.png", pred=np.full(len(item["labels"]), STATIC),
+                   title="two panels")
     assert q.stat().st_size > p.stat().st_size * 1.2  # two panels
+    import matplotlib.pyplot as plt
+
+    for png in (p, q):  # nothing is cut off: the outer frame is background, the axis label is inside it
+        img = plt.imread(png)[..., :3]
+        assert (img[:3] == 1).all() and (img[-3:] == 1).all() and (img[:, :3] == 1).all() and (img[:, -3:] == 1).all()
+        rows = np.flatnonzero((img < 0.5).any(axis=(1, 2)))
+        assert img.shape[0] - rows.max() > 5  # the x-axis label's text ends above the bottom margin
+    assert not list(tmp_path.glob(".*.tmp*"))  # written atomically
     with pytest.raises(ValueError, match="labels"):
         plot_cloud(item["points"], item["labels"][:-1], tmp_path / "c.png")

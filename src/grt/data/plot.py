@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_path
 from .labels import CLASS_NAMES, IGNORE_INDEX
 
 __all__ = ["plot_cloud", "CLASS_COLORS"]
@@ -74,7 +75,8 @@ def plot_cloud(points, labels, path, pred=None, title=None, *, velocity=None, ex
     if pred is not None and np.shape(pred) != (len(pts),):
         raise ValueError(f"pred must be ({len(pts)},), got shape {np.shape(pred)}")
     panels = [("ground truth", lab)] + ([("prediction", np.asarray(pred))] if pred is not None else [])
-    fig, axes = plt.subplots(1, len(panels), figsize=(7.5 * len(panels), 7.5), squeeze=False)
+    # constrained layout + a tight bounding box: axis labels of equal-aspect panels are never cut off
+    fig, axes = plt.subplots(1, len(panels), figsize=(7.5 * len(panels), 7.5), squeeze=False, layout="constrained")
     if extent is None:
         extent = float(np.clip(np.percentile(np.abs(pts[:, :2]), 98) if len(pts) else 50, 20, 100))
     for ax, (name, l) in zip(axes[0], panels):
@@ -83,9 +85,10 @@ def plot_cloud(points, labels, path, pred=None, title=None, *, velocity=None, ex
         ax.set_ylim(-extent, extent)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight", pad_inches=0.15)
+    finally:
+        plt.close(fig)
     return path
