@@ -25,7 +25,8 @@ import numpy as np
 import pytest
 
 from grt.data import synthetic
-from grt.data.labels import DEFAULT_MOUNTINGS, RAW_LABEL_NAMES
+from grt.data.labels import (DEFAULT_MOUNTINGS, IGNORE_INDEX, OFFICIAL_CLASS_NAMES, OFFICIAL_LABEL_NAMES,
+                             RAW_LABEL_NAMES, RAW_TO_CLASS)
 
 # the fields the official viewer shows or computes with, in the real files' order
 VIEWER_FIELDS = ("timestamp", "sensor_id", "range_sc", "azimuth_sc", "rcs", "vr", "vr_compensated",
@@ -70,6 +71,27 @@ def seq_to_car(x_seq, y_seq, odometry):
     c, s = np.cos(odometry["yaw_seq"]), np.sin(odometry["yaw_seq"])
     dx, dy = x_seq - odometry["x_seq"], y_seq - odometry["y_seq"]
     return c * dx + s * dy, -s * dx + c * dy
+
+
+# the official package's enums, written out here: Label (raw id -> name), ClassificationLabel
+# (class id -> name) and its translation of raw labels to classes (None: no class)
+OFFICIAL_LABEL = {0: "CAR", 1: "LARGE_VEHICLE", 2: "TRUCK", 3: "BUS", 4: "TRAIN", 5: "BICYCLE",
+                  6: "MOTORIZED_TWO_WHEELER", 7: "PEDESTRIAN", 8: "PEDESTRIAN_GROUP", 9: "ANIMAL", 10: "OTHER",
+                  11: "STATIC"}
+OFFICIAL_CLASS = {0: "CAR", 1: "PEDESTRIAN", 2: "PEDESTRIAN_GROUP", 3: "TWO_WHEELER", 4: "LARGE_VEHICLE", 5: "STATIC"}
+OFFICIAL_TRANSLATION = {"CAR": "CAR", "LARGE_VEHICLE": "LARGE_VEHICLE", "TRUCK": "LARGE_VEHICLE",
+                        "BUS": "LARGE_VEHICLE", "TRAIN": "LARGE_VEHICLE", "BICYCLE": "TWO_WHEELER",
+                        "MOTORIZED_TWO_WHEELER": "TWO_WHEELER", "PEDESTRIAN": "PEDESTRIAN",
+                        "PEDESTRIAN_GROUP": "PEDESTRIAN_GROUP", "ANIMAL": None, "OTHER": None, "STATIC": "STATIC"}
+
+
+def test_official_names_and_mapping():
+    assert OFFICIAL_LABEL_NAMES == tuple(OFFICIAL_LABEL[k] for k in range(12))
+    assert OFFICIAL_CLASS_NAMES == tuple(OFFICIAL_CLASS[k] for k in range(6))
+    for raw, name in OFFICIAL_LABEL.items():
+        want = OFFICIAL_TRANSLATION[name]
+        got = int(RAW_TO_CLASS[raw])
+        assert (got == IGNORE_INDEX) if want is None else (OFFICIAL_CLASS_NAMES[got] == want)
 
 
 @pytest.fixture(scope="module")

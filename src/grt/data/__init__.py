@@ -10,7 +10,8 @@
 * :class:`DataWarning` -- what the reader skipped, printed as one line.
 """
 
-from .labels import CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, RAW_TO_CLASS, map_labels
+from .labels import (CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, OFFICIAL_CLASS_NAMES, OFFICIAL_LABEL_NAMES, RAW_TO_CLASS,
+                     map_labels)
 from .radarscenes import (DataWarning, RadarScenes, RadarScenesError, build_clouds, default_cache_dir,
                           install_warning_format, split_of)
 from .collate import FeatureNormalizer, collate, offset2batch, batch2offset
@@ -31,7 +32,8 @@ def __getattr__(name):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
-    "CLASS_NAMES", "FEATURE_NAMES", "IGNORE_INDEX", "RAW_TO_CLASS", "map_labels",
+    "CLASS_NAMES", "FEATURE_NAMES", "IGNORE_INDEX", "OFFICIAL_CLASS_NAMES", "OFFICIAL_LABEL_NAMES", "RAW_TO_CLASS",
+    "map_labels",
     "RadarScenes", "RadarScenesError", "DataWarning", "build_clouds", "default_cache_dir", "split_of",
     "collate", "FeatureNormalizer", "offset2batch", "batch2offset",
     "plot_cloud", "spread_indices", "synthetic", "transforms",

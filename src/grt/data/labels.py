@@ -4,7 +4,10 @@ RadarScenes stores a raw ``label_id`` in ``0..11`` per detection; GRT trains on
 six classes.  ``RAW_TO_CLASS[label_id]`` gives the training class index
 (``0..5``, the position in :data:`CLASS_NAMES`) or :data:`IGNORE_INDEX` for
 animals and "other" objects, which stay in the input but are ignored by the
-loss and the metrics.
+loss and the metrics.  :data:`OFFICIAL_CLASS_NAMES` / :data:`OFFICIAL_LABEL_NAMES`
+are the same classes / raw labels as the official ``radar_scenes`` package
+names them (``ClassificationLabel`` / ``Label`` members), which its viewer uses
+to colour predictions (``docs/data.md``).
 """
 
 from __future__ import annotations
@@ -27,6 +30,11 @@ RAW_LABEL_NAMES = (
     "car", "large_vehicle", "truck", "bus", "train", "bicycle",
     "motorized_two_wheeler", "pedestrian", "pedestrian_group", "animal", "other", "static",
 )
+#: The training classes as the official package's ``ClassificationLabel`` names them
+#: (same order: ``OFFICIAL_CLASS_NAMES[c]`` is class ``c``); the viewer colours by these names.
+OFFICIAL_CLASS_NAMES = tuple(name.upper() for name in CLASS_NAMES)
+#: The raw labels as the official package's ``Label`` names them (index = raw id).
+OFFICIAL_LABEL_NAMES = tuple(name.upper() for name in RAW_LABEL_NAMES)
 #: ``RAW_TO_CLASS[raw_label_id] -> training class`` (or IGNORE_INDEX).
 RAW_TO_CLASS = np.array(
     [0, 4, 4, 4, 4, 3, 3, 1, 2, IGNORE_INDEX, IGNORE_INDEX, 5], dtype=np.int64
