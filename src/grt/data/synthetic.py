@@ -826,22 +826,20 @@ class _Sequence:
             x_seq = np.full(n, np.nan)
             y_seq = np.full(n, np.nan)
             vr_comp = np.full(n, np.nan)
-        o = np.argsort(az_m, kind="stable")  # detections listed by azimuth, as a sensor would
-        det = np.zeros(n, RADAR_DTYPE)
-        det["timestamp"] = 0  # filled by the writer
-        det["sensor_id"] = ctx.sid
-        det["range_sc"] = rng_m[o]
-        det["azimuth_sc"] = az_m[o]
-        det["rcs"] = np.maximum(rcs, -30.6)[o] if n else rcs
-        det["vr"] = vr_m[o]
-        det["vr_compensated"] = vr_comp[o]
-        det["x_cc"] = x_cc[o]
-        det["y_cc"] = y_cc[o]
-        det["x_seq"] = x_seq[o]
-        det["y_seq"] = y_seq[o]
-        det["track_id"] = trk[o]
-        det["label_id"] = lab[o]
-        return det
+        return _radar_rows(ctx.sid, dict(range_sc=rng_m, azimuth_sc=az_m, rcs=np.maximum(rcs, -30.6),
+                                         vr=vr_m, vr_compensated=vr_comp, x_cc=x_cc, y_cc=y_cc, x_seq=x_seq,
+                                         y_seq=y_seq, track_id=trk, label_id=lab))
+
+
+def _radar_rows(sid: int, fields: dict) -> np.ndarray:
+    """``radar_data`` rows of one scan of sensor ``sid`` from per-detection ``fields``,
+    listed by azimuth as a sensor would (``timestamp`` and ``uuid`` are filled by the caller)."""
+    o = np.argsort(fields["azimuth_sc"], kind="stable")
+    det = np.zeros(len(o), RADAR_DTYPE)
+    det["sensor_id"] = sid
+    for name, values in fields.items():
+        det[name] = values[o]
+    return det
 
 
 # ----------------------------------------------------------------------------
