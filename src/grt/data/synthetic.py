@@ -728,9 +728,8 @@ class _Sequence:
         _, first = np.unique(cell[o], return_index=True)
         keep = o[first]
         n_st = len(keep)
-        ctx.add(st.xy[hit[keep]], np.zeros((n_st, 2)),
-                st.rcs[hit[keep]] + 6.0 * np.log10(np.maximum(r_[keep], 1.0)) + rng.normal(0, 3, n_st),
-                np.full(n_st, STATIC), np.full(n_st, b"", dtype="S36"))
+        ctx.add_static(st.xy[hit[keep]], np.zeros((n_st, 2)),
+                       st.rcs[hit[keep]] + 6.0 * np.log10(np.maximum(r_[keep], 1.0)) + rng.normal(0, 3, n_st))
 
     def _object_detections(self, ctx, mv, occ) -> None:
         """Detections of the moving objects: a count from the class curve on the visible,
@@ -777,8 +776,7 @@ class _Sequence:
         ok = np.abs(dt_) < np.abs(dw)
         gpos = gpnt + (2 * (dw - dt_))[:, None] * nr
         gvel = vel[g] - 2 * (vel[g] @ nr)[:, None] * nr
-        ctx.add(gpos[ok], gvel[ok], (rcs[g] - rng.uniform(5, 12, g.sum()))[ok],
-                np.full(ok.sum(), STATIC), np.full(ok.sum(), b"", dtype="S36"))
+        ctx.add_static(gpos[ok], gvel[ok], (rcs[g] - rng.uniform(5, 12, g.sum()))[ok])
 
     def _clutter(self, ctx) -> None:
         """Random false alarms, some with spurious Doppler, labelled static."""
@@ -789,8 +787,7 @@ class _Sequence:
         vcl = np.zeros((n_cl, 2))
         spur = rng.random(n_cl) < 0.3
         vcl[spur] = np.stack([np.cos(acl[spur]), np.sin(acl[spur])], -1) * rng.uniform(-15, 15, spur.sum())[:, None]
-        ctx.add(ctx.sp + rcl[:, None] * np.stack([np.cos(acl), np.sin(acl)], -1), vcl, rng.normal(-20, 5, n_cl),
-                np.full(n_cl, STATIC), np.full(n_cl, b"", dtype="S36"))
+        ctx.add_static(ctx.sp + rcl[:, None] * np.stack([np.cos(acl), np.sin(acl)], -1), vcl, rng.normal(-20, 5, n_cl))
 
     def _measure(self, ctx) -> np.ndarray:
         """Measurement noise on range, azimuth and Doppler; the sensor's field of view; the
@@ -907,6 +904,11 @@ class _ScanContext:
         """Append true detections: positions (n, 2), velocities (n, 2), RCS, raw labels, track ids."""
         for lst, x in zip((self.P, self.V, self.RCS, self.LAB, self.TRK), (points, vel, rcs, labels, tracks)):
             lst.append(x)
+
+    def add_static(self, points, vel, rcs) -> None:
+        """Append detections labelled static, with no track (the static world, ghosts, clutter)."""
+        n = len(points)
+        self.add(points, vel, rcs, np.full(n, STATIC), np.full(n, b"", dtype="S36"))
 
 
 @dataclass
