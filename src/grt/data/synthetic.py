@@ -3,9 +3,11 @@
 ``generate(out_dir, sequences=12, seed=0)`` writes a complete tree::
 
     <out_dir>/data/sequences.json, sensors.json
-    <out_dir>/data/sequence_<k>/radar_data.h5, scenes.json      (no camera images)
+    <out_dir>/data/sequence_<k>/radar_data.h5, scenes.json
+    <out_dir>/data/sequence_<k>/camera/<timestamp>.jpg         (placeholders, one per 4 scans)
 
-that :class:`grt.data.RadarScenes` (or any reader of the real files) reads.
+that :class:`grt.data.RadarScenes`, the official ``radar_scenes`` package (its
+``Sequence`` and viewer) or any reader of the real files reads (``docs/data.md``).
 Command line: ``grt synth --out DIR [--sequences N] [--seed S] [--plot]`` or
 ``python -m grt.data.synthetic --out DIR ...``.
 
@@ -34,12 +36,12 @@ What is simulated, per sequence (deterministic per ``seed``):
   standing ego car and cross traffic at its junction, rare dogs (``animal``)
   and other objects.  Detections lie on the sides of the object's box that
   face the sensor; their number per scan follows the class's count-vs-range
-  curve of RADARSCENES.md (cars ~12 at 1 m, ~2 at 40 m);
+  curve of ``docs/data.md`` (cars ~12 at 1 m, ~2 at 40 m);
 * measurements: range (sigma 4 cm) and azimuth noise (growing towards the FoV
   edge), RCS by class and distance, raw radial velocity ``vr`` from the true
   relative motion of target and sensor (so crossing objects show little
   Doppler) plus noise and pedestrian micro-Doppler, ``vr_compensated`` from
-  ``vr`` with the odometry (exactly the RADARSCENES.md formula), multipath
+  ``vr`` with the odometry (exactly the formula of ``docs/data.md``), multipath
   ghosts of moving objects mirrored in facades/guard rails and random
   clutter -- all labelled static;
 * frames: ``x_cc, y_cc`` from the measured range/azimuth and the mounting;
@@ -76,14 +78,17 @@ points matters.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_path, atomic_write_text
 from .labels import DEFAULT_MOUNTINGS, VAL_SEQUENCES
 
 __all__ = ["generate", "add_arguments", "run", "sequence_plan", "RADAR_DTYPE", "ODOMETRY_DTYPE"]
@@ -105,6 +110,7 @@ CYCLE_S = 0.074
 SCAN_GAP_S = 0.015
 ODO_DT = 0.01
 LANE = 3.5
+SCANS_PER_IMAGE = 4
 _OCC_BIN = np.deg2rad(0.5)
 _SOLID_KINDS = (1, 7, 8)  # static scatterer kinds that hide what is behind: parked cars, facades, corners
 _SCENARIOS = ("urban", "junction", "arterial", "urban", "junction")
@@ -112,7 +118,7 @@ _SCENARIOS = ("urban", "junction", "arterial", "urban", "junction")
 CAR, LARGE, TRUCK, BUS, TRAIN, BICYCLE, MOTO, PED, GROUP, ANIMAL, OTHER, STATIC = range(12)
 _SOLID_LABELS = (CAR, LARGE, TRUCK, BUS, TRAIN)  # moving objects that hide what is behind them
 
-# detections per object per scan: n(r) = a * max(r, 1) ** -b  (RADARSCENES.md); for a pedestrian group
+# detections per object per scan: n(r) = a * max(r, 1) ** -b  (docs/data.md); for a pedestrian group
 # it is per member, decaying faster: far away the sensor no longer resolves the members
 _COUNT_CURVE = {CAR: (20.0, 0.62), LARGE: (26.0, 0.65), TRUCK: (26.0, 0.65), BUS: (26.0, 0.65),
                 TRAIN: (26.0, 0.65), BICYCLE: (4.0, 0.3), MOTO: (4.5, 0.33), PED: (3.5, 0.27),
@@ -591,249 +597,353 @@ class _Sequence:
 
     def simulate(self, mountings):
         rng = self.rng
-        n_scan = len(self.scan_t)
         pos, head, vel, act = self.object_states(self.scan_t)
-        labels = np.array([o["label"] for o in self.objects], dtype=np.int64)
-        n_obj = len(self.objects)
-        tracks = np.empty(n_obj, dtype="S36")
-        own = _uuids(rng, n_obj)
-        for m, o in enumerate(self.objects):
-            tracks[m] = o["track"] if o["track"] is not None else own[m]
-        templates = [_box_template(o["L"], o["W"], 40) for o in self.objects]
-        tpl_pts = np.stack([tp[0] for tp in templates]) if n_obj else np.zeros((0, 40, 2))
-        tpl_nrm = np.stack([tp[1] for tp in templates]) if n_obj else np.zeros((0, 40, 2))
-        ca = np.array([_COUNT_CURVE[l][0] for l in labels])
-        cb = np.array([_COUNT_CURVE[l][1] for l in labels])
-        rcs_a = np.array([_RCS_CURVE[l][0] for l in labels])
-        rcs_b = np.array([_RCS_CURVE[l][1] for l in labels])
-        rcs_s = np.array([_RCS_CURVE[l][2] for l in labels])
-        self._solid_obj = np.isin(labels, _SOLID_LABELS)
-        self._ped_obj = np.isin(labels, (PED, GROUP, ANIMAL, OTHER))
-
-        t_odo_rows = np.arange(self.odo_start, self.t_odo[-1] - 0.2, ODO_DT)
+        self.table = _ObjectTable.of(self.objects, rng)
+        self.t_odo_rows = np.arange(self.odo_start, self.t_odo[-1] - 0.2, ODO_DT)
         out, scans = [], []
         row = 0
-        for j in range(n_scan):
-            t = self.scan_t[j]
+        for j, t in enumerate(self.scan_t):
             sid = int(self.scan_sensor[j])
-            det = self._scan(t, sid, mountings[sid], pos[j], head[j], vel[j], act[j], labels, tracks, tpl_pts,
-                             tpl_nrm, ca, cb, rcs_a, rcs_b, rcs_s, t_odo_rows)
-            k = int(np.clip(np.round((t - self.odo_start) / ODO_DT), 0, len(t_odo_rows) - 1))
-            scans.append((t, sid, row, row + len(det), k))
+            det = self._scan(self._scan_context(t, sid, mountings[sid], pos[j], head[j], vel[j], act[j]))
+            scans.append((t, sid, row, row + len(det), self._odometry_row(t)))
             row += len(det)
             out.append(det)
         radar = np.concatenate(out) if out else np.zeros(0, RADAR_DTYPE)
         radar["uuid"] = _uuids(rng, len(radar))
-        odo = np.zeros(len(t_odo_rows), ODOMETRY_DTYPE)
-        odo["x_seq"] = np.interp(t_odo_rows, self.t_odo, self.odo_xy[:, 0])
-        odo["y_seq"] = np.interp(t_odo_rows, self.t_odo, self.odo_xy[:, 1])
-        odo["yaw_seq"] = np.interp(t_odo_rows, self.t_odo, self.odo_yaw)
-        odo["vx"] = np.interp(t_odo_rows, self.t_odo, self.odo_vx)
-        odo["yaw_rate"] = np.interp(t_odo_rows, self.t_odo, self.odo_yaw_rate)
-        return radar, odo, scans, t_odo_rows
+        t_rows = self.t_odo_rows
+        odo = np.zeros(len(t_rows), ODOMETRY_DTYPE)
+        odo["x_seq"] = np.interp(t_rows, self.t_odo, self.odo_xy[:, 0])
+        odo["y_seq"] = np.interp(t_rows, self.t_odo, self.odo_xy[:, 1])
+        odo["yaw_seq"] = np.interp(t_rows, self.t_odo, self.odo_yaw)
+        odo["vx"] = np.interp(t_rows, self.t_odo, self.odo_vx)
+        odo["yaw_rate"] = np.interp(t_rows, self.t_odo, self.odo_yaw_rate)
+        return radar, odo, scans, t_rows
 
-    def _scan(self, t, sid, mount, pos, head, vel, act, labels, tracks, tpl_pts, tpl_nrm, ca, cb,
-              rcs_a, rcs_b, rcs_s, t_odo_rows):
-        rng = self.rng
-        solid_obj, ped_obj = self._solid_obj, self._ped_obj
+    def _odometry_row(self, t: float) -> int:
+        """Index of the odometry row written for a scan at time ``t`` (the nearest one)."""
+        return int(np.clip(np.round((t - self.odo_start) / ODO_DT), 0, len(self.t_odo_rows) - 1))
+
+    # -- one scan: its stages over a _ScanContext ------------------------------------
+    def _scan_context(self, t, sid, mount, pos, head, vel, act) -> "_ScanContext":
         ex, ey, eyaw, _, _, s_e = self.ego_at(t)
         # odometry row of this scan: vx / yaw_rate used for the compensation
-        k = int(np.clip(np.round((t - self.odo_start) / ODO_DT), 0, len(t_odo_rows) - 1))
-        t_row = t_odo_rows[k]
-        vx_o = float(np.interp(t_row, self.t_odo, self.odo_vx))
-        w_o = float(np.interp(t_row, self.t_odo, self.odo_yaw_rate))
+        t_row = self.t_odo_rows[self._odometry_row(t)]
         mx, my, myaw = mount
         ce, se = np.cos(eyaw), np.sin(eyaw)
-        sp = np.array([ex + ce * mx - se * my, ey + se * mx + ce * my])  # sensor position, global
-        sh = eyaw + myaw  # sensor boresight, global
         vx_t = float(np.interp(t, self.t_odo, self.odo_vx))
         w_t = float(np.interp(t, self.t_odo, self.odo_yaw_rate))
         v_s_car = np.array([vx_t - w_t * my, w_t * mx])  # true sensor velocity, car frame
-        v_s = np.array([ce * v_s_car[0] - se * v_s_car[1], se * v_s_car[0] + ce * v_s_car[1]])
+        return _ScanContext(
+            t=t, sid=sid, mount=mount, ego=(ex, ey, ce, se), s_e=s_e,
+            sp=np.array([ex + ce * mx - se * my, ey + se * mx + ce * my]),  # sensor position, global
+            sh=eyaw + myaw,  # sensor boresight, global
+            v_s=np.array([ce * v_s_car[0] - se * v_s_car[1], se * v_s_car[0] + ce * v_s_car[1]]),
+            vx_o=float(np.interp(t_row, self.t_odo, self.odo_vx)),
+            w_o=float(np.interp(t_row, self.t_odo, self.odo_yaw_rate)),
+            pos=pos, head=head, vel=vel, act=act)
 
-        P, V, RCS, LAB, TRK = [], [], [], [], []
+    def _scan(self, ctx: "_ScanContext") -> np.ndarray:
+        """The detections of one scan: static scene, moving objects, occlusion between them,
+        clutter, then measurement noise and the frames of the written fields."""
+        st = self._static_in_view(ctx)
+        mv = self._objects_in_view(ctx)
+        occ = self._occlusion(st, mv)
+        self._static_detections(ctx, st, occ)
+        if mv is not None:
+            self._object_detections(ctx, mv, occ)
+        self._clutter(ctx)
+        return self._measure(ctx)
 
-        # --- static scatterers in the field of view, facing the sensor ---
-        lo, hi = _window(myaw)
-        a, b = np.searchsorted(self.st_s, [s_e + lo, s_e + hi])
+    def _static_in_view(self, ctx) -> "_StaticView":
+        """Static scatterers in the field of view that face the sensor (or reflect in all directions)."""
+        lo, hi = _window(ctx.mount[2])
+        a, b = np.searchsorted(self.st_s, [ctx.s_e + lo, ctx.s_e + hi])
         xy = self.st_xy[a:b]
-        rel = xy - sp
+        rel = xy - ctx.sp
         r = np.hypot(rel[:, 0], rel[:, 1])
-        az = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - sh)
+        az = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - ctx.sh)
         m = (r > 0.5) & (r < MAX_RANGE) & (np.abs(az) < FOV)
         nrm = self.st_normal[a:b]
         cos_inc = -(nrm[:, 0] * rel[:, 0] + nrm[:, 1] * rel[:, 1]) / np.maximum(r, 1e-6)
         omni = (nrm == 0).all(axis=1)
         m &= omni | (cos_inc > 0.05)
         idx = np.flatnonzero(m)
-        r_, az_ = r[idx], az[idx]
-        solid_st = self.st_solid[a:b][idx]
+        return _StaticView(xy=xy[idx], rcs=self.st_rcs[a:b][idx], r=r[idx], az=az[idx],
+                           solid=self.st_solid[a:b][idx], omni=omni[idx], cos_inc=cos_inc[idx])
 
-        # --- moving objects: their box scatterers facing the sensor ---
-        if len(labels):
-            rel_c = pos - sp
-            rc = np.hypot(rel_c[:, 0], rel_c[:, 1])
-            cand = np.flatnonzero(act & (rc < MAX_RANGE + 8) & (rc > 0.5))
-        else:
-            cand = np.zeros(0, np.int64)
-        if len(cand):
-            ch, shh = np.cos(head[cand]), np.sin(head[cand])
-            ch, shh = ch[:, None], shh[:, None]
-            tp, tn = tpl_pts[cand], tpl_nrm[cand]
-            gp = np.stack([ch * tp[..., 0] - shh * tp[..., 1], shh * tp[..., 0] + ch * tp[..., 1]], -1) \
-                + pos[cand][:, None, :]
-            gn = np.stack([ch * tn[..., 0] - shh * tn[..., 1], shh * tn[..., 0] + ch * tn[..., 1]], -1)
-            rel = gp - sp
-            r = np.hypot(rel[..., 0], rel[..., 1])
-            az = _wrap(np.arctan2(rel[..., 1], rel[..., 0]) - sh)
-            facing = (gn * rel).sum(-1) < 0
-            infov = facing & (np.abs(az) < FOV) & (r < MAX_RANGE) & (r > 0.3)
-            solid_mv = solid_obj[cand][:, None] & infov
-        else:
-            solid_mv = r = az = None
+    def _objects_in_view(self, ctx) -> "_ObjectView | None":
+        """The box scatterers of the active moving objects near the sensor; ``None`` if there are none."""
+        if not len(self.table.labels):
+            return None
+        rel_c = ctx.pos - ctx.sp
+        rc = np.hypot(rel_c[:, 0], rel_c[:, 1])
+        cand = np.flatnonzero(ctx.act & (rc < MAX_RANGE + 8) & (rc > 0.5))
+        if not len(cand):
+            return None
+        ch, shh = np.cos(ctx.head[cand])[:, None], np.sin(ctx.head[cand])[:, None]
+        tp, tn = self.table.tpl_pts[cand], self.table.tpl_nrm[cand]
+        gp = np.stack([ch * tp[..., 0] - shh * tp[..., 1], shh * tp[..., 0] + ch * tp[..., 1]], -1) \
+            + ctx.pos[cand][:, None, :]
+        gn = np.stack([ch * tn[..., 0] - shh * tn[..., 1], shh * tn[..., 0] + ch * tn[..., 1]], -1)
+        rel = gp - ctx.sp
+        r = np.hypot(rel[..., 0], rel[..., 1])
+        az = _wrap(np.arctan2(rel[..., 1], rel[..., 0]) - ctx.sh)
+        facing = (gn * rel).sum(-1) < 0
+        infov = facing & (np.abs(az) < FOV) & (r < MAX_RANGE) & (r > 0.3)
+        return _ObjectView(cand=cand, rc=rc[cand], gp=gp, gn=gn, rel=rel, r=r, az=az, facing=facing, infov=infov)
 
-        # --- occlusion: an azimuth buffer (0.5 deg) of the nearest solid surface (facades, parked
-        # and moving vehicles); what lies more than 1 m behind it is hidden with probability 0.85
-        # (the rest reaches the sensor under vehicles, through gaps, by diffraction)
+    def _occlusion(self, st, mv) -> "_Occlusion":
+        """An azimuth buffer (0.5 deg) of the nearest solid surface (facades, parked and moving
+        vehicles); what lies more than 1 m behind it is hidden with probability 0.85 (the rest
+        reaches the sensor under vehicles, through gaps, by diffraction)."""
         n_bins = int(np.ceil(2 * FOV / _OCC_BIN))
         buf = np.full(n_bins + 1, np.inf)
-        bin_st = ((az_ + FOV) / _OCC_BIN).astype(np.int64)
-        np.minimum.at(buf, bin_st[solid_st], r_[solid_st])
-        if solid_mv is not None:
-            bin_mv = np.clip(((az + FOV) / _OCC_BIN).astype(np.int64), 0, n_bins)
-            np.minimum.at(buf, bin_mv[solid_mv], r[solid_mv])
-        hidden_st = (r_ > buf[bin_st] + 1.0) & (rng.random(len(r_)) < 0.85)
+        bin_st = ((st.az + FOV) / _OCC_BIN).astype(np.int64)
+        np.minimum.at(buf, bin_st[st.solid], st.r[st.solid])
+        bin_mv = None
+        if mv is not None:
+            solid_mv = self.table.solid[mv.cand][:, None] & mv.infov
+            bin_mv = np.clip(((mv.az + FOV) / _OCC_BIN).astype(np.int64), 0, n_bins)
+            np.minimum.at(buf, bin_mv[solid_mv], mv.r[solid_mv])
+        hidden_st = (st.r > buf[bin_st] + 1.0) & (self.rng.random(len(st.r)) < 0.85)
+        return _Occlusion(buf=buf, bin_mv=bin_mv, hidden_st=hidden_st)
 
-        # --- static detections: Swerling-1 probability from the SNR ---
-        inc_gain = np.where(omni[idx], 1.0, 0.25 + 0.75 * np.abs(cos_inc[idx]) ** 2)
-        u = (xy[idx] - sp) / r_[:, None]
-        vr_raw = -(u @ v_s)
+    def _static_detections(self, ctx, st, occ) -> None:
+        """Static detections: Swerling-1 probability from the SNR, the strongest per resolution cell."""
+        rng = self.rng
+        inc_gain = np.where(st.omni, 1.0, 0.25 + 0.75 * np.abs(st.cos_inc) ** 2)
+        u = (st.xy - ctx.sp) / st.r[:, None]
+        vr_raw = -(u @ ctx.v_s)
         # clutter-limited zero-Doppler cells: the CFAR threshold is higher where all the static
         # world piles up (everything, when the ego car stands)
-        snr_db = (self.st_rcs[a:b][idx] + 10 * np.log10(inc_gain) + 20 * np.log10(np.cos(az_) ** 2 + 0.05)
-                  - 40 * np.log10(np.maximum(r_, 1.0)) + 90.0 - 8.0 * (np.abs(vr_raw) < 0.3))
+        snr_db = (st.rcs + 10 * np.log10(inc_gain) + 20 * np.log10(np.cos(st.az) ** 2 + 0.05)
+                  - 40 * np.log10(np.maximum(st.r, 1.0)) + 90.0 - 8.0 * (np.abs(vr_raw) < 0.3))
         snr = 10 ** (snr_db / 10)
         pd = 1e-4 ** (1.0 / (1.0 + snr))
-        hit = (rng.random(len(idx)) < pd) & ~hidden_st
-        idx, r_, snr_db, vr_raw = idx[hit], r_[hit], snr_db[hit], vr_raw[hit]
+        hit = np.flatnonzero((rng.random(len(st.r)) < pd) & ~occ.hidden_st)
+        r_, snr_db, vr_raw = st.r[hit], snr_db[hit], vr_raw[hit]
         # resolution cells (0.15 m range x 0.1 m/s Doppler): keep the strongest scatterer per cell
         cell = np.round(r_ / 0.15).astype(np.int64) * 100000 + np.round(vr_raw / 0.1).astype(np.int64)
         o = np.argsort(-snr_db, kind="stable")
         _, first = np.unique(cell[o], return_index=True)
         keep = o[first]
         n_st = len(keep)
-        P.append(xy[idx[keep]])
-        V.append(np.zeros((n_st, 2)))
-        RCS.append(self.st_rcs[a:b][idx[keep]] + 6.0 * np.log10(np.maximum(r_[keep], 1.0)) + rng.normal(0, 3, n_st))
-        LAB.append(np.full(n_st, STATIC))
-        TRK.append(np.full(n_st, b"", dtype="S36"))
+        ctx.add_static(st.xy[hit[keep]], np.zeros((n_st, 2)),
+                       st.rcs[hit[keep]] + 6.0 * np.log10(np.maximum(r_[keep], 1.0)) + rng.normal(0, 3, n_st))
 
-        # --- moving detections: count from the class curve, on the visible, unoccluded sides ---
-        if len(cand):
-            visible = infov & ~((r > buf[bin_mv] + 1.0) & (rng.random(r.shape) < 0.85))
-            n_face = np.maximum(facing.sum(1), 1)
-            n_fov = visible.sum(1)
-            rcen = np.maximum(rc[cand], 1.0)
-            expect = ca[cand] * rcen ** (-cb[cand]) * n_fov / n_face * np.cos(np.minimum(np.abs(az).min(1), FOV)) ** 0.5
-            cnt = np.minimum(rng.poisson(expect), n_fov)
-            # choose which facing scatterers respond: weighted towards specular ones (Gumbel top-k)
-            spec = np.abs((gn * rel).sum(-1)) / np.maximum(r, 1e-6)
-            key = np.where(visible, np.log(0.15 + spec ** 2) + rng.gumbel(size=r.shape), -np.inf)
-            rank = np.argsort(np.argsort(-key, axis=1), axis=1)
-            sel = rank < cnt[:, None]
-            ci, ki = np.nonzero(sel)
-            obj = cand[ci]
-            n_mv = len(obj)
-            P.append(gp[ci, ki])
-            vv = vel[obj].copy()
-            # micro-Doppler: limbs of pedestrians, wheels of vehicles
-            is_ped = ped_obj[obj]
-            spd = np.hypot(vv[:, 0], vv[:, 1])
-            jitter = np.where(is_ped, 0.45, 0.08 + 0.02 * spd)
-            u = rel[ci, ki] / r[ci, ki][:, None]
-            vv += u * rng.normal(0, jitter)[:, None]
-            V.append(vv)
-            rr = np.maximum(r[ci, ki], 1.0)
-            RCS.append(rcs_a[obj] + rcs_b[obj] * np.log10(rr) + rng.normal(0, rcs_s[obj]))
-            LAB.append(labels[obj])
-            TRK.append(tracks[obj])
-            # multipath ghosts: the object mirrored in the facade / guard rail on its side -> static
-            g = rng.random(n_mv) < 0.06
-            if g.any():
-                pr, hr = self.road.frame(s_e)
-                nr = np.array([-np.sin(hr), np.cos(hr)])
-                gpnt = gp[ci[g], ki[g]]
-                dt_ = (gpnt - pr) @ nr
-                side = np.where(dt_ >= 0, 1, -1)
-                dw = np.where(side > 0, self.wall_d[1], self.wall_d[-1])
-                ok = np.abs(dt_) < np.abs(dw)
-                gpos = gpnt + (2 * (dw - dt_))[:, None] * nr
-                gvel = vel[obj[g]] - 2 * (vel[obj[g]] @ nr)[:, None] * nr
-                P.append(gpos[ok])
-                V.append(gvel[ok])
-                RCS.append((RCS[-1][g] - rng.uniform(5, 12, g.sum()))[ok])
-                LAB.append(np.full(ok.sum(), STATIC))
-                TRK.append(np.full(ok.sum(), b"", dtype="S36"))
+    def _object_detections(self, ctx, mv, occ) -> None:
+        """Detections of the moving objects: a count from the class curve on the visible,
+        unoccluded sides, micro-Doppler, RCS by class and range, and multipath ghosts."""
+        rng, tb = self.rng, self.table
+        cand, r = mv.cand, mv.r
+        visible = mv.infov & ~((r > occ.buf[occ.bin_mv] + 1.0) & (rng.random(r.shape) < 0.85))
+        n_face = np.maximum(mv.facing.sum(1), 1)
+        n_fov = visible.sum(1)
+        rcen = np.maximum(mv.rc, 1.0)
+        edge = np.cos(np.minimum(np.abs(mv.az).min(1), FOV)) ** 0.5
+        expect = tb.ca[cand] * rcen ** (-tb.cb[cand]) * n_fov / n_face * edge
+        cnt = np.minimum(rng.poisson(expect), n_fov)
+        # choose which facing scatterers respond: weighted towards specular ones (Gumbel top-k)
+        spec = np.abs((mv.gn * mv.rel).sum(-1)) / np.maximum(r, 1e-6)
+        key = np.where(visible, np.log(0.15 + spec ** 2) + rng.gumbel(size=r.shape), -np.inf)
+        rank = np.argsort(np.argsort(-key, axis=1), axis=1)
+        ci, ki = np.nonzero(rank < cnt[:, None])
+        obj = cand[ci]
+        vv = ctx.vel[obj].copy()
+        # micro-Doppler: limbs of pedestrians, wheels of vehicles
+        spd = np.hypot(vv[:, 0], vv[:, 1])
+        jitter = np.where(tb.ped[obj], 0.45, 0.08 + 0.02 * spd)
+        u = mv.rel[ci, ki] / r[ci, ki][:, None]
+        vv += u * rng.normal(0, jitter)[:, None]
+        rr = np.maximum(r[ci, ki], 1.0)
+        rcs = tb.rcs_a[obj] + tb.rcs_b[obj] * np.log10(rr) + rng.normal(0, tb.rcs_s[obj])
+        ctx.add(mv.gp[ci, ki], vv, rcs, tb.labels[obj], tb.tracks[obj])
+        self._ghosts(ctx, mv.gp[ci, ki], ctx.vel[obj], rcs)
 
-        # --- clutter: random false alarms, some with spurious Doppler ---
+    def _ghosts(self, ctx, points, vel, rcs) -> None:
+        """Multipath ghosts: some object detections mirrored in the facade / guard rail on
+        their side of the road, labelled static."""
+        rng = self.rng
+        g = rng.random(len(points)) < 0.06
+        if not g.any():
+            return
+        pr, hr = self.road.frame(ctx.s_e)
+        nr = np.array([-np.sin(hr), np.cos(hr)])
+        gpnt = points[g]
+        dt_ = (gpnt - pr) @ nr
+        side = np.where(dt_ >= 0, 1, -1)
+        dw = np.where(side > 0, self.wall_d[1], self.wall_d[-1])
+        ok = np.abs(dt_) < np.abs(dw)
+        gpos = gpnt + (2 * (dw - dt_))[:, None] * nr
+        gvel = vel[g] - 2 * (vel[g] @ nr)[:, None] * nr
+        ctx.add_static(gpos[ok], gvel[ok], (rcs[g] - rng.uniform(5, 12, g.sum()))[ok])
+
+    def _clutter(self, ctx) -> None:
+        """Random false alarms, some with spurious Doppler, labelled static."""
+        rng = self.rng
         n_cl = rng.poisson(3.0)
         rcl = MAX_RANGE * rng.random(n_cl) ** 1.5
-        acl = sh + rng.uniform(-FOV, FOV, n_cl)
-        P.append(sp + rcl[:, None] * np.stack([np.cos(acl), np.sin(acl)], -1))
+        acl = ctx.sh + rng.uniform(-FOV, FOV, n_cl)
         vcl = np.zeros((n_cl, 2))
         spur = rng.random(n_cl) < 0.3
         vcl[spur] = np.stack([np.cos(acl[spur]), np.sin(acl[spur])], -1) * rng.uniform(-15, 15, spur.sum())[:, None]
-        V.append(vcl)
-        RCS.append(rng.normal(-20, 5, n_cl))
-        LAB.append(np.full(n_cl, STATIC))
-        TRK.append(np.full(n_cl, b"", dtype="S36"))
+        ctx.add_static(ctx.sp + rcl[:, None] * np.stack([np.cos(acl), np.sin(acl)], -1), vcl, rng.normal(-20, 5, n_cl))
 
-        P = np.concatenate(P)
-        V = np.concatenate(V)
-        rel = P - sp
+    def _measure(self, ctx) -> np.ndarray:
+        """Measurement noise on range, azimuth and Doppler; the sensor's field of view; the
+        written fields in the sensor, car and sequence frames, listed by azimuth."""
+        rng = self.rng
+        P, V = np.concatenate(ctx.P), np.concatenate(ctx.V)
+        rel = P - ctx.sp
         r_true = np.hypot(rel[:, 0], rel[:, 1])
-        az_true = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - sh)
+        az_true = _wrap(np.arctan2(rel[:, 1], rel[:, 0]) - ctx.sh)
         inside = (r_true > 0.3) & (r_true < MAX_RANGE) & (np.abs(az_true) < FOV)
-        P, V, r_true, az_true = P[inside], V[inside], r_true[inside], az_true[inside]
-        rcs = np.concatenate(RCS)[inside]
-        lab = np.concatenate(LAB)[inside]
-        trk = np.concatenate(TRK)[inside]
-        n = len(P)
+        V, r_true, az_true = V[inside], r_true[inside], az_true[inside]
+        rcs = np.concatenate(ctx.RCS)[inside]
+        lab = np.concatenate(ctx.LAB)[inside]
+        trk = np.concatenate(ctx.TRK)[inside]
+        n = len(r_true)
         u = rel[inside] / r_true[:, None]
-        vr_true = ((V - v_s) * u).sum(1)  # radial velocity of target relative to sensor
-        # measurement noise
+        vr_true = ((V - ctx.v_s) * u).sum(1)  # radial velocity of target relative to sensor
         rng_m = r_true + rng.normal(0, 0.04, n)
         az_m = az_true + rng.normal(0, 1, n) * np.deg2rad(0.25 + 0.9 * (az_true / FOV) ** 2)
         vr_m = vr_true + rng.normal(0, 0.11, n)
         seen = (np.abs(az_m) < FOV) & (rng_m > 0.3) & (rng_m < MAX_RANGE)  # the sensor reports its FoV only
         rng_m, az_m, vr_m, rcs, lab, trk = rng_m[seen], az_m[seen], vr_m[seen], rcs[seen], lab[seen], trk[seen]
         n = len(rng_m)
+        mx, my, myaw = ctx.mount
+        ex, ey, ce, se = ctx.ego
         phi = az_m + myaw
-        vr_comp = vr_m + (vx_o - w_o * my) * np.cos(phi) + (w_o * mx) * np.sin(phi)
+        vr_comp = vr_m + (ctx.vx_o - ctx.w_o * my) * np.cos(phi) + (ctx.w_o * mx) * np.sin(phi)
         x_cc = mx + rng_m * np.cos(phi)
         y_cc = my + rng_m * np.sin(phi)
         x_seq = ex + ce * x_cc - se * y_cc
         y_seq = ey + se * x_cc + ce * y_cc
-        if t < self.odo_start:  # no odometry yet: no global position, no compensation
+        if ctx.t < self.odo_start:  # no odometry yet: no global position, no compensation
             x_seq = np.full(n, np.nan)
             y_seq = np.full(n, np.nan)
             vr_comp = np.full(n, np.nan)
-        o = np.argsort(az_m, kind="stable")  # detections listed by azimuth, as a sensor would
-        det = np.zeros(n, RADAR_DTYPE)
-        det["timestamp"] = 0  # filled by the writer
-        det["sensor_id"] = sid
-        det["range_sc"] = rng_m[o]
-        det["azimuth_sc"] = az_m[o]
-        det["rcs"] = np.maximum(rcs, -30.6)[o] if n else rcs
-        det["vr"] = vr_m[o]
-        det["vr_compensated"] = vr_comp[o]
-        det["x_cc"] = x_cc[o]
-        det["y_cc"] = y_cc[o]
-        det["x_seq"] = x_seq[o]
-        det["y_seq"] = y_seq[o]
-        det["track_id"] = trk[o]
-        det["label_id"] = lab[o]
-        return det
+        return _radar_rows(ctx.sid, dict(range_sc=rng_m, azimuth_sc=az_m, rcs=np.maximum(rcs, -30.6),
+                                         vr=vr_m, vr_compensated=vr_comp, x_cc=x_cc, y_cc=y_cc, x_seq=x_seq,
+                                         y_seq=y_seq, track_id=trk, label_id=lab))
+
+
+def _radar_rows(sid: int, fields: dict) -> np.ndarray:
+    """``radar_data`` rows of one scan of sensor ``sid`` from per-detection ``fields``,
+    listed by azimuth as a sensor would (``timestamp`` and ``uuid`` are filled by the caller)."""
+    o = np.argsort(fields["azimuth_sc"], kind="stable")
+    det = np.zeros(len(o), RADAR_DTYPE)
+    det["sensor_id"] = sid
+    for name, values in fields.items():
+        det[name] = values[o]
+    return det
+
+
+# ----------------------------------------------------------------------------
+# what the stages of one scan share
+# ----------------------------------------------------------------------------
+@dataclass
+class _ObjectTable:
+    """Per-object constants of a sequence's moving objects (index = object)."""
+
+    labels: np.ndarray  # raw label ids
+    tracks: np.ndarray  # S36 track ids (a pedestrian group's members share one)
+    tpl_pts: np.ndarray  # (M, 40, 2) box scatterers, object frame
+    tpl_nrm: np.ndarray  # (M, 40, 2) their outward normals
+    ca: np.ndarray  # count curve n(r) = ca * r ** -cb
+    cb: np.ndarray
+    rcs_a: np.ndarray  # RCS curve a + b * log10(r) + N(0, s)
+    rcs_b: np.ndarray
+    rcs_s: np.ndarray
+    solid: np.ndarray  # vehicles: hide what is behind them
+    ped: np.ndarray  # pedestrians, groups, animals, others: strong micro-Doppler
+
+    @classmethod
+    def of(cls, objects: list, rng: np.random.Generator) -> "_ObjectTable":
+        labels = np.array([o["label"] for o in objects], dtype=np.int64)
+        tracks = np.empty(len(objects), dtype="S36")
+        own = _uuids(rng, len(objects))
+        for m, o in enumerate(objects):
+            tracks[m] = o["track"] if o["track"] is not None else own[m]
+        templates = [_box_template(o["L"], o["W"], 40) for o in objects]
+        tpl = [np.stack([tp[k] for tp in templates]) if objects else np.zeros((0, 40, 2)) for k in (0, 1)]
+        curve = lambda table, k: np.array([table[lab][k] for lab in labels])  # noqa: E731
+        return cls(labels=labels, tracks=tracks, tpl_pts=tpl[0], tpl_nrm=tpl[1],
+                   ca=curve(_COUNT_CURVE, 0), cb=curve(_COUNT_CURVE, 1),
+                   rcs_a=curve(_RCS_CURVE, 0), rcs_b=curve(_RCS_CURVE, 1), rcs_s=curve(_RCS_CURVE, 2),
+                   solid=np.isin(labels, _SOLID_LABELS), ped=np.isin(labels, (PED, GROUP, ANIMAL, OTHER)))
+
+
+@dataclass
+class _ScanContext:
+    """One scan of one sensor: its time and sensor, the ego motion, the objects' states at
+    that time, and the detections (true position, velocity, RCS, label, track) that the
+    stages append before :meth:`_Sequence._measure` turns them into measured rows."""
+
+    t: float
+    sid: int
+    mount: tuple  # (x, y, yaw) in the car frame
+    ego: tuple  # ego (x, y, cos yaw, sin yaw), global
+    s_e: float  # ego road arc length
+    sp: np.ndarray  # sensor position, global
+    sh: float  # sensor boresight, global
+    v_s: np.ndarray  # true sensor velocity, global
+    vx_o: float  # odometry row's vx / yaw_rate, used for the compensation
+    w_o: float
+    pos: np.ndarray  # objects (M, 2), (M,), (M, 2), (M,) at t
+    head: np.ndarray
+    vel: np.ndarray
+    act: np.ndarray
+    P: list = field(default_factory=list)
+    V: list = field(default_factory=list)
+    RCS: list = field(default_factory=list)
+    LAB: list = field(default_factory=list)
+    TRK: list = field(default_factory=list)
+
+    def add(self, points, vel, rcs, labels, tracks) -> None:
+        """Append true detections: positions (n, 2), velocities (n, 2), RCS, raw labels, track ids."""
+        for lst, x in zip((self.P, self.V, self.RCS, self.LAB, self.TRK), (points, vel, rcs, labels, tracks)):
+            lst.append(x)
+
+    def add_static(self, points, vel, rcs) -> None:
+        """Append detections labelled static, with no track (the static world, ghosts, clutter)."""
+        n = len(points)
+        self.add(points, vel, rcs, np.full(n, STATIC), np.full(n, b"", dtype="S36"))
+
+
+@dataclass
+class _StaticView:
+    """Static scatterers a sensor may see in one scan (facing it, in its field of view)."""
+
+    xy: np.ndarray
+    rcs: np.ndarray  # base RCS
+    r: np.ndarray
+    az: np.ndarray
+    solid: np.ndarray
+    omni: np.ndarray
+    cos_inc: np.ndarray
+
+
+@dataclass
+class _ObjectView:
+    """Box scatterers of the candidate moving objects in one scan: (C,) objects x (C, 40)."""
+
+    cand: np.ndarray  # object indices
+    rc: np.ndarray  # range of each object's centre
+    gp: np.ndarray  # scatterer positions / normals, global
+    gn: np.ndarray
+    rel: np.ndarray  # scatterer - sensor
+    r: np.ndarray
+    az: np.ndarray
+    facing: np.ndarray
+    infov: np.ndarray
+
+
+@dataclass
+class _Occlusion:
+    buf: np.ndarray  # nearest solid range per azimuth bin
+    bin_mv: np.ndarray | None  # bin of each object scatterer
+    hidden_st: np.ndarray  # static scatterers hidden
 
 
 # ----------------------------------------------------------------------------
@@ -861,8 +971,31 @@ def sequence_plan(n: int) -> list[tuple[int, str]]:
     return sorted(plan)
 
 
+def placeholder_image() -> bytes:
+    """A small JPEG (64 x 48, a grey gradient) that stands in for every camera image."""
+    from PIL import Image  # Pillow comes with matplotlib
+
+    ramp = np.linspace(40, 200, 64, dtype=np.uint8)
+    pixels = np.repeat(np.broadcast_to(ramp, (48, 64))[..., None], 3, axis=2)
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(pixels)).save(buf, format="JPEG", quality=70)
+    return buf.getvalue()
+
+
+def _write_camera(seq_dir: Path, timestamps, image: bytes) -> list[str]:
+    """Placeholder camera images ``camera/<timestamp>.jpg``, one per ``SCANS_PER_IMAGE``
+    scans (one sensor cycle, ~13.5 Hz) at the time of the first; returns each scan's
+    ``image_name``: the latest image taken at or before it (the official tools open
+    the image of every scene they show)."""
+    names = [f"{timestamps[j - j % SCANS_PER_IMAGE]}.jpg" for j in range(len(timestamps))]
+    for n in dict.fromkeys(names):
+        with atomic_path(seq_dir / "camera" / n) as tmp:
+            tmp.write_bytes(image)
+    return names
+
+
 def _write_sequence(args):
-    out_dir, number, category, seed_seq, duration, scenario = args
+    out_dir, number, category, seed_seq, duration, scenario, image = args
     rng = np.random.default_rng(seed_seq)
     seq = _Sequence(rng, number, category, duration, scenario)
     radar, odo, scans, t_odo_rows = seq.simulate(DEFAULT_MOUNTINGS)
@@ -876,11 +1009,9 @@ def _write_sequence(args):
     d.mkdir(parents=True, exist_ok=True)
     import h5py
 
-    tmp = d / "radar_data.h5.tmp"
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(d / "radar_data.h5") as tmp, h5py.File(tmp, "w") as f:
         f.create_dataset("radar_data", data=radar)
         f.create_dataset("odometry", data=odo)
-    os.replace(tmp, d / "radar_data.h5")
     sensors = np.array([s[1] for s in scans])
     scenes = {}
     last_of = {}
@@ -893,6 +1024,7 @@ def _write_sequence(args):
         if p is not None:
             next_same[p] = j
     ts = [int(x) for x in scan_us]
+    images = _write_camera(d, ts, image)  # before scenes.json, which names them
     for j, (t, sid, a, b, k) in enumerate(scans):
         scenes[str(ts[j])] = {
             "sensor_id": int(sid),
@@ -902,12 +1034,12 @@ def _write_sequence(args):
             "next_timestamp_same_sensor": ts[next_same[j]] if next_same[j] is not None else None,
             "odometry_timestamp": int(odo["timestamp"][k]),
             "odometry_index": int(k),
-            "image_name": None,
+            "image_name": images[j],
             "radar_indices": [int(a), int(b)],
         }
-    with open(d / "scenes.json", "w") as f:
-        json.dump({"sequence_name": name, "category": category, "first_timestamp": ts[0],
-                   "last_timestamp": ts[-1], "scenes": scenes}, f)
+    atomic_write_text(d / "scenes.json", json.dumps({"sequence_name": name, "category": category,
+                                                     "first_timestamp": ts[0], "last_timestamp": ts[-1],
+                                                     "scenes": scenes}))
     length = (ts[-1] - ts[0]) / 1e6
     lab = radar["label_id"]
     return name, {"category": category, "n_scenes": len(scans), "length": round(length, 3),
@@ -938,6 +1070,7 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
     children = root.spawn(len(plan))
     meta_rng = np.random.default_rng([seed, 7919])
     jobs = []
+    image = placeholder_image()
     start = {c: int(meta_rng.integers(len(_SCENARIOS))) for c in ("train", "validation")}
     count = {"train": 0, "validation": 0}
     for (number, cat), child in zip(plan, children):
@@ -945,7 +1078,7 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
         scenario = _SCENARIOS[(start[cat] + count[cat]) % len(_SCENARIOS)]
         count[cat] += 1
         dur = duration if duration is not None else float(meta_rng.uniform(20, 30))
-        jobs.append((data, number, cat, child, dur, str(scenario)))
+        jobs.append((data, number, cat, child, dur, str(scenario), image))
     workers = workers or min(2, os.cpu_count() or 1)
     t0 = time.time()
     if workers > 1 and len(jobs) > 1:
@@ -954,11 +1087,9 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
     else:
         results = [_write_sequence(j) for j in jobs]
     seqs = {name: m for name, m, _ in results}
-    with open(data / "sequences.json", "w") as f:
-        json.dump({"n_sequences": len(seqs), "sequences": seqs}, f, indent=1)
-    with open(data / "sensors.json", "w") as f:
-        json.dump({f"radar_{k}": {"id": k, "x": v[0], "y": v[1], "yaw": v[2]} for k, v in DEFAULT_MOUNTINGS.items()},
-                  f, indent=1)
+    atomic_write_text(data / "sequences.json", json.dumps({"n_sequences": len(seqs), "sequences": seqs}, indent=1))
+    atomic_write_text(data / "sensors.json", json.dumps(
+        {f"radar_{k}": {"id": k, "x": v[0], "y": v[1], "yaw": v[2]} for k, v in DEFAULT_MOUNTINGS.items()}, indent=1))
     if verbose:
         rows = sum(r["rows"] for _, _, r in results)
         counts = np.sum([r["label_counts"] for _, _, r in results], axis=0)
@@ -997,14 +1128,14 @@ def run(args) -> Path:
 def plot_example(root, path=None, index=None) -> Path:
     """Render one cloud of the data set at ``root`` (default: a busy one of the
     first sequence) to ``path`` (default ``<root>/synth_cloud.png``)."""
-    from .plot import plot_cloud
-    from .radarscenes import RadarScenes
-    from .labels import STATIC
-
     import warnings
 
+    from .labels import STATIC
+    from .plot import plot_cloud
+    from .radarscenes import DataWarning, RadarScenes
+
     with warnings.catch_warnings():  # the first scans of each sequence precede the odometry: expected
-        warnings.simplefilter("ignore", UserWarning)
+        warnings.simplefilter("ignore", DataWarning)
         ds = RadarScenes(root, split="all", progress=False)
     if index is None:
         best, index = -1, 0
