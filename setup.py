@@ -1,9 +1,16 @@
-"""Builds the one extension of grt, ``grt._C``, from ``csrc/``.
+"""Builds the one extension of grt, ``grt._C``, from ``csrc/``, against the torch on ``sys.path``.
 
-* A CPU-only torch (or no nvcc) builds the CPU kernels only.
-* A CUDA torch with nvcc builds the CUDA kernels too; ``FORCE_CUDA=1`` forces
-  them, ``GRT_NO_CUDA=1`` skips them, and ``TORCH_CUDA_ARCH_LIST`` picks the
-  architectures as usual.
+``pip install .`` goes through ``build_backend.py``, which makes that torch the
+one of the environment being installed into.  The build
+
+* compiles in the C++ standard the torch headers require (:func:`cxx_standard`);
+* writes ``grt/_build_info.py`` next to ``_C`` with the torch version it was
+  compiled against (``import grt`` refuses another one) and pins that exact
+  torch in the wheel's dependencies;
+* builds the CPU kernels with a CPU-only torch (or without nvcc), and the CUDA
+  kernels too with a CUDA torch and nvcc; ``FORCE_CUDA=1`` forces them,
+  ``GRT_NO_CUDA=1`` skips them, ``TORCH_CUDA_ARCH_LIST`` picks the
+  architectures as usual;
 * ``GRT_ONLY="fps knn"`` (developers) compiles only the kernel files whose name
   starts with one of the words, plus the schema file; the other ops are then
   declared but have no kernel.
@@ -11,14 +18,37 @@
 
 import glob
 import os
-import shutil
+import re
+import sys
 
 from setuptools import setup
 
-import torch
-from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension
-
 ROOT = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, ROOT)
+
+import torch  # noqa: E402
+from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension  # noqa: E402
+
+from build_backend import check_torch_version  # noqa: E402
+
+_CPLUSPLUS = {"201703L": "c++17", "202002L": "c++20", "202302L": "c++23"}
+
+
+def cxx_standard(include_dir):
+    """The C++ standard the torch headers under ``include_dir`` require, e.g. ``"c++20"``.
+
+    Read from ATen's own guard (``#if ... __cplusplus < 202002L`` / ``#error``),
+    so each torch gets what it needs (C++17 up to 2.13, C++20 from 2.14) with
+    no list of versions here.  None if the guard cannot be read: then no
+    ``-std`` is passed and torch's BuildExtension adds its default.
+    """
+    try:
+        with open(os.path.join(include_dir, "ATen", "ATen.h"), encoding="utf-8") as f:
+            header = f.read()
+    except OSError:
+        return None
+    m = re.search(r"__cplusplus\s*<\s*(\d+L)", header)
+    return _CPLUSPLUS.get(m.group(1)) if m else None
 
 
 def _selected(paths):
@@ -28,46 +58,75 @@ def _selected(paths):
     return [p for p in paths if any(os.path.basename(p).startswith(w) for w in only)]
 
 
-def extensions():
-    rel = lambda ps: sorted(os.path.relpath(p, ROOT) for p in ps)  # noqa: E731
-    sources = ["csrc/grt.cpp"] + rel(_selected(glob.glob(os.path.join(ROOT, "csrc", "cpu", "*.cpp"))))
-    use_cuda = (
+def _use_cuda():
+    return (
         os.environ.get("GRT_NO_CUDA", "0") != "1"
         and CUDA_HOME is not None
         and torch.version.cuda is not None
         and (torch.cuda.is_available() or os.environ.get("FORCE_CUDA", "0") == "1" or "TORCH_CUDA_ARCH_LIST" in os.environ)
     )
+
+
+def extensions():
+    rel = lambda ps: sorted(os.path.relpath(p, ROOT) for p in ps)  # noqa: E731
+    sources = ["csrc/grt.cpp"] + rel(_selected(glob.glob(os.path.join(ROOT, "csrc", "cpu", "*.cpp"))))
+    standard = cxx_standard(os.path.join(os.path.dirname(torch.__file__), "include"))
+    std = [f"-std={standard}"] if standard else []
     # -ffp-contract=off: no fused multiply-add even where the target has one,
     # so the CPU FPS/kNN round every product and sum like the CUDA kernels.
-    cxx = ["-O3", "-std=c++17", "-fopenmp", "-ffp-contract=off"]
+    cxx = ["-O3", *std, "-fopenmp", "-ffp-contract=off"]
     kwargs = dict(
         name="grt._C",
         include_dirs=[os.path.join(ROOT, "csrc")],
         extra_link_args=["-fopenmp"],
         py_limited_api=False,
     )
-    if use_cuda:
+    if _use_cuda():
         sources += rel(_selected(glob.glob(os.path.join(ROOT, "csrc", "cuda", "*.cu"))))
         # no --use_fast_math: FPS/kNN must match the CPU bit for bit, attention to 1e-5.
-        nvcc = ["-O3", "-std=c++17", "-lineinfo", "--expt-relaxed-constexpr"]
+        nvcc = ["-O3", *std, "-lineinfo", "--expt-relaxed-constexpr"]
         return [CUDAExtension(sources=sources, extra_compile_args={"cxx": cxx + ["-DGRT_WITH_CUDA"], "nvcc": nvcc + ["-DGRT_WITH_CUDA"]}, **kwargs)]
     return [CppExtension(sources=sources, extra_compile_args={"cxx": cxx}, **kwargs)]
 
 
-class AtomicBuildExtension(BuildExtension):
-    """Replaces an in-place ``.so`` by rename, so a process that has the old one
-    loaded keeps running while a rebuild lands."""
+def _load_io():
+    """``grt._io`` (atomic writes) loaded from its file: the package itself needs ``_C``."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_grt_io", os.path.join(ROOT, "src", "grt", "_io.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+BUILD_INFO = '''"""Written by setup.py when grt._C was built: the torch it was compiled against."""
+
+TORCH_VERSION = {version!r}
+'''
+
+
+class GrtBuildExtension(BuildExtension):
+    """Writes ``grt/_build_info.py`` beside ``_C``, and replaces an in-place
+    ``.so`` by rename, so a process that has the old one loaded keeps running
+    while a rebuild lands."""
+
+    def run(self):
+        super().run()
+        info = os.path.join(os.path.dirname(self.get_ext_fullpath("grt._C")), "_build_info.py")
+        _load_io().atomic_write_text(info, BUILD_INFO.format(version=torch.__version__))
 
     def copy_file(self, infile, outfile, *args, **kwargs):
         if str(outfile).endswith(".so"):
-            tmp = f"{outfile}.tmp{os.getpid()}"
-            shutil.copyfile(infile, tmp)
-            os.replace(tmp, outfile)
+            with open(infile, "rb") as f:
+                _load_io().atomic_write_bytes(outfile, f.read())
             return outfile, 1
         return super().copy_file(infile, outfile, *args, **kwargs)
 
 
-setup(
-    ext_modules=extensions(),
-    cmdclass={"build_ext": AtomicBuildExtension.with_options(use_ninja=True)},
-)
+if __name__ == "__main__":
+    check_torch_version(torch.__version__)
+    setup(
+        install_requires=[f"torch=={torch.__version__}", "numpy>=1.24", "h5py>=3.8", "tqdm>=4.60", "matplotlib>=3.7"],
+        ext_modules=extensions(),
+        cmdclass={"build_ext": GrtBuildExtension.with_options(use_ninja=True)},
+    )
