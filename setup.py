@@ -3,7 +3,7 @@
 ``pip install .`` goes through ``build_backend.py``, which makes that torch the
 one of the environment being installed into.  The build
 
-* compiles in the C++ standard the torch headers require (:func:`cxx_standard`);
+* compiles in the C++ standard of that torch (its BuildExtension's own choice);
 * writes ``grt/_build_info.py`` next to ``_C`` with the torch version it was
   compiled against (``import grt`` refuses another one) and pins that exact
   torch in the wheel's dependencies;
@@ -18,7 +18,6 @@ one of the environment being installed into.  The build
 
 import glob
 import os
-import re
 import sys
 
 from setuptools import setup
@@ -30,26 +29,6 @@ import torch  # noqa: E402
 from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension  # noqa: E402
 
 from build_backend import check_torch_version  # noqa: E402
-
-_CPLUSPLUS = {"201703L": "c++17", "202002L": "c++20", "202302L": "c++23"}
-
-
-def cxx_standard(include_dir):
-    """The C++ standard the torch headers under ``include_dir`` require, e.g. ``"c++20"``.
-
-    Read from ATen's own guard (``#if ... __cplusplus < 202002L`` / ``#error``),
-    so each torch gets what it needs (C++17 up to 2.13, C++20 from 2.14) with
-    no list of versions here.  None if the guard cannot be read: then no
-    ``-std`` is passed and torch's BuildExtension adds its default.
-    """
-    try:
-        with open(os.path.join(include_dir, "ATen", "ATen.h"), encoding="utf-8") as f:
-            header = f.read()
-    except OSError:
-        return None
-    m = re.search(r"__cplusplus\s*<\s*(\d+L)", header)
-    return _CPLUSPLUS.get(m.group(1)) if m else None
-
 
 def _selected(paths):
     only = os.environ.get("GRT_ONLY", "").split()
@@ -70,11 +49,12 @@ def _use_cuda():
 def extensions():
     rel = lambda ps: sorted(os.path.relpath(p, ROOT) for p in ps)  # noqa: E731
     sources = ["csrc/grt.cpp"] + rel(_selected(glob.glob(os.path.join(ROOT, "csrc", "cpu", "*.cpp"))))
-    standard = cxx_standard(os.path.join(os.path.dirname(torch.__file__), "include"))
-    std = [f"-std={standard}"] if standard else []
+    # No -std flag: torch's BuildExtension then adds the standard the torch
+    # being built against uses itself (C++17 in older releases, C++20 in newer
+    # ones, whose headers need it), for g++ and nvcc alike.
     # -ffp-contract=off: no fused multiply-add even where the target has one,
     # so the CPU FPS/kNN round every product and sum like the CUDA kernels.
-    cxx = ["-O3", *std, "-fopenmp", "-ffp-contract=off"]
+    cxx = ["-O3", "-fopenmp", "-ffp-contract=off"]
     kwargs = dict(
         name="grt._C",
         include_dirs=[os.path.join(ROOT, "csrc")],
@@ -84,7 +64,7 @@ def extensions():
     if _use_cuda():
         sources += rel(_selected(glob.glob(os.path.join(ROOT, "csrc", "cuda", "*.cu"))))
         # no --use_fast_math: FPS/kNN must match the CPU bit for bit, attention to 1e-5.
-        nvcc = ["-O3", *std, "-lineinfo", "--expt-relaxed-constexpr"]
+        nvcc = ["-O3", "-lineinfo", "--expt-relaxed-constexpr"]
         return [CUDAExtension(sources=sources, extra_compile_args={"cxx": cxx + ["-DGRT_WITH_CUDA"], "nvcc": nvcc + ["-DGRT_WITH_CUDA"]}, **kwargs)]
     return [CppExtension(sources=sources, extra_compile_args={"cxx": cxx}, **kwargs)]
 

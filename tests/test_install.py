@@ -1,9 +1,12 @@
 """The install contract: the torch-version record and check, the C++ standard
-rule, and the build backend's choice of torch (setup.py and build_backend.py)."""
+rule (torch chooses it; it satisfies the torch headers), and the build
+backend's choice of torch (setup.py and build_backend.py)."""
 
+import ctypes
 import importlib.util
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -90,31 +93,41 @@ def test_import_grt_fails_in_a_fresh_process_on_mismatch(tmp_path):
 # ---------------------------------------------------------------- C++ standard
 
 
-@pytest.mark.parametrize("guard, standard", [("201703L", "c++17"), ("202002L", "c++20")])
-def test_cxx_standard_follows_the_aten_guard(setup_py, tmp_path, guard, standard):
-    (tmp_path / "ATen").mkdir()
-    (tmp_path / "ATen" / "ATen.h").write_text(
-        f"#pragma once\n#if !defined(_MSC_VER) && __cplusplus < {guard}\n#error C++ too old\n#endif\n"
-    )
-    assert setup_py.cxx_standard(str(tmp_path)) == standard
+def _aten_guard() -> str:
+    """The oldest ``__cplusplus`` the installed torch's headers accept (ATen's own guard)."""
+    header = (Path(torch.__file__).parent / "include" / "ATen" / "ATen.h").read_text()
+    return re.search(r"__cplusplus\s*<\s*(\d+)L", header).group(1)
 
 
-def test_cxx_standard_unreadable_leaves_it_to_torch(setup_py, tmp_path):
-    assert setup_py.cxx_standard(str(tmp_path)) is None  # no ATen.h
-    (tmp_path / "ATen").mkdir()
-    (tmp_path / "ATen" / "ATen.h").write_text("#pragma once\n")
-    assert setup_py.cxx_standard(str(tmp_path)) is None
-
-
-def test_extension_compiles_in_the_installed_torchs_standard(setup_py):
-    include = Path(torch.__file__).parent / "include"
-    header = (include / "ATen" / "ATen.h").read_text()
-    expected = "c++20" if "202002L" in header else "c++17"
-    assert setup_py.cxx_standard(str(include)) == expected
+def test_extension_leaves_the_standard_to_torch(setup_py):
     (ext,) = setup_py.extensions()
     args = ext.extra_compile_args
     for flags in args.values() if isinstance(args, dict) else [args]:
-        assert [f for f in flags if f.startswith("-std=")] == [f"-std={expected}"]
+        assert not [f for f in flags if f.startswith("-std")], flags
+
+
+def test_build_compiles_in_a_standard_torchs_headers_accept(setup_py, tmp_path):
+    """Our compile flags through torch's BuildExtension, on a probe that fails to
+    compile below ATen's guard and records the standard it was compiled in."""
+    (ext,) = setup_py.extensions()
+    cxx = ext.extra_compile_args["cxx"] if isinstance(ext.extra_compile_args, dict) else ext.extra_compile_args
+    guard = _aten_guard()
+    (tmp_path / "probe.cpp").write_text(
+        f"#if __cplusplus < {guard}L\n#error compiled below the standard of the torch headers\n#endif\n"
+        "extern \"C\" long grt_probe_standard() { return __cplusplus; }\n"
+    )
+    script = (
+        "import sys; from setuptools import setup; "
+        "from torch.utils.cpp_extension import BuildExtension, CppExtension; "
+        f"setup(name='probe', ext_modules=[CppExtension('probe', ['probe.cpp'], extra_compile_args={cxx!r})], "
+        "cmdclass={'build_ext': BuildExtension.with_options(use_ninja=False)}, script_args=['-q', 'build_ext', '--inplace'])"
+    )
+    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+    (built,) = tmp_path.glob("probe*.so")
+    standard = ctypes.CDLL(str(built)).grt_probe_standard
+    standard.restype = ctypes.c_long
+    assert standard() >= int(guard)
 
 
 # ---------------------------------------------------------------- torch range and backend

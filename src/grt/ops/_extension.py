@@ -10,7 +10,7 @@ import importlib
 
 import torch  # noqa: F401  (libc10/libtorch must be loaded before grt._C)
 
-REBUILD = "rebuild grt against it: `pip install --no-deps --force-reinstall <grt folder>` (in a checkout: `python setup.py build_ext --inplace`)"
+REBUILD = "rebuild grt against the installed torch: `pip install --no-deps --force-reinstall <grt folder>` (in a checkout: `python setup.py build_ext --inplace`)"
 
 
 def check_torch_version() -> None:
@@ -18,7 +18,7 @@ def check_torch_version() -> None:
     try:
         built = importlib.import_module("grt._build_info").TORCH_VERSION
     except ImportError:
-        raise ImportError(f"grt's compiled extension is missing or has no build record; {REBUILD}") from None
+        raise ImportError(f"grt's compiled extension is missing or has no build record (grt/_build_info.py); {REBUILD}") from None
     if built != torch.__version__:
         raise ImportError(f"grt was built against torch {built} but torch {torch.__version__} is installed; {REBUILD}")
 
