@@ -16,7 +16,9 @@ one of the environment being installed into.  The build
   declared but have no kernel.
 """
 
+import functools
 import glob
+import importlib.util
 import os
 import sys
 
@@ -69,10 +71,9 @@ def extensions():
     return [CppExtension(sources=sources, extra_compile_args={"cxx": cxx}, **kwargs)]
 
 
+@functools.lru_cache(maxsize=None)
 def _load_io():
     """``grt._io`` (atomic writes) loaded from its file: the package itself needs ``_C``."""
-    import importlib.util
-
     spec = importlib.util.spec_from_file_location("_grt_io", os.path.join(ROOT, "src", "grt", "_io.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
