@@ -6,7 +6,7 @@ one of the environment being installed into.  The build
 * compiles in the C++ standard of that torch (its BuildExtension's own choice);
 * writes ``grt/_build_info.py`` next to ``_C`` with the torch version it was
   compiled against (``import grt`` refuses another one) and pins that exact
-  torch in the wheel's dependencies;
+  torch distribution in the wheel's dependencies;
 * builds the CPU kernels with a CPU-only torch (or without nvcc), and the CUDA
   kernels too with a CUDA torch and nvcc; ``FORCE_CUDA=1`` forces them,
   ``GRT_NO_CUDA=1`` skips them, ``TORCH_CUDA_ARCH_LIST`` picks the
@@ -18,6 +18,7 @@ one of the environment being installed into.  The build
 
 import functools
 import glob
+import importlib.metadata
 import importlib.util
 import os
 import sys
@@ -104,10 +105,20 @@ class GrtBuildExtension(BuildExtension):
         return super().copy_file(infile, outfile, *args, **kwargs)
 
 
+def torch_requirement():
+    """``torch==<the installed distribution's version>``: the wheel runs only with that torch.
+
+    The distribution's version, not ``torch.__version__``: PyPI's CUDA wheels
+    say ``2.14.1`` in their metadata but ``2.14.1+cu130`` in ``__version__``,
+    and a pin pip cannot match makes the install unresolvable.
+    """
+    return f"torch=={importlib.metadata.version('torch')}"
+
+
 if __name__ == "__main__":
     check_torch_version(torch.__version__)
     setup(
-        install_requires=[f"torch=={torch.__version__}", "numpy>=1.24", "h5py>=3.8", "tqdm>=4.60", "matplotlib>=3.7"],
+        install_requires=[torch_requirement(), "numpy>=1.24", "h5py>=3.8", "tqdm>=4.60", "matplotlib>=3.7"],
         ext_modules=extensions(),
         cmdclass={"build_ext": GrtBuildExtension.with_options(use_ninja=True)},
     )

@@ -130,6 +130,15 @@ def test_build_compiles_in_a_standard_torchs_headers_accept(setup_py, tmp_path):
     assert standard() >= int(guard)
 
 
+def test_wheel_pins_the_installed_torch_distribution(setup_py, monkeypatch):
+    """The pin is the distribution's version, which pip can match, even where
+    ``torch.__version__`` carries a local label the metadata lacks (PyPI's CUDA wheels)."""
+    import importlib.metadata
+
+    monkeypatch.setattr(torch, "__version__", "2.14.1+cu130")
+    assert setup_py.torch_requirement() == f"torch=={importlib.metadata.version('torch')}"
+
+
 # ---------------------------------------------------------------- torch range and backend
 
 
