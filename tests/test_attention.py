@@ -1,7 +1,8 @@
 """Tests of the fused Gaussian / softmax vector attention (grt.ops.gaussian_vector_attention).
 
 CPU tests run everywhere; the CUDA tests run only where a CUDA device and the
-CUDA kernels exist (the device machine).
+CUDA kernels exist (the device machine).  Every test draws from its own seeded
+generator, so values do not depend on test order.
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ def make_inputs(n, m, kk, c, dtype=torch.float64, device="cpu", p_missing=0.2, e
         idx[torch.randperm(n, generator=g)[:empty_rows]] = -1
     cast = lambda t: t.to(device=device, dtype=dtype)  # noqa: E731
     return cast(q), cast(k), cast(v), cast(pe), idx.to(device)
+
+
+def randn(*shape, seed, dtype=torch.float64):
+    """Seeded standard normal values (generated on the CPU)."""
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=dtype)
 
 
 def grads_of(fn, inputs, grad_out):
@@ -89,7 +95,7 @@ def cpu_backward_path(request, monkeypatch):
 def test_cpu_matches_reference_float64(mode, pe_in_value, shape, cpu_backward_path):
     n, m, kk, c, p, e = shape
     inp = make_inputs(n, m, kk, c, p_missing=p, empty_rows=e, seed=n * 7 + kk)
-    g = torch.randn(n, c, dtype=torch.float64)
+    g = randn(n, c, seed=n + c)
     fn = lambda *a: gva(*a, mode=mode, pe_in_value=pe_in_value)  # noqa: E731
     rfn = lambda *a: ref_gva(*a, mode=mode, pe_in_value=pe_in_value)  # noqa: E731
     out, grads = grads_of(fn, inp, g)
@@ -108,7 +114,7 @@ def test_cpu_matches_reference_float64(mode, pe_in_value, shape, cpu_backward_pa
 def test_cpu_float32_close_to_float64_reference(mode):
     inp64 = make_inputs(200, 150, 16, 32, seed=3)
     inp32 = [t.float() if t.is_floating_point() else t for t in inp64]
-    g = torch.randn(200, 32, dtype=torch.float64)
+    g = randn(200, 32, seed=13)
     out, grads = grads_of(lambda *a: gva(*a, mode=mode), inp32, g.float())
     rout, rgrads = grads_of(lambda *a: ref_gva(*a, mode=mode), inp64, g)
     assert out.dtype == torch.float32
@@ -149,7 +155,7 @@ def test_opcheck(mode):
     for t in (q, k, v, pe):
         t.requires_grad_(True)
     torch.library.opcheck(torch.ops.grt.gaussian_vector_attention.default, (q, k, v, pe, idx, mode, True))
-    g = torch.randn(10, 5, dtype=torch.float64)
+    g = randn(10, 5, seed=15)
     with torch.no_grad():
         out, lse = torch.ops.grt.gaussian_vector_attention(q, k, v, pe, idx, mode, True)
     torch.library.opcheck(
@@ -159,11 +165,17 @@ def test_opcheck(mode):
 
 
 @pytest.mark.parametrize("mode", MODES)
-def test_custom_op_autograd_matches_eager_function(mode):
-    # eager calls go through a plain autograd.Function, torch.compile through
-    # register_autograd on the op itself: both must give the same grads
+def test_wrapper_and_raw_op_share_one_autograd_path(mode):
+    # the wrapper adds nothing to the op: the same C++ Autograd kernel records
+    # the same node and gives bit-identical outputs and grads
+    assert torch._C._dispatch_has_kernel_for_dispatch_key("grt::gaussian_vector_attention", "Autograd")
+    assert torch._C._dispatch_has_kernel_for_dispatch_key("grt::gaussian_vector_attention_backward", "Autograd")
     inp = make_inputs(20, 15, 6, 5, p_missing=0.3, seed=6)
-    g = torch.randn(20, 5, dtype=torch.float64)
+    g = randn(20, 5, seed=16)
+    leaves = [t.detach().clone().requires_grad_(True) for t in inp[:4]]
+    raw_out = torch.ops.grt.gaussian_vector_attention(*leaves, inp[4], mode, True)[0]
+    assert type(gva(*leaves, inp[4], mode).grad_fn) is type(raw_out.grad_fn)
+    assert raw_out.grad_fn.name().startswith("torch::autograd::CppNode")  # a C++ autograd::Function
     out_w, grads_w = grads_of(lambda *a: gva(*a, mode=mode), inp, g)
     out_o, grads_o = grads_of(lambda *a: torch.ops.grt.gaussian_vector_attention(*a, mode, True)[0], inp, g)
     assert torch.equal(out_w, out_o)
@@ -198,7 +210,7 @@ def test_torch_compile_forward_backward_fullgraph():
 
 def test_deterministic_backward_bit_identical_cpu(cpu_backward_path):
     inp = make_inputs(300, 300, 16, 32, dtype=torch.float32, p_missing=0.1, seed=4)
-    g = torch.randn(300, 32)
+    g = randn(300, 32, seed=17, dtype=torch.float32)
     prev = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
     try:
@@ -216,13 +228,18 @@ def test_deterministic_backward_bit_identical_cpu(cpu_backward_path):
 
 def test_non_contiguous_inputs():
     n, m, kk, c = 25, 25, 8, 6
-    qkv = torch.randn(n, 3 * c, dtype=torch.float64)
+    qkv = randn(n, 3 * c, seed=18)
     q, k, v = qkv[:, :c], qkv[:, c : 2 * c], qkv[:, 2 * c :]
-    pe = torch.randn(n, c, kk, dtype=torch.float64).transpose(1, 2)
-    idx = torch.randint(-1, m, (kk, n)).t()
+    pe = randn(n, c, kk, seed=19).transpose(1, 2)
+    idx = torch.randint(-1, m, (kk, n), generator=torch.Generator().manual_seed(20)).t()
     assert not (q.is_contiguous() or pe.is_contiguous() or idx.is_contiguous())
+    g = randn(n, c, seed=21)
     for mode in MODES:
-        torch.testing.assert_close(gva(q, k, v, pe, idx, mode), ref_gva(q, k, v, pe, idx, mode))
+        out, grads = grads_of(lambda *a: gva(*a, mode=mode), (q, k, v, pe, idx), g)
+        rout, rgrads = grads_of(lambda *a: ref_gva(*a, mode=mode), (q, k, v, pe, idx), g)
+        torch.testing.assert_close(out, rout)
+        for a, b in zip(grads, rgrads):
+            torch.testing.assert_close(a, b)
 
 
 def test_large_finite_inputs_stay_finite():
@@ -283,11 +300,63 @@ def test_bad_inputs_raise_clear_errors():
     for bad in (5, -2):
         b = idx.clone()
         b[2, 1] = bad
-        with pytest.raises(IndexError, match="idx must be -1 or in"):
+        with pytest.raises(IndexError, match=rf"idx must be -1 or in \[0, M=5\), got values in \[.*{bad}"):
             gva(q, k, v, pe, b)
-    # the raw op checks too (no crash when called directly)
-    with pytest.raises(RuntimeError, match="mode"):
+        # CPU indices are checked inside the kernel, whatever check_idx says
+        with pytest.raises(IndexError, match="idx must be -1 or in"):
+            gva(q, k, v, pe, b, check_idx=False)
+    # the checks live in C++: the raw op raises the same Python exception
+    # types (since the boundary moved there, mode is a ValueError, no longer
+    # a RuntimeError)
+    with pytest.raises(ValueError, match=r"mode must be one of \('gaussian', 'softmax'\), got 'nope'"):
         torch.ops.grt.gaussian_vector_attention(q, k, v, pe, idx, "nope", True)
+    with pytest.raises(ValueError, match=r"pe must be \(N, K, C\) = \(6, 4, 3\)"):
+        torch.ops.grt.gaussian_vector_attention(q, k, v, pe[:, :3], idx, "gaussian", True)
+
+
+def test_bad_backward_inputs_raise_clear_errors():
+    q, k, v, pe, idx = make_inputs(6, 5, 4, 3)
+    out, lse = torch.ops.grt.gaussian_vector_attention(q, k, v, pe, idx, "softmax", True)
+    bwd = torch.ops.grt.gaussian_vector_attention_backward
+    with pytest.raises(ValueError, match=r"grad_out must be \(N, C\)"):
+        bwd(out[:5], q, k, v, pe, idx, out, lse, "softmax", True, False)
+    with pytest.raises(TypeError, match="grad_out has dtype"):
+        bwd(out.float(), q, k, v, pe, idx, out, lse, "softmax", True, False)
+    with pytest.raises(ValueError, match="softmax mode needs the forward's out and lse"):
+        bwd(out, q, k, v, pe, idx, out, lse[:0], "softmax", True, False)
+    with pytest.raises(TypeError, match="lse Double"):
+        bwd(out, q, k, v, pe, idx, out, lse.float(), "softmax", True, False)
+    with pytest.raises(TypeError, match="grad_out must be a torch.Tensor"):
+        bwd(None, q, k, v, pe, idx, out, lse, "softmax", True, False)
+
+
+def test_double_backward_raises_instead_of_dropping_terms():
+    q, k, v, pe, idx = make_inputs(7, 5, 4, 3, seed=24)
+    for mode in MODES:
+        leaves = [t.detach().clone().requires_grad_(True) for t in (q, k, v, pe)]
+        out = gva(*leaves, idx, mode)
+        # first-order grads under create_graph=True are still exact
+        (gq,) = torch.autograd.grad(out.sum(), leaves[0], create_graph=True)
+        (rgq,) = torch.autograd.grad(ref_gva(*leaves, idx, mode).sum(), leaves[0])
+        torch.testing.assert_close(gq, rgq, rtol=1e-10, atol=1e-12)
+        # a penalty on the gradient must not silently vanish
+        with pytest.raises(NotImplementedError, match="does not support double backward"):
+            (out.sum() + gq.square().sum()).backward()
+    args = [t.detach().clone().requires_grad_(True) for t in (q, k, v, pe)]
+    with pytest.raises(NotImplementedError, match="does not support double backward"):
+        torch.autograd.gradgradcheck(lambda q, k, v, pe: gva(q, k, v, pe, idx), args)
+    # the suggested way out works: the twin is twice differentiable
+    with grt.ops.use_reference():
+        assert torch.autograd.gradgradcheck(lambda q, k, v, pe: gva(q, k, v, pe, idx), args)
+
+
+def test_nan_input_propagates():
+    q, k, v, pe, idx = make_inputs(10, 10, 4, 3, p_missing=0.0, seed=25)
+    q[2, 1] = float("nan")
+    for mode in MODES:
+        out = gva(q, k, v, pe, idx, mode)
+        assert torch.isnan(out[2, 1]), mode  # not clamped into a finite weight
+        assert torch.isfinite(out[torch.arange(10) != 2]).all()
 
 
 # --------------------------------------------------------------------------- CUDA
@@ -308,7 +377,7 @@ CUDA_TOL = {torch.float32: 1e-5, torch.float16: 1e-2, torch.bfloat16: 1e-2}
 def test_cuda_matches_float64_reference(dtype, mode, pe_in_value, deterministic, shape):
     n, m, kk, c = shape
     inp64 = make_inputs(n, m, kk, c, p_missing=0.15, empty_rows=2, seed=n + c)
-    g64 = torch.randn(n, c, dtype=torch.float64)
+    g64 = randn(n, c, seed=n * c)
     # the reference sees the inputs rounded to `dtype`, so only kernel error is measured
     inp64 = [t.to(dtype).double() if t.is_floating_point() else t for t in inp64]
     g64 = g64.to(dtype).double()
@@ -333,8 +402,8 @@ def test_cuda_matches_float64_reference(dtype, mode, pe_in_value, deterministic,
 @pytest.mark.parametrize("mode", MODES)
 def test_cuda_deterministic_bit_identical(mode):
     inp = make_inputs(4000, 4000, 16, 32, dtype=torch.float32, device="cuda", seed=8)
-    inp[4][:] = torch.randint(0, 64, inp[4].shape, device="cuda")  # many pairs hit few keys
-    g = torch.randn(4000, 32, device="cuda")
+    inp[4][:] = torch.randint(0, 64, inp[4].shape, generator=torch.Generator().manual_seed(22)).cuda()  # few keys
+    g = randn(4000, 32, seed=23, dtype=torch.float32).cuda()
     torch.use_deterministic_algorithms(True)
     try:
         runs = [grads_of(lambda *a: gva(*a, mode=mode), inp, g)[1] for _ in range(3)]
@@ -360,3 +429,61 @@ def test_cuda_empty_and_autocast_and_compile():
     assert out.dtype == torch.bfloat16
     assert rel_err(out, gva(q, k, v, pe, idx)) < 1e-2
     _compiled_step_matches_eager((q, k, v, pe, idx), "inductor", rtol=1e-4, atol=1e-5)
+
+
+@cuda_only
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("pe_in_value", [True, False])
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_cuda_float64_gradcheck_and_reference(mode, pe_in_value, deterministic):
+    q, k, v, pe, idx = make_inputs(7, 5, 4, 3, p_missing=0.3, empty_rows=1, seed=26, device="cuda")
+    assert q.dtype == torch.float64
+    prev = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(deterministic)
+    try:
+        args = [t.detach().clone().requires_grad_(True) for t in (q, k, v, pe)]
+        assert torch.autograd.gradcheck(
+            lambda q, k, v, pe: gva(q, k, v, pe, idx, mode, pe_in_value), args, eps=1e-6, atol=1e-7
+        )
+        inp = make_inputs(60, 45, 9, 10, p_missing=0.2, empty_rows=2, seed=27)
+        g = randn(60, 10, seed=28)
+        fn = lambda *a: gva(*a, mode=mode, pe_in_value=pe_in_value)  # noqa: E731
+        out, grads = grads_of(fn, [t.cuda() for t in inp], g.cuda())
+    finally:
+        torch.use_deterministic_algorithms(prev)
+    rout, rgrads = grads_of(lambda *a: ref_gva(*a, mode=mode, pe_in_value=pe_in_value), inp, g)
+    assert out.dtype == torch.float64
+    torch.testing.assert_close(out.cpu(), rout, rtol=1e-10, atol=1e-12)
+    for a, b in zip(grads, rgrads):
+        torch.testing.assert_close(a.cpu(), b, rtol=1e-10, atol=1e-12)
+
+
+@cuda_only
+@pytest.mark.parametrize("mode", MODES)
+def test_cuda_out_of_range_idx_documented_behaviour(mode):
+    # unchecked (the default on CUDA: no sync), an out-of-range entry is
+    # skipped exactly like -1; checked on request, it raises IndexError
+    q, k, v, pe, idx = make_inputs(30, 20, 6, 8, dtype=torch.float32, device="cuda", seed=29)
+    bad, padded = idx.clone(), idx.clone()
+    bad[3, 2], bad[7, 0] = 20, -5
+    padded[3, 2], padded[7, 0] = -1, -1
+    assert torch.equal(gva(q, k, v, pe, bad, mode), gva(q, k, v, pe, padded, mode))
+    with pytest.raises(IndexError, match=r"idx must be -1 or in \[0, M=20\), got values in \[-5, 20\]"):
+        gva(q, k, v, pe, bad, mode, check_idx=True)
+    prev = grt.ops._checks.set_check_device_values(True)
+    try:
+        with pytest.raises(IndexError, match="idx must be -1 or in"):
+            gva(q, k, v, pe, bad, mode)
+    finally:
+        grt.ops._checks.set_check_device_values(prev)
+    gva(q, k, v, pe, padded, mode, check_idx=True)  # valid indices pass the check
+
+
+@cuda_only
+def test_cuda_nan_input_propagates():
+    q, k, v, pe, idx = make_inputs(10, 10, 4, 8, p_missing=0.0, dtype=torch.float32, device="cuda", seed=30)
+    q[2, 1] = float("nan")
+    for mode in MODES:
+        out = gva(q, k, v, pe, idx, mode).cpu()
+        assert torch.isnan(out[2, 1]), mode
+        assert torch.isfinite(out[torch.arange(10) != 2]).all()

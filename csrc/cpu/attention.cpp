@@ -1,11 +1,10 @@
-// CPU kernels of the fused Gaussian / softmax vector attention (DESIGN.md §2).
-//
-//   z[n,j,c] = q[n,c] - k[idx[n,j],c] + pe[n,j,c]
-//   gaussian: a = exp(-z^2/2);   softmax: a = softmax_j(z)  (valid j only)
-//   out[n,c] = sum_j a[n,j,c] * (v[idx[n,j],c] + (pe_in_value ? pe[n,j,c] : 0))
+// CPU kernels of the fused Gaussian / softmax vector attention (formula and
+// per-pair math: csrc/attention_math.h; op semantics: docs/ops.md).
 //
 // Forward: at::parallel_for over query rows; per row a C-long accumulator and
-// an inner loop over the channels (contiguous, vectorisable).
+// an inner loop over the channels (contiguous, vectorisable).  It also flags
+// idx entries outside [-1, M) on the way (no extra pass) and then raises an
+// IndexError: CPU indices are always checked.
 // Backward, without atomics and bit-identical run to run: one pass over
 // query rows gives grad_q[n], grad_pe[n, j] and scatters grad_k/grad_v into
 // per-chunk buffers summed in a fixed order (see backward_impl); for very
@@ -21,151 +20,97 @@
 #include "attention_checks.h"
 
 #include <algorithm>
-#include <cmath>
+#include <atomic>
 #include <cstdint>
 #include <cstdlib>
-#include <cstring>
 #include <limits>
-#include <type_traits>
 #include <vector>
 
 // Lets GCC if-convert the float min/max/select in the channel loops (and so
 // vectorise them); no effect on results, this file raises no FP exceptions.
+// Before attention_math.h, so that its functions get the option too.
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("no-trapping-math")
 #endif
 
+#include "attention_math.h"
+
 namespace grt {
 namespace {
 
-// |z| beyond this gives a == 0 in float and double alike (exp(-z^2/2)
-// underflows from |z| ~ 39); clamping keeps z^2 and z * a finite for any
-// finite input.
-constexpr double kZClamp = 1.0e4;
-
-template <typename T>
-inline T clampz(T z) {
-  z = z < T(-kZClamp) ? T(-kZClamp) : z;  // ternaries, not std::min/max: these vectorise
-  return z > T(kZClamp) ? T(kZClamp) : z;
-}
-
-inline bool valid_index(int64_t m, int64_t M) { return m >= 0 && m < M; }
-
-// exp for the channel loops.  float: a branch-free Cephes-style exp (range
-// reduction by ln 2, degree-5 polynomial, 2^n assembled in the exponent
-// bits; ~2 ulp) that the compiler vectorises, unlike std::exp; exact 0
-// below -87.  double: std::exp (float64 is the accuracy path).
-inline float gexp(float x) {
-  float xc = x < -87.0f ? -87.0f : x;
-  xc = xc > 88.0f ? 88.0f : xc;
-  const float t = xc * 1.44269504088896341f + 12582912.0f;  // round(x / ln2) via 1.5 * 2^23
-  const float fn = t - 12582912.0f;
-  const float r = (xc - fn * 0.693359375f) + fn * 2.12194440e-4f;
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  const float y = p * r * r + r + 1.0f;
-  const int32_t bits = (static_cast<int32_t>(fn) + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, sizeof(scale));
-  const float res = y * scale;  // computed unconditionally, so the select below if-converts
-  return x < -87.0f ? 0.0f : res;
-}
-inline double gexp(double x) { return std::exp(x); }
-
 // ----------------------------------------------------------------- forward
 
+// Returns whether some idx entry was outside [-1, M) (skipped like -1).
 template <typename T, bool SOFTMAX, bool PIV>
-void forward_rows(const T* __restrict q, const T* __restrict k, const T* __restrict v, const T* __restrict pe,
+bool forward_rows(const T* __restrict q, const T* __restrict k, const T* __restrict v, const T* __restrict pe,
                   const int64_t* __restrict idx, T* __restrict out, T* __restrict lse, int64_t N, int64_t M,
                   int64_t K, int64_t C) {
   const int64_t grain = std::max<int64_t>(1, 4096 / std::max<int64_t>(1, K * C));
+  std::atomic<bool> bad_index{false};
   at::parallel_for(0, N, grain, [&](int64_t begin, int64_t end) {
     std::vector<T> acc_buf(C), mx_buf(C), s_buf(C);
     T* __restrict acc = acc_buf.data();
     T* __restrict mx = mx_buf.data();
     T* __restrict s = s_buf.data();
+    bool bad = false;
     for (int64_t n = begin; n < end; ++n) {
       const T* __restrict qn = q + n * C;
       const int64_t* __restrict in = idx + n * K;
       std::fill(acc, acc + C, T(0));
-      bool any = false;
       if (SOFTMAX) {
         std::fill(mx, mx + C, -std::numeric_limits<T>::infinity());
         std::fill(s, s + C, T(0));
         for (int64_t j = 0; j < K; ++j) {  // pass 1: per-channel max of z
           const int64_t m = in[j];
           if (!valid_index(m, M)) continue;
-          any = true;
           const T* __restrict km = k + m * C;
           const T* __restrict pj = pe + (n * K + j) * C;
           for (int64_t c = 0; c < C; ++c) {
-            const T z = qn[c] - km[c] + pj[c];
+            const T z = pair_z(qn[c], km[c], pj[c]);
             mx[c] = z > mx[c] ? z : mx[c];
           }
         }
       }
       for (int64_t j = 0; j < K; ++j) {
         const int64_t m = in[j];
-        if (!valid_index(m, M)) continue;
-        any = true;
+        if (!valid_index(m, M)) {
+          bad |= m != -1;
+          continue;
+        }
         const T* __restrict km = k + m * C;
         const T* __restrict vm = v + m * C;
         const T* __restrict pj = pe + (n * K + j) * C;
         if (SOFTMAX) {
 #pragma omp simd
           for (int64_t c = 0; c < C; ++c) {
-            const T e = gexp(qn[c] - km[c] + pj[c] - mx[c]);
+            const T e = gexp(pair_z(qn[c], km[c], pj[c]) - mx[c]);
             s[c] += e;
-            acc[c] += e * (PIV ? vm[c] + pj[c] : vm[c]);
+            acc[c] += e * pair_value<T, PIV>(vm[c], pj[c]);
           }
         } else {
 #pragma omp simd
           for (int64_t c = 0; c < C; ++c) {
-            const T z = clampz(qn[c] - km[c] + pj[c]);
-            acc[c] += gexp(T(-0.5) * z * z) * (PIV ? vm[c] + pj[c] : vm[c]);
+            acc[c] += gaussian_weight(pair_z(qn[c], km[c], pj[c])) * pair_value<T, PIV>(vm[c], pj[c]);
           }
         }
       }
       T* __restrict on = out + n * C;
       if (SOFTMAX) {
         T* __restrict ln = lse + n * C;
-        if (any) {
-#pragma omp simd
-          for (int64_t c = 0; c < C; ++c) {
-            on[c] = acc[c] / s[c];
-            ln[c] = mx[c] + std::log(s[c]);
-          }
-        } else {
-          for (int64_t c = 0; c < C; ++c) on[c] = ln[c] = T(0);
+        for (int64_t c = 0; c < C; ++c) {
+          softmax_finish(mx[c], s[c], acc[c], ln[c]);
+          on[c] = acc[c];
         }
       } else {
-        for (int64_t c = 0; c < C; ++c) on[c] = acc[c];
+        std::copy(acc, acc + C, on);
       }
     }
+    if (bad) bad_index.store(true, std::memory_order_relaxed);
   });
+  return bad_index.load();
 }
 
 // ----------------------------------------------------------------- backward
-
-// dz and the value-gradient g*a of one (n, j) pair, channel c.
-template <typename T, bool SOFTMAX, bool PIV>
-inline void pair_grads(T qc, T kc, T vc, T pc, T gc, T oc, T lc, T& dz, T& ga) {
-  const T val = PIV ? vc + pc : vc;
-  if (SOFTMAX) {
-    const T a = gexp(qc - kc + pc - lc);
-    ga = gc * a;
-    dz = ga * (val - oc);
-  } else {
-    const T z = clampz(qc - kc + pc);
-    const T a = gexp(T(-0.5) * z * z);
-    ga = gc * a;
-    dz = -z * ga * val;
-  }
-}
 
 // Rows [n0, n1): grad_q, grad_pe; with SCATTER also adds into bk/bv
 // (grad_k/grad_v partial sums owned by the caller's chunk alone).
@@ -196,7 +141,7 @@ void backward_rows(const T* __restrict go, const T* __restrict q, const T* __res
 #pragma omp simd
       for (int64_t c = 0; c < C; ++c) {
         T dz, ga;
-        pair_grads<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),
+        pair_grad<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),
                                     SOFTMAX ? ln[c] : T(0), dz, ga);
         acc[c] += dz;
         gp[c] = PIV ? dz + ga : dz;
@@ -300,7 +245,7 @@ void backward_impl(const T* __restrict go, const T* __restrict q, const T* __res
 #pragma omp simd
         for (int64_t c = 0; c < C; ++c) {
           T dz, ga;
-          pair_grads<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),
+          pair_grad<T, SOFTMAX, PIV>(qn[c], km[c], vm[c], pj[c], gn[c], SOFTMAX ? on[c] : T(0),
                                       SOFTMAX ? ln[c] : T(0), dz, ga);
           gkm[c] -= dz;
           gvm[c] += ga;
@@ -312,36 +257,27 @@ void backward_impl(const T* __restrict go, const T* __restrict q, const T* __res
 
 // ----------------------------------------------------------------- op entry points
 
-// Calls f(integral_constant<bool, a>, integral_constant<bool, b>).
-template <typename F>
-void with_flags(bool a, bool b, F&& f) {
-  using T = std::true_type;
-  using N = std::false_type;
-  if (a) {
-    if (b) f(T{}, T{}); else f(T{}, N{});
-  } else {
-    if (b) f(N{}, T{}); else f(N{}, N{});
-  }
-}
-
-void check_common(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& pe,
-                  const at::Tensor& idx, c10::string_view mode) {
+void check_cpu_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& pe,
+                      const at::Tensor& idx, c10::string_view mode) {
   check_attention_inputs(q, k, v, pe, idx, mode);
-  TORCH_CHECK(q.scalar_type() == at::kFloat || q.scalar_type() == at::kDouble,
-              "gaussian_vector_attention (CPU): dtype must be float32 or float64, got ", q.scalar_type());
+  check_attention_dtype(q, {at::kFloat, at::kDouble});
 }
 
 std::tuple<at::Tensor, at::Tensor> gva_forward_cpu(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_,
                                                    const at::Tensor& pe_, const at::Tensor& idx_,
                                                    c10::string_view mode, bool pe_in_value) {
-  check_common(q_, k_, v_, pe_, idx_, mode);
+  check_cpu_inputs(q_, k_, v_, pe_, idx_, mode);
   const bool softmax = mode == "softmax";
   auto q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous(), pe = pe_.contiguous(),
        idx = idx_.contiguous();
   const int64_t N = q.size(0), C = q.size(1), M = k.size(0), K = idx.size(1);
   auto out = at::empty({N, C}, q.options());
   auto lse = softmax ? at::empty({N, C}, q.options()) : at::empty({0}, q.options());
-  if (N == 0 || C == 0) return {out, lse};
+  if (N == 0 || C == 0) {
+    check_attention_idx(idx, M);
+    return {out, lse};
+  }
+  bool bad_index = false;
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "gva_forward_cpu", [&] {
     const auto* qp = q.data_ptr<scalar_t>();
     const auto* kp = k.data_ptr<scalar_t>();
@@ -351,9 +287,11 @@ std::tuple<at::Tensor, at::Tensor> gva_forward_cpu(const at::Tensor& q_, const a
     auto* op = out.data_ptr<scalar_t>();
     auto* lp = softmax ? lse.data_ptr<scalar_t>() : nullptr;
     with_flags(softmax, pe_in_value, [&](auto sm, auto pv) {
-      forward_rows<scalar_t, decltype(sm)::value, decltype(pv)::value>(qp, kp, vp, pp, ip, op, lp, N, M, K, C);
+      bad_index =
+          forward_rows<scalar_t, decltype(sm)::value, decltype(pv)::value>(qp, kp, vp, pp, ip, op, lp, N, M, K, C);
     });
   });
+  if (bad_index) check_attention_idx(idx, M);  // raises, naming the range found
   return {out, lse};
 }
 
@@ -361,15 +299,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> gva_backward_cpu(
     const at::Tensor& go_, const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& pe_,
     const at::Tensor& idx_, const at::Tensor& out_, const at::Tensor& lse_, c10::string_view mode, bool pe_in_value,
     bool /*deterministic: the CPU backward always is*/) {
-  check_common(q_, k_, v_, pe_, idx_, mode);
+  // idx values were checked by the forward; here entries outside [0, M) are skipped.
+  check_cpu_inputs(q_, k_, v_, pe_, idx_, mode);
   const bool softmax = mode == "softmax";
-  TORCH_CHECK(go_.sizes() == q_.sizes() && go_.scalar_type() == q_.scalar_type(),
-              "gaussian_vector_attention_backward: grad_out must be (N, C) in the dtype of q");
-  if (softmax) {
-    TORCH_CHECK(out_.sizes() == q_.sizes() && lse_.sizes() == q_.sizes() && out_.scalar_type() == q_.scalar_type() &&
-                    lse_.scalar_type() == q_.scalar_type(),
-                "gaussian_vector_attention_backward: softmax mode needs the forward's out and lse, (N, C)");
-  }
+  check_attention_backward_inputs(go_, q_, out_, lse_, softmax);
   auto go = go_.contiguous(), q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous(),
        pe = pe_.contiguous(), idx = idx_.contiguous();
   at::Tensor out = softmax ? out_.contiguous() : out_, lse = softmax ? lse_.contiguous() : lse_;

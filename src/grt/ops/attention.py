@@ -1,10 +1,13 @@
-"""Fused Gaussian / softmax vector attention (DESIGN.md §2).
+"""Fused Gaussian / softmax vector attention (op semantics: docs/ops.md).
 
-``grt.ops.gaussian_vector_attention`` wraps ``torch.ops.grt.gaussian_vector_attention``
-(forward, returns ``(out, lse)``) and
-``torch.ops.grt.gaussian_vector_attention_backward`` (the fused backward),
-connected through :func:`torch.library.register_autograd`.  Both ops have fake
-kernels, so ``torch.compile(fullgraph=True)`` traces forward and backward.
+``grt.ops.gaussian_vector_attention`` calls ``torch.ops.grt.gaussian_vector_attention``
+(returns ``(out, lse)``).  Everything else lives in C++: the input checks
+(``csrc/attention_checks.h``), the kernels, and the one autograd path, an
+Autograd-key kernel that calls the fused backward op
+``torch.ops.grt.gaussian_vector_attention_backward`` (``csrc/cpu/attention_autograd.cpp``).
+This module adds what C++ cannot: the switch to the pure-PyTorch twin,
+autocast, the opt-in idx check on CUDA, and the fake kernels that let
+``torch.compile(fullgraph=True)`` trace forward and backward.
 """
 
 from __future__ import annotations
@@ -12,28 +15,10 @@ from __future__ import annotations
 import torch
 
 from . import _ref_attention
-from ._checks import check_same_device, values_checkable
-from ._extension import has_kernel
+from ._checks import values_checkable
 from ._state import reference_enabled
 
 __all__ = ["gaussian_vector_attention"]
-
-_MODES = ("gaussian", "softmax")
-_OP = "gaussian_vector_attention"
-_KERNELS = {
-    dev: (has_kernel(_OP, key), has_kernel(_OP + "_backward", key))
-    for dev, key in (("cpu", "CPU"), ("cuda", "CUDA"))
-}
-_DTYPES = {
-    "cpu": (torch.float32, torch.float64),
-    "cuda": (torch.float32, torch.float16, torch.bfloat16),
-}
-
-
-def _lse_shape_dtype(q: torch.Tensor, mode: str):
-    dtype = torch.float64 if q.dtype == torch.float64 else torch.float32
-    shape = tuple(q.shape) if mode == "softmax" else (0,)
-    return shape, dtype
 
 
 # --------------------------------------------------------------------------- fake kernels
@@ -41,8 +26,9 @@ def _lse_shape_dtype(q: torch.Tensor, mode: str):
 
 @torch.library.register_fake("grt::gaussian_vector_attention")
 def _fwd_fake(q, k, v, pe, idx, mode, pe_in_value):
-    shape, dtype = _lse_shape_dtype(q, mode)
-    return q.new_empty(q.shape), q.new_empty(shape, dtype=dtype)
+    lse_dtype = torch.float64 if q.dtype == torch.float64 else torch.float32  # the kernels' accumulation type
+    lse_shape = tuple(q.shape) if mode == "softmax" else (0,)
+    return q.new_empty(q.shape), q.new_empty(lse_shape, dtype=lse_dtype)
 
 
 @torch.library.register_fake("grt::gaussian_vector_attention_backward")
@@ -50,107 +36,23 @@ def _bwd_fake(grad_out, q, k, v, pe, idx, out, lse, mode, pe_in_value, determini
     return q.new_empty(q.shape), k.new_empty(k.shape), v.new_empty(v.shape), pe.new_empty(pe.shape)
 
 
-# --------------------------------------------------------------------------- autograd
-
-
-def _setup_context(ctx, inputs, output):
-    q, k, v, pe, idx, mode, pe_in_value = inputs
-    out, lse = output
-    ctx.mode = mode
-    ctx.pe_in_value = pe_in_value
-    ctx.mark_non_differentiable(lse)
-    if mode == "softmax":
-        ctx.save_for_backward(q, k, v, pe, idx, out, lse)
-    else:  # the Gaussian backward needs neither out nor lse
-        ctx.save_for_backward(q, k, v, pe, idx, lse, lse)
-
-
-def _backward(ctx, grad_out, grad_lse):
-    q, k, v, pe, idx, out, lse = ctx.saved_tensors
-    if grad_out is None:
-        grad_out = torch.zeros_like(q)
-    grads = torch.ops.grt.gaussian_vector_attention_backward(
-        grad_out.contiguous(),
-        q,
-        k,
-        v,
-        pe,
-        idx,
-        out,
-        lse,
-        ctx.mode,
-        ctx.pe_in_value,
-        torch.are_deterministic_algorithms_enabled(),
-    )
-    return grads[0], grads[1], grads[2], grads[3], None, None, None
-
-
-torch.library.register_autograd("grt::gaussian_vector_attention", _backward, setup_context=_setup_context)
-
-
-# --------------------------------------------------------------------------- validation
-
-
-def _check_inputs(q, k, v, pe, idx, mode, pe_in_value) -> None:
-    name = "gaussian_vector_attention"
-    for arg, t in (("q", q), ("k", k), ("v", v), ("pe", pe), ("idx", idx)):
-        if not isinstance(t, torch.Tensor):
-            raise TypeError(f"{name}: {arg} must be a torch.Tensor, got {type(t).__name__}")
-    if not isinstance(mode, str) or mode not in _MODES:
-        raise ValueError(f"{name}: mode must be one of {_MODES}, got {mode!r}")
-    if not isinstance(pe_in_value, bool):
-        raise TypeError(f"{name}: pe_in_value must be a bool, got {type(pe_in_value).__name__}")
-    if q.dim() != 2:
-        raise ValueError(f"{name}: q must be (N, C), got shape {tuple(q.shape)}")
-    n, c = q.shape
-    if k.dim() != 2 or k.shape[1] != c:
-        raise ValueError(f"{name}: k must be (M, C={c}), got shape {tuple(k.shape)}")
-    if v.shape != k.shape:
-        raise ValueError(f"{name}: v must have the shape of k {tuple(k.shape)}, got {tuple(v.shape)}")
-    if idx.dim() != 2 or idx.shape[0] != n:
-        raise ValueError(f"{name}: idx must be (N={n}, K), got shape {tuple(idx.shape)}")
-    kk = idx.shape[1]
-    if pe.shape != (n, kk, c):
-        raise ValueError(f"{name}: pe must be (N, K, C) = {(n, kk, c)}, got {tuple(pe.shape)}")
-    if idx.dtype != torch.int64:
-        raise TypeError(f"{name}: idx must be int64, got {idx.dtype}")
-    check_same_device(("q", q), ("k", k), ("v", v), ("pe", pe), ("idx", idx))
-    for arg, t in (("k", k), ("v", v), ("pe", pe)):
-        if t.dtype != q.dtype:
-            raise TypeError(f"{name}: {arg} has dtype {t.dtype} but q has {q.dtype}")
-    dev = q.device.type
-    if dev not in _DTYPES:
-        raise ValueError(f"{name}: unsupported device {q.device} (CPU and CUDA only)")
-    if q.dtype not in _DTYPES[dev]:
-        raise TypeError(
-            f"{name}: q/k/v/pe dtype {q.dtype} is not supported on {dev} "
-            f"(supported: {', '.join(str(d) for d in _DTYPES[dev])})"
-        )
-
-
-def _check_idx_range(idx: torch.Tensor, m: int) -> None:
-    if idx.numel() == 0:
-        return
-    bad = ((idx < -1) | (idx >= m)).any()
-    if bool(bad):
-        lo, hi = int(idx.min()), int(idx.max())
-        raise IndexError(
-            f"gaussian_vector_attention: idx must be -1 or in [0, M={m}), got values in [{lo}, {hi}]"
-        )
+# --------------------------------------------------------------------------- wrapper
 
 
 def _autocast(q, k, v, pe):
-    dev = q.device.type
-    if dev == "cuda" and torch.is_autocast_enabled("cuda"):
-        dt = torch.get_autocast_dtype("cuda")
-    elif dev == "cpu" and torch.is_autocast_enabled("cpu"):
-        dt = torch.float64 if all(t.dtype == torch.float64 for t in (q, k, v, pe)) else torch.float32
-    else:
+    """Under autocast: CUDA inputs in the autocast dtype; CPU inputs in float32 (float64 stays)."""
+    dev = q.device.type if isinstance(q, torch.Tensor) else None
+    if dev not in ("cuda", "cpu") or not torch.is_autocast_enabled(dev):
         return q, k, v, pe
-    return tuple(t.to(dt) if t.is_floating_point() else t for t in (q, k, v, pe))
+    if dev == "cuda":
+        dt = torch.get_autocast_dtype("cuda")
+    else:
+        dt = torch.float64 if all(getattr(t, "dtype", None) == torch.float64 for t in (q, k, v, pe)) else torch.float32
+    return tuple(t.to(dt) if isinstance(t, torch.Tensor) and t.is_floating_point() else t for t in (q, k, v, pe))
 
 
-# --------------------------------------------------------------------------- public op
+_FWD = torch.ops.grt.gaussian_vector_attention.default
+_CHECK_IDX = torch.ops.grt.gaussian_vector_attention_check_idx.default
 
 
 def gaussian_vector_attention(
@@ -185,29 +87,41 @@ def gaussian_vector_attention(
             and from the softmax; a row without any neighbour gives 0).
         mode: ``"gaussian"`` or ``"softmax"``.
         pe_in_value: whether ``pe`` is added to the value.
-        check_idx: verify ``-1 <= idx < M`` and raise :class:`IndexError`
-            otherwise.  ``None`` (default) follows the project policy of
-            :mod:`grt.ops._checks`: always for CPU tensors; for CUDA tensors
-            only under ``GRT_CHECK_DEVICE_VALUES=1`` /
-            ``set_check_device_values(True)`` (it costs one host sync);
-            never while tracing.  ``True`` forces, ``False`` skips it.  The
-            kernels never read out of bounds: an out-of-range index is
-            skipped like ``-1`` (the answer is then meaningless, not a crash).
+        check_idx: the range check ``-1 <= idx < M`` (:class:`IndexError`
+            otherwise).  CPU tensors are always checked, inside the forward
+            kernel at no extra cost, whatever ``check_idx`` says.  CUDA
+            tensors are checked only when asked: ``check_idx=True``, or
+            ``None`` (default) under ``GRT_CHECK_DEVICE_VALUES=1`` /
+            ``grt.ops._checks.set_check_device_values(True)``; never while
+            tracing.  The check costs one device-to-host sync, which is why it
+            is off by default.  Unchecked, the CUDA kernels still never read
+            out of bounds: an out-of-range entry is treated exactly like
+            ``-1`` (that neighbour is skipped), so the answer is wrong for
+            those rows but memory stays safe.  ``False`` skips the CUDA check.
+
+    Every other input fault raises before any kernel runs, naming the
+    argument: :class:`TypeError` for a missing tensor or a wrong dtype,
+    :class:`ValueError` for a wrong ``mode``, shape or device.
 
     Returns:
         ``out`` ``(N, C)`` in the dtype of the inputs.
 
-    Differentiable in ``q, k, v, pe`` through a fused backward kernel
+    Differentiable once in ``q, k, v, pe`` through a fused backward kernel
     (neither the weights nor ``k[idx]``/``v[idx]`` are ever materialised as
     ``(N, K, C)`` tensors). With ``torch.use_deterministic_algorithms(True)``
     the CUDA backward gathers ``grad_k``/``grad_v`` through a reverse-neighbour
     CSR instead of atomics, giving bit-identical results run to run; the CPU
     backward never uses atomics and is always bit-identical run to run (for
-    a fixed ``torch.get_num_threads()``).
+    a fixed ``torch.get_num_threads()``).  Second-order gradients are not
+    supported: differentiating the gradients (``create_graph=True`` and a
+    backward through them, ``gradgradcheck``) raises
+    :class:`NotImplementedError`; the pure-PyTorch twin
+    (:func:`grt.ops.use_reference`) is twice differentiable.
 
     Non-contiguous inputs (e.g. slices of one ``Linear`` output) are copied
     to contiguous tensors first.  Dtypes: CPU float32/float64; CUDA float32,
-    float16, bfloat16 (float32 accumulation inside the kernels).
+    float16, bfloat16 (float32 accumulation inside the kernels) and float64
+    (float64 accumulation, e.g. for ``gradcheck``).
 
     Autocast: under ``torch.autocast("cuda")`` the floating inputs are cast
     to the autocast dtype (float16 or bfloat16) and the fused half kernels run,
@@ -217,47 +131,12 @@ def gaussian_vector_attention(
     """
     if reference_enabled():
         return _ref_attention.gaussian_vector_attention(q, k, v, pe, idx, mode, pe_in_value)
-    if isinstance(q, torch.Tensor) and isinstance(k, torch.Tensor) and isinstance(v, torch.Tensor) and isinstance(pe, torch.Tensor):
-        q, k, v, pe = _autocast(q, k, v, pe)
-    _check_inputs(q, k, v, pe, idx, mode, pe_in_value)
-    dev = q.device.type
-    if not all(_KERNELS[dev]):
-        raise NotImplementedError(
-            f"gaussian_vector_attention: grt._C was built without the {dev.upper()} kernel "
-            "of this op; rebuild the extension, or use grt.ops.use_reference()"
-        )
-    if values_checkable(idx, check_idx):
-        _check_idx_range(idx, k.shape[0])
-    args = (q.contiguous(), k.contiguous(), v.contiguous(), pe.contiguous(), idx.contiguous(), mode, pe_in_value)
-    if not torch.compiler.is_compiling() and torch.is_grad_enabled() and (
-        q.requires_grad or k.requires_grad or v.requires_grad or pe.requires_grad
+    q, k, v, pe = _autocast(q, k, v, pe)
+    if (
+        check_idx is not False
+        and isinstance(idx, torch.Tensor)
+        and not idx.is_cpu
+        and values_checkable(idx, check_idx)
     ):
-        # eager autograd: a plain autograd.Function over the same two ops has
-        # less Python overhead per call than the custom-op autograd wrapper
-        # (which torch.compile uses, through register_autograd above).
-        return _EagerFunction.apply(*args)
-    return _FWD(*args)[0]
-
-
-_FWD = torch.ops.grt.gaussian_vector_attention.default
-_BWD = torch.ops.grt.gaussian_vector_attention_backward.default
-
-
-class _EagerFunction(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, q, k, v, pe, idx, mode, pe_in_value):
-        out, lse = _FWD(q, k, v, pe, idx, mode, pe_in_value)
-        ctx.mode = mode
-        ctx.pe_in_value = pe_in_value
-        ctx.save_for_backward(q, k, v, pe, idx, out if mode == "softmax" else lse, lse)
-        return out
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_out):
-        q, k, v, pe, idx, out, lse = ctx.saved_tensors
-        gq, gk, gv, gpe = _BWD(
-            grad_out.contiguous(), q, k, v, pe, idx, out, lse, ctx.mode, ctx.pe_in_value,
-            torch.are_deterministic_algorithms_enabled(),
-        )
-        return gq, gk, gv, gpe, None, None, None
+        _CHECK_IDX(idx, k)
+    return _FWD(q, k, v, pe, idx, mode, pe_in_value)[0]

@@ -1,0 +1,160 @@
+// The math of the fused Gaussian / softmax vector attention, written once for
+// the CPU (csrc/cpu/attention.cpp) and CUDA (csrc/cuda/attention.cu) kernels
+// (op semantics: docs/ops.md):
+//
+//   z[n,j,c] = q[n,c] - k[idx[n,j],c] + pe[n,j,c]
+//   gaussian: a = exp(-z^2/2);   softmax: a = softmax_j(z)  (valid j only)
+//   out[n,c] = sum_j a[n,j,c] * (v[idx[n,j],c] + (pe_in_value ? pe[n,j,c] : 0))
+//
+// Every function is GRT_HD (__host__ __device__ under nvcc) and templated on
+// the arithmetic type T: the input dtype on the CPU (float, double), the
+// accumulation type on CUDA (float, or double for float64 inputs).
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <type_traits>
+
+// __host__ __device__ under nvcc; the same tokens as checks.h's GRT_HD.
+#ifndef GRT_HD
+#if defined(__CUDACC__)
+#define GRT_HD __host__ __device__ __forceinline__
+#else
+#define GRT_HD inline
+#endif
+#endif
+
+namespace grt {
+
+// |z| beyond this gives a == 0 in float and double alike (exp(-z^2/2)
+// underflows from |z| ~ 39); clamping keeps z^2 and z * a finite for any
+// finite input.  Exactly representable in float, so T(kZClamp) is exact.
+constexpr float kZClamp = 1.0e4f;
+
+// Ternaries, not fminf/std::min: they vectorise on the CPU, and a NaN z stays
+// NaN (fminf/fmaxf would turn it into a finite clamp bound, a silently
+// wrong weight).
+template <typename T>
+GRT_HD T clampz(T z) {
+  z = z < T(-kZClamp) ? T(-kZClamp) : z;
+  return z > T(kZClamp) ? T(kZClamp) : z;
+}
+
+// idx entries outside [0, M) (the padding -1, or an unchecked bad value)
+// take no part: the kernels never read out of range.
+GRT_HD bool valid_index(int64_t m, int64_t M) { return m >= 0 && m < M; }
+
+// exp.  Device: expf / exp.  Host float: a branch-free Cephes-style exp (range
+// reduction by ln 2, degree-5 polynomial, 2^n assembled in the exponent bits;
+// ~2 ulp) that the compiler vectorises, unlike std::exp; exact 0 below -87.
+// Host double: std::exp (float64 is the accuracy path).
+GRT_HD float gexp(float x) {
+#if defined(__CUDA_ARCH__)
+  return expf(x);
+#else
+  float xc = x < -87.0f ? -87.0f : x;
+  xc = xc > 88.0f ? 88.0f : xc;
+  const float t = xc * 1.44269504088896341f + 12582912.0f;  // round(x / ln2) via 1.5 * 2^23
+  const float fn = t - 12582912.0f;
+  const float r = (xc - fn * 0.693359375f) + fn * 2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  const float y = p * r * r + r + 1.0f;
+  const int32_t bits = (static_cast<int32_t>(fn) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  const float res = y * scale;  // computed unconditionally, so the select below if-converts
+  return x < -87.0f ? 0.0f : res;
+#endif
+}
+
+GRT_HD double gexp(double x) {
+#if defined(__CUDA_ARCH__)
+  return ::exp(x);
+#else
+  return std::exp(x);
+#endif
+}
+
+GRT_HD float glog(float x) {
+#if defined(__CUDA_ARCH__)
+  return logf(x);
+#else
+  return std::log(x);
+#endif
+}
+
+GRT_HD double glog(double x) {
+#if defined(__CUDA_ARCH__)
+  return ::log(x);
+#else
+  return std::log(x);
+#endif
+}
+
+// z of one (n, j, c) pair.
+template <typename T>
+GRT_HD T pair_z(T qc, T kc, T pc) {
+  return qc - kc + pc;
+}
+
+// The value a pair's weight multiplies.
+template <typename T, bool PIV>
+GRT_HD T pair_value(T vc, T pc) {
+  return PIV ? vc + pc : vc;
+}
+
+// Gaussian weight exp(-z^2/2) of a (clamped) z.
+template <typename T>
+GRT_HD T gaussian_weight(T z) {
+  const T zc = clampz(z);
+  return gexp(T(-0.5) * zc * zc);
+}
+
+// Backward of one (n, j, c) pair: dz = dL/dz and ga = dL/d(value) = g * a.
+// gc = grad_out[n,c]; softmax needs oc = out[n,c] and lc = lse[n,c] (the
+// forward's log-sum-exp), the Gaussian mode neither.
+template <typename T, bool SOFTMAX, bool PIV>
+GRT_HD void pair_grad(T qc, T kc, T vc, T pc, T gc, T oc, T lc, T& dz, T& ga) {
+  const T val = pair_value<T, PIV>(vc, pc);
+  if (SOFTMAX) {
+    const T a = gexp(pair_z(qc, kc, pc) - lc);
+    ga = gc * a;
+    dz = ga * (val - oc);
+  } else {
+    const T z = clampz(pair_z(qc, kc, pc));
+    const T a = gexp(T(-0.5) * z * z);
+    ga = gc * a;
+    dz = -z * ga * val;
+  }
+}
+
+// Softmax finish of one (n, c): out = acc / s and lse = mx + log(s) over the
+// valid neighbours, both 0 where there was none (s == 0 exactly; s >= 1
+// otherwise, or NaN, which then propagates).
+template <typename T>
+GRT_HD void softmax_finish(T mx, T s, T& acc, T& lse) {
+  const bool any = s != T(0);
+  lse = any ? mx + glog(s) : T(0);
+  acc = any ? acc / s : T(0);
+}
+
+// Host: calls f(integral_constant<bool, a>, integral_constant<bool, b>), so
+// the two runtime flags (softmax, pe_in_value) become template arguments.
+template <typename F>
+void with_flags(bool a, bool b, F&& f) {
+  using Y = std::true_type;
+  using N = std::false_type;
+  if (a) {
+    if (b) f(Y{}, Y{}); else f(Y{}, N{});
+  } else {
+    if (b) f(N{}, Y{}); else f(N{}, N{});
+  }
+}
+
+}  // namespace grt

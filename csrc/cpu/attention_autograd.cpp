@@ -1,0 +1,142 @@
+// The one autograd path of gaussian_vector_attention, and its opt-in idx check
+// (device independent; lives in csrc/cpu/ only because every backend builds it).
+//
+// Autograd kernels (the Autograd dispatch key, so eager calls pay no Python
+// and torch.compile traces through them):
+// * grt::gaussian_vector_attention: checks that the inputs are tensors on one
+//   device (the dispatcher picks the kernel by device), runs the forward op,
+//   saves q, k, v, pe, idx and, in softmax mode, out and lse; its backward
+//   calls grt::gaussian_vector_attention_backward with deterministic =
+//   torch.are_deterministic_algorithms_enabled().
+// * grt::gaussian_vector_attention_backward: differentiable once only.  Its
+//   outputs get a node that raises NotImplementedError when something
+//   differentiates through them (a double backward / gradgradcheck), instead
+//   of silently treating the gradients as constants.
+//
+// grt::gaussian_vector_attention_check_idx(idx, k): -1 <= idx < k.size(0),
+// else IndexError (one host sync on CUDA); the Python wrapper calls it for
+// CUDA tensors when the user opts in (CPU kernels always check).
+
+#include <ATen/ATen.h>
+#include <torch/autograd.h>
+#include <torch/library.h>
+
+#include "attention_checks.h"
+
+#include <string>
+#include <tuple>
+
+namespace grt {
+namespace {
+
+using torch::autograd::AutogradContext;
+using torch::autograd::variable_list;
+
+const auto& forward_op() {
+  static const auto op = c10::Dispatcher::singleton()
+                             .findSchemaOrThrow("grt::gaussian_vector_attention", "")
+                             .typed<std::tuple<at::Tensor, at::Tensor>(
+                                 const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                 const at::Tensor&, c10::string_view, bool)>();
+  return op;
+}
+
+const auto& backward_op() {
+  static const auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("grt::gaussian_vector_attention_backward", "")
+          .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>(
+              const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+              const at::Tensor&, const at::Tensor&, const at::Tensor&, c10::string_view, bool, bool)>();
+  return op;
+}
+
+class Attention : public torch::autograd::Function<Attention> {
+ public:
+  static variable_list forward(AutogradContext* ctx, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                               const at::Tensor& pe, const at::Tensor& idx, c10::string_view mode,
+                               bool pe_in_value) {
+    at::AutoDispatchBelowADInplaceOrView below;
+    auto [out, lse] = forward_op().call(q, k, v, pe, idx, mode, pe_in_value);
+    const bool softmax = mode == "softmax";
+    ctx->saved_data["mode"] = std::string(mode);
+    ctx->saved_data["pe_in_value"] = pe_in_value;
+    // the Gaussian backward reads neither out nor lse: pass the empty lse for both
+    ctx->save_for_backward({q, k, v, pe, idx, softmax ? out : lse, lse});
+    ctx->mark_non_differentiable({lse});
+    return {out, lse};
+  }
+
+  static variable_list backward(AutogradContext* ctx, variable_list grads) {
+    const variable_list s = ctx->get_saved_variables();
+    auto [gq, gk, gv, gpe] = backward_op().call(grads[0], s[0], s[1], s[2], s[3], s[4], s[5], s[6],
+                                                ctx->saved_data["mode"].toStringRef(),
+                                                ctx->saved_data["pe_in_value"].toBool(),
+                                                at::globalContext().deterministicAlgorithms());
+    return {gq, gk, gv, gpe, at::Tensor(), at::Tensor(), at::Tensor()};
+  }
+};
+
+class AttentionBackward : public torch::autograd::Function<AttentionBackward> {
+ public:
+  static variable_list forward(AutogradContext*, const at::Tensor& grad_out, const at::Tensor& q,
+                               const at::Tensor& k, const at::Tensor& v, const at::Tensor& pe, const at::Tensor& idx,
+                               const at::Tensor& out, const at::Tensor& lse, c10::string_view mode, bool pe_in_value,
+                               bool deterministic) {
+    at::AutoDispatchBelowADInplaceOrView below;
+    auto [gq, gk, gv, gpe] =
+        backward_op().call(grad_out, q, k, v, pe, idx, out, lse, mode, pe_in_value, deterministic);
+    return {gq, gk, gv, gpe};
+  }
+
+  static variable_list backward(AutogradContext*, variable_list) {
+    TORCH_CHECK_NOT_IMPLEMENTED(false,
+                                "gaussian_vector_attention does not support double backward (second-order "
+                                "gradients): its fused backward is differentiable once only. Differentiate "
+                                "twice through the pure-PyTorch twin instead (with grt.ops.use_reference(): ...).");
+    return {};
+  }
+};
+
+std::tuple<at::Tensor, at::Tensor> attention_autograd(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                                      const at::Tensor& pe, const at::Tensor& idx,
+                                                      c10::string_view mode, bool pe_in_value) {
+  check_attention_devices(q, k, v, pe, idx);
+  const variable_list r = Attention::apply(q, k, v, pe, idx, mode, pe_in_value);
+  return {r[0], r[1]};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> attention_backward_autograd(
+    const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& pe,
+    const at::Tensor& idx, const at::Tensor& out, const at::Tensor& lse, c10::string_view mode, bool pe_in_value,
+    bool deterministic) {
+  check_attention_devices(q, k, v, pe, idx);
+  check_attention_backward_devices(grad_out, q, out, lse);
+  const variable_list r =
+      AttentionBackward::apply(grad_out, q, k, v, pe, idx, out, lse, mode, pe_in_value, deterministic);
+  return {r[0], r[1], r[2], r[3]};
+}
+
+void check_idx(const at::Tensor& idx, const at::Tensor& k) {
+  check_defined_same_device({{"idx", &idx}, {"k", &k}});
+  TORCH_CHECK_TYPE(idx.scalar_type() == at::kLong, GRT_ATTN "idx must be int64, got ", idx.scalar_type());
+  TORCH_CHECK_VALUE(k.dim() == 2, GRT_ATTN "k must be (M, C), got shape ", k.sizes());
+  check_attention_idx(idx, k.size(0));
+}
+
+}  // namespace
+}  // namespace grt
+
+TORCH_LIBRARY_FRAGMENT(grt, m) {
+  // -1 <= idx < M = k.size(0), else IndexError (a host sync for device tensors).
+  m.def("gaussian_vector_attention_check_idx(Tensor idx, Tensor k) -> ()");
+}
+
+TORCH_LIBRARY_IMPL(grt, CompositeExplicitAutograd, m) {
+  m.impl("gaussian_vector_attention_check_idx", &grt::check_idx);
+}
+
+TORCH_LIBRARY_IMPL(grt, Autograd, m) {
+  m.impl("gaussian_vector_attention", &grt::attention_autograd);
+  m.impl("gaussian_vector_attention_backward", &grt::attention_backward_autograd);
+}
