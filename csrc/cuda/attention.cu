@@ -66,14 +66,17 @@ __device__ __forceinline__ void store(T* __restrict__ p, const A (&f)[V]) {
 template <int V, typename A>
 __device__ __forceinline__ void atomic_add_vec(A* p, const A (&x)[V]) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
-  if constexpr (std::is_same_v<A, float> && V % 4 == 0) {
+  constexpr bool kFloat4 = std::is_same_v<A, float> && V % 4 == 0;
+#else
+  constexpr bool kFloat4 = false;
+#endif
+  if constexpr (kFloat4) {
 #pragma unroll
     for (int i = 0; i < V; i += 4) atomicAdd(reinterpret_cast<float4*>(p + i), make_float4(x[i], x[i + 1], x[i + 2], x[i + 3]));
-    return;
-  }
-#endif
+  } else {
 #pragma unroll
-  for (int i = 0; i < V; ++i) atomicAdd(p + i, x[i]);
+    for (int i = 0; i < V; ++i) atomicAdd(p + i, x[i]);
+  }
 }
 
 // ----------------------------------------------------------------- forward
