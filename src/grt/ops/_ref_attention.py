@@ -1,7 +1,7 @@
 """Pure-PyTorch twin of :func:`grt.ops.gaussian_vector_attention`.
 
 Slow and memory hungry on purpose: it gathers ``k[idx]``, ``v[idx]`` into
-``(N, K, C)`` tensors and writes the formula of DESIGN.md §2 out literally, so
+``(N, K, C)`` tensors and writes the formula of docs/ops.md out literally, so
 it is easy to check by eye.  Differentiable through ordinary autograd.
 """
 
