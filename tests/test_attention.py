@@ -314,6 +314,19 @@ def test_bad_inputs_raise_clear_errors():
         torch.ops.grt.gaussian_vector_attention(q, k, v, pe[:, :3], idx, "gaussian", True)
 
 
+def test_check_idx_op():
+    # the opt-in check the wrapper runs for CUDA tensors, callable on any device
+    q, k, v, pe, idx = make_inputs(6, 5, 4, 3)
+    check = torch.ops.grt.gaussian_vector_attention_check_idx
+    check(idx, k)  # valid: no error
+    bad = idx.clone()
+    bad[1, 1] = 7
+    with pytest.raises(IndexError, match=r"idx must be -1 or in \[0, M=5\), got values in \[.*, 7\]"):
+        check(bad, k)
+    with pytest.raises(TypeError, match="idx must be int64"):
+        check(idx.int(), k)
+
+
 def test_bad_backward_inputs_raise_clear_errors():
     q, k, v, pe, idx = make_inputs(6, 5, 4, 3)
     out, lse = torch.ops.grt.gaussian_vector_attention(q, k, v, pe, idx, "softmax", True)
