@@ -24,9 +24,9 @@ from grt.nn import (
     GaussianRadarTransformer,
     GaussianTransformerBlock,
     GaussianTransformerLayer,
-    cloud_ids,
     segment_softmax,
 )
+from grt.packed import batch_from_offsets as cloud_ids
 
 from conftest import DEVICES, requires_cuda
 
@@ -54,12 +54,6 @@ def seeded(module_fn, seed=0):
 
 
 # ----------------------------------------------------------------------------- segment ops
-
-
-@pytest.mark.parametrize("offset_dtype", [torch.int32, torch.int64])
-def test_cloud_ids(offset_dtype):
-    offset = torch.tensor([3, 3, 5, 9], dtype=offset_dtype)
-    assert cloud_ids(offset, 9).tolist() == [0, 0, 0, 2, 2, 3, 3, 3, 3]
 
 
 @pytest.mark.parametrize("three_d", [False, True])

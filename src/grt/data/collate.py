@@ -1,4 +1,8 @@
-"""Batching of clouds into the packed layout of :mod:`grt.nn`, and feature scaling."""
+"""Batching of clouds into the packed layout of :mod:`grt.packed`, and feature scaling.
+
+``offset2batch`` / ``batch2offset`` (Pointcept's names) are
+:func:`grt.packed.batch_from_offsets` / :func:`grt.packed.offsets_from_batch`.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,8 @@ from typing import Sequence
 
 import numpy as np
 import torch
+
+from ..packed import batch_from_offsets as offset2batch, offsets_from_batch as batch2offset
 
 __all__ = ["collate", "FeatureNormalizer", "offset2batch", "batch2offset"]
 
@@ -24,7 +30,7 @@ def _as_tensor(x, dtype, key, i):
 
 
 def collate(items: Sequence[dict]) -> dict:
-    """Pack a list of cloud items into one batch.
+    """Pack a list of cloud items into one batch (the layout of :mod:`grt.packed`).
 
     Returns ``points`` (N, 2) float32, ``features`` (N, F) float32, ``labels``
     (N,) int64 (only if every item has labels), ``offset`` (B,) int64 with
@@ -59,20 +65,6 @@ def collate(items: Sequence[dict]) -> dict:
     for k in keys:
         out[k] = [it.get(k) for it in items]
     return out
-
-
-def offset2batch(offset: torch.Tensor) -> torch.Tensor:
-    """``offset`` (B,) -> ``batch`` (N,) int64: the cloud index of each row."""
-    offset = torch.as_tensor(offset)
-    counts = torch.diff(offset, prepend=offset.new_zeros(1))
-    return torch.repeat_interleave(torch.arange(len(offset), device=offset.device), counts)
-
-
-def batch2offset(batch: torch.Tensor, num_clouds: int | None = None) -> torch.Tensor:
-    """``batch`` (N,) sorted cloud indices -> ``offset`` (B,) int64."""
-    batch = torch.as_tensor(batch)
-    b = int(batch.max()) + 1 if num_clouds is None and len(batch) else (num_clouds or 0)
-    return torch.cumsum(torch.bincount(batch, minlength=b), 0)
 
 
 class FeatureNormalizer:

@@ -1,9 +1,10 @@
-"""The Gaussian Radar Transformer and its building blocks (DESIGN.md §3).
+"""The Gaussian Radar Transformer and its building blocks (``docs/model.md``).
 
 Every module works on packed clouds ``(points (N, D), features (N, C), offset (B,))``
-(``offset``: cumulative end row of each cloud, no leading zero), for any
-``D >= 2`` (``point_dim``), so the blocks drop into Point-Transformer-style
-3-D models as well:
+(``offset``: cumulative end row of each cloud, no leading zero; a tensor, list or
+numpy array; :mod:`grt.packed` converts PyG ``batch`` vectors and padded
+``(B, P, D)`` tensors), for any ``D >= 2`` (``point_dim``), so the blocks drop
+into Point-Transformer-style 3-D models as well:
 
 * :class:`GaussianTransformerLayer` (GTL) and :class:`GaussianTransformerBlock` (GTB);
 * :class:`AttentiveDownsampling` (ADS, or kNN max pooling) and
@@ -11,7 +12,7 @@ Every module works on packed clouds ``(points (N, D), features (N, C), offset (B
 * :class:`GaussianRadarTransformer`, with :data:`TABLE_II` the switches of the
   paper's component ablation (``GaussianRadarTransformer(**TABLE_II["A"])``).
 
-Choices where the paper leaves room (DESIGN.md §3 is followed otherwise):
+Choices where the paper leaves room (``docs/model.md`` is followed otherwise):
 
 * A fully connected layer directly before a LayerNorm has no bias (the norm's
   shift replaces it).  In ADS/AUS this makes the output invariant to a
@@ -33,12 +34,23 @@ Choices where the paper leaves room (DESIGN.md §3 is followed otherwise):
   passing them as ``num_samples`` makes the forward sync-free (CUDA graphs,
   ``torch.compile(fullgraph=True)``).  No other module syncs: the
   cloud-wide softmax uses scatter/index-add kernels over per-row cloud ids.
+* Validation: each module checks its own arguments (widths, ``point_dim``,
+  ``num_neighbors <= grt.ops.knn.MAX_K``) and the packed input once per call
+  (:func:`grt.packed.check_packed`; offset values where host-readable, i.e.
+  on the CPU), with messages naming the user's argument; the ops check the
+  rest.  CUDA values (offsets, a caller's ``neighbors``) are trusted, as by
+  the ops (``docs/ops.md``, "Validation").
+* Determinism: on the CPU every forward and backward is bitwise repeatable.
+  On CUDA the cloud-wide sums use ``index_add`` atomics by default (last-bit
+  differences run to run); under ``torch.use_deterministic_algorithms(True)``
+  (with ``CUBLAS_WORKSPACE_CONFIG=:4096:8``, as PyTorch requires) forward and
+  backward are bitwise repeatable.
 """
 
 from .attention import GaussianTransformerBlock, GaussianTransformerLayer
 from .model import TABLE_II, GaussianRadarTransformer
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
-from .segment import cloud_ids, segment_softmax, segment_sum
+from .segment import segment_softmax, segment_sum
 
 __all__ = [
     "GaussianTransformerLayer",
@@ -47,7 +59,6 @@ __all__ = [
     "AttentiveUpsampling",
     "GaussianRadarTransformer",
     "TABLE_II",
-    "cloud_ids",
     "segment_softmax",
     "segment_sum",
 ]

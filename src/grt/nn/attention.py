@@ -1,59 +1,37 @@
 """Gaussian transformer layer (GTL) and block (GTB), paper Sec. III-B/C.
 
 Both work on packed clouds: ``points (N, D)`` float, ``features (N, C)``,
-``offset (B,)`` int32/int64 cumulative end rows (DESIGN.md §1).
+``offset (B,)`` int32/int64 cumulative end rows, or a list / numpy array of
+them (``docs/ops.md``, "Packed clouds"; :mod:`grt.packed`).
 """
 
 from __future__ import annotations
+
+import operator
 
 import torch
 from torch import nn
 import torch.nn.functional as F
 
-from .. import ops
+from .. import ops, packed
+from ..ops.knn import MAX_K
+from ..packed import check_packed, relative_positions
 
-__all__ = ["GaussianTransformerLayer", "GaussianTransformerBlock", "check_packed"]
+__all__ = ["GaussianTransformerLayer", "GaussianTransformerBlock"]
 
 _MODES = ("gaussian", "softmax")
 
 
-def check_packed(name: str, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor,
-                 point_dim: int | None = None, channels: int | None = None) -> None:
-    """Shape/dtype checks of a packed cloud at a module boundary (no device->host sync).
-
-    Value checks of ``offset`` (monotonic, ``offset[-1] == N``) are left to the
-    ``grt.ops`` functions, which check them once.
-    """
-    if points.dim() != 2 or points.shape[1] < 2:
-        raise ValueError(f"{name}: points must be (N, D) with D >= 2, got shape {tuple(points.shape)}")
-    if point_dim is not None and points.shape[1] != point_dim:
-        raise ValueError(f"{name}: points has D={points.shape[1]} coordinates but the module was built "
-                         f"with point_dim={point_dim}")
-    if not points.is_floating_point():
-        raise TypeError(f"{name}: points must be a float tensor, got {points.dtype}")
-    if features.dim() != 2 or features.shape[0] != points.shape[0]:
-        raise ValueError(f"{name}: features must be (N, C) with N={points.shape[0]} rows like points, "
-                         f"got shape {tuple(features.shape)}")
-    if channels is not None and features.shape[1] != channels:
-        raise ValueError(f"{name}: features has C={features.shape[1]} channels, expected {channels}")
-    if offset.dim() != 1 or offset.dtype not in (torch.int32, torch.int64):
-        raise ValueError(f"{name}: offset must be a 1-D int32/int64 tensor, got shape {tuple(offset.shape)} "
-                         f"and dtype {offset.dtype}")
-    if offset.device != points.device or features.device != points.device:
-        raise ValueError(f"{name}: points ({points.device}), features ({features.device}) and offset "
-                         f"({offset.device}) must be on one device")
-
-
-def gather_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``x[idx]`` for an ``(M, K)`` index with ``-1`` padding: ``(M, K, C)``, padded rows hold ``x[0]``
-    (callers mask them).  ``x`` must have at least one row when ``idx`` is non-empty."""
-    return x.index_select(0, idx.clamp_min(0).reshape(-1)).view(idx.shape + x.shape[1:])
-
-
-def relative_positions(query_points: torch.Tensor, ref_points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``r[i, j] = p_i - p_idx[i,j]`` ``(M, K, D)``; 0 where ``idx[i, j] == -1``."""
-    rel = query_points.unsqueeze(1) - gather_rows(ref_points, idx)
-    return rel.masked_fill((idx < 0).unsqueeze(-1), 0.0)
+def check_neighbor_count(name: str, num_neighbors) -> int:
+    """``num_neighbors`` as an int in ``[1, MAX_K]`` (the largest k of ``grt.ops.knn``), else ValueError."""
+    try:
+        k = operator.index(num_neighbors)
+    except TypeError:
+        raise TypeError(f"{name}: num_neighbors must be an int, got {type(num_neighbors).__name__}") from None
+    if not 1 <= k <= MAX_K:
+        raise ValueError(f"{name}: num_neighbors must be in [1, {MAX_K}] (the largest k grt.ops.knn supports), "
+                         f"got {k}")
+    return k
 
 
 class GaussianTransformerLayer(nn.Module):
@@ -73,20 +51,25 @@ class GaussianTransformerLayer(nn.Module):
         mode: ``"gaussian"`` or ``"softmax"``.
         point_dim: ``D``, coordinates per point (2 for radar, 3 for 3-D clouds).
 
-    ``forward(points (N, D), features (N, C), offset (B,), neighbors=None) -> (N, C)``;
-    ``neighbors`` is an optional precomputed ``(N, k')`` kNN index of the
-    same cloud (see :meth:`neighbors`) so blocks on one point set share it;
-    its range is checked (one host sync) unless ``check_neighbors=False``
-    (for indices straight from ``grt.ops.knn``).
+    ``forward(points (N, D), features (N, C), offset (B,), neighbors=None, *, check_neighbors=True)
+    -> (N, C)``; ``neighbors`` is an optional precomputed ``(N, k')`` int64 kNN
+    index of the same clouds (see :meth:`neighbors`) so blocks on one point
+    set share it.  On the CPU it is checked (``-1`` or a row of the query's
+    own cloud) unless ``check_neighbors=False`` (for indices straight from
+    ``grt.ops.knn``); on CUDA it is trusted, like every device index
+    (``docs/ops.md``, "Validation"): the kernel skips an out-of-range row, a
+    row of another cloud is used as given.
     """
 
     def __init__(self, dim: int, num_neighbors: int = 16, mode: str = "gaussian", *, point_dim: int = 2):
         super().__init__()
+        name = type(self).__name__
         if mode not in _MODES:
-            raise ValueError(f"GaussianTransformerLayer: mode must be one of {_MODES}, got {mode!r}")
-        if dim <= 0 or num_neighbors <= 0 or point_dim < 2:
-            raise ValueError(f"GaussianTransformerLayer: need dim > 0, num_neighbors > 0, point_dim >= 2, "
-                             f"got dim={dim}, num_neighbors={num_neighbors}, point_dim={point_dim}")
+            raise ValueError(f"{name}: mode must be one of {_MODES}, got {mode!r}")
+        num_neighbors = check_neighbor_count(name, num_neighbors)
+        dim, point_dim = operator.index(dim), operator.index(point_dim)
+        if dim <= 0 or point_dim < 2:
+            raise ValueError(f"{name}: need dim > 0 and point_dim >= 2, got dim={dim}, point_dim={point_dim}")
         self.dim, self.num_neighbors, self.mode, self.point_dim = dim, num_neighbors, mode, point_dim
         self.to_qkv = nn.Linear(dim, 3 * dim)
         self.pos_enc = nn.Sequential(nn.Linear(point_dim, dim), nn.GELU(), nn.Linear(dim, dim))
@@ -99,25 +82,32 @@ class GaussianTransformerLayer(nn.Module):
         idx, _ = ops.knn(points, offset, points, offset, self.num_neighbors)
         return idx
 
+    def _qkv(self, features: torch.Tensor):
+        """``W_qkv x`` as three contiguous ``(N, C)`` tensors from one batched GEMM (the same parameters
+        as ``to_qkv``; chunks of one ``(N, 3C)`` output would each be copied before the attention op)."""
+        w = self.to_qkv.weight.view(3, self.dim, self.dim).transpose(1, 2)
+        x = features.unsqueeze(0).expand(3, -1, -1)
+        return torch.baddbmm(self.to_qkv.bias.view(3, 1, self.dim), x, w).unbind(0)
+
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor,
                 neighbors: torch.Tensor | None = None, *, check_neighbors: bool = True) -> torch.Tensor:
-        check_packed("GaussianTransformerLayer", points, features, offset, self.point_dim, self.dim)
-        # local areas: kNN within each cloud (N_l = k)
+        name = type(self).__name__
+        offset = check_packed(name, points, features, offset, self.point_dim, self.dim)
+        # local areas: kNN within each cloud (N_l = k), or the caller's index of the same clouds
         if neighbors is None:
-            idx, check = self.neighbors(points, offset), False
+            idx = self.neighbors(points, offset)
         else:
-            if neighbors.dim() != 2 or neighbors.shape[0] != points.shape[0] or neighbors.dtype != torch.int64:
-                raise ValueError(f"GaussianTransformerLayer: neighbors must be (N={points.shape[0]}, k) int64, "
-                                 f"got shape {tuple(neighbors.shape)} and dtype {neighbors.dtype}")
-            idx, check = neighbors, check_neighbors
+            packed.check_neighbors(name, neighbors, offset, points.shape[0], check_values=check_neighbors)
+            idx = neighbors
         # queries, keys, values from one fully connected layer W_qkv
-        q, k, v = self.to_qkv(features).chunk(3, dim=-1)
-        # relative positional encoding of r_ij = p_i - p_j (padding: r = 0, unused)
+        q, k, v = self._qkv(features)
+        # relative positional encoding of r_ij = p_i - p_j (at padding neighbours finite and unused:
+        # the attention skips idx = -1 entries and gives their pe a zero gradient)
         pe = self.pos_enc(relative_positions(points, points, idx).to(q.dtype))
-        # Gaussian (or softmax) vector attention, aggregated over the neighbours
-        return ops.gaussian_vector_attention(
-            q, k, v, pe, idx, mode=self.mode, check_idx=check
-        )
+        # Gaussian (or softmax) vector attention, aggregated over the neighbours; indices from knn or
+        # checked above are not checked again, a caller's CUDA index follows the ops' policy
+        checked = neighbors is None or not check_neighbors or packed.host_readable(neighbors)
+        return ops.gaussian_vector_attention(q, k, v, pe, idx, mode=self.mode, check_idx=False if checked else None)
 
 
 class GaussianTransformerBlock(nn.Module):

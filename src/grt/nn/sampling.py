@@ -3,20 +3,23 @@ their ablation substitutes (Point Transformer's kNN max pooling and
 inverse-distance interpolation).
 
 All modules work on packed clouds: ``points (N, D)`` float, ``features (N, C)``,
-``offset (B,)`` int32/int64 cumulative end rows (DESIGN.md §1).  Padding
+``offset (B,)`` int32/int64 cumulative end rows, or a list / numpy array of
+them (``docs/ops.md``, "Packed clouds"; :mod:`grt.packed`).  Padding
 neighbours (knn's ``-1``, when a cloud has fewer points than ``k``) take no
 part in any sum, softmax or maximum.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 import torch.nn.functional as F
 
 from .. import ops
-from .attention import check_packed, gather_rows, relative_positions
-from .segment import cloud_ids, segment_softmax
+from ..packed import batch_from_offsets, check_packed, gather_rows, host_readable
+from .attention import check_neighbor_count
+from .segment import segment_softmax
 
 __all__ = ["AttentiveDownsampling", "AttentiveUpsampling"]
 
@@ -71,9 +74,9 @@ class AttentiveDownsampling(nn.Module):
             raise ValueError(f"AttentiveDownsampling: mode must be 'attentive' or 'maxpool', got {mode!r}")
         if not 0.0 < ratio <= 1.0:
             raise ValueError(f"AttentiveDownsampling: ratio must be in (0, 1], got {ratio}")
-        if num_neighbors <= 0 or point_dim < 2:
-            raise ValueError(f"AttentiveDownsampling: need num_neighbors > 0 and point_dim >= 2, got "
-                             f"num_neighbors={num_neighbors}, point_dim={point_dim}")
+        num_neighbors = check_neighbor_count("AttentiveDownsampling", num_neighbors)
+        if point_dim < 2:
+            raise ValueError(f"AttentiveDownsampling: need point_dim >= 2, got {point_dim}")
         self.in_dim, self.out_dim, self.num_neighbors = in_dim, out_dim, num_neighbors
         self.ratio, self.mode, self.point_dim = ratio, mode, point_dim
         if mode == "attentive":
@@ -88,7 +91,7 @@ class AttentiveDownsampling(nn.Module):
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
                 new_offset: torch.Tensor | None = None, num_samples: int | None = None):
-        check_packed("AttentiveDownsampling", points, features, offset, self.point_dim, self.in_dim)
+        offset = check_packed("AttentiveDownsampling", points, features, offset, self.point_dim, self.in_dim)
         # farthest point sampling picks the centres of each cloud
         if new_offset is None:
             new_offset = ops.sample_offsets(offset, self.ratio)
@@ -101,16 +104,17 @@ class AttentiveDownsampling(nn.Module):
         if self.mode == "attentive":
             # attention weights from [x_j, p_j], one FC layer, normalised over the whole cloud
             scores = self.score(torch.cat([features, points.to(features.dtype)], dim=-1))
-            weights = segment_softmax(scores, cloud_ids(offset, points.shape[0]), offset.shape[0], mean_one=True)
+            weights = segment_softmax(scores, batch_from_offsets(offset, points.shape[0]), offset.shape[0],
+                                      mean_one=True)
             weighted = (weights * features).to(features.dtype)
-            # y_i = sum over the centre's kNN of a_j * x_j
-            y = gather_rows(weighted, idx).masked_fill(~valid, 0.0).sum(dim=1)
+            # y_i = sum over the centre's kNN of a_j * x_j (padding neighbours: 0)
+            y = torch.where(valid, gather_rows(weighted, idx), 0.0).sum(dim=1)
             out = self.proj(y)
         else:
-            # grouped [p_j - p_i, x_j] -> FC - Norm - GELU, max over the kNN
-            rel = -relative_positions(centres, points, idx)
+            # grouped [p_j - p_i, x_j] -> FC - Norm - GELU, max over the kNN (padding neighbours: -inf)
+            rel = gather_rows(points, idx) - centres.unsqueeze(1)
             grouped = torch.cat([rel.to(features.dtype), gather_rows(features, idx)], dim=-1)
-            out = self.proj(grouped).masked_fill(~valid, float("-inf")).amax(dim=1)
+            out = torch.where(valid, self.proj(grouped), float("-inf")).amax(dim=1)
         return centres, out, new_offset
 
 
@@ -142,7 +146,9 @@ class AttentiveUpsampling(nn.Module):
     ``forward(coarse_points (M, D), coarse_features (M, coarse_dim), coarse_offset (B,),
     fine_points (N, D), fine_features (N, skip_dim), fine_offset (B,)) -> (N, out_dim)``.
     Both sets hold the same ``B`` clouds; a non-empty fine cloud needs a
-    non-empty coarse cloud.
+    non-empty coarse cloud (:class:`ValueError` where the offsets are
+    host-readable, i.e. on the CPU; on CUDA, trusted: such a fine cloud gets no
+    coarse information, ``s_i + GELU(LN(FC(0)))`` or ``s_i``).
     """
 
     def __init__(self, coarse_dim: int, skip_dim: int, out_dim: int, num_neighbors: int = 9,
@@ -150,9 +156,9 @@ class AttentiveUpsampling(nn.Module):
         super().__init__()
         if mode not in ("attentive", "interpolate"):
             raise ValueError(f"AttentiveUpsampling: mode must be 'attentive' or 'interpolate', got {mode!r}")
-        if num_neighbors <= 0 or point_dim < 2:
-            raise ValueError(f"AttentiveUpsampling: need num_neighbors > 0 and point_dim >= 2, got "
-                             f"num_neighbors={num_neighbors}, point_dim={point_dim}")
+        num_neighbors = check_neighbor_count("AttentiveUpsampling", num_neighbors)
+        if point_dim < 2:
+            raise ValueError(f"AttentiveUpsampling: need point_dim >= 2, got {point_dim}")
         self.coarse_dim, self.skip_dim, self.out_dim = coarse_dim, skip_dim, out_dim
         self.mode, self.point_dim = mode, point_dim
         self.num_neighbors = num_neighbors if mode == "attentive" else 3
@@ -170,32 +176,49 @@ class AttentiveUpsampling(nn.Module):
 
     def forward(self, coarse_points: torch.Tensor, coarse_features: torch.Tensor, coarse_offset: torch.Tensor,
                 fine_points: torch.Tensor, fine_features: torch.Tensor, fine_offset: torch.Tensor) -> torch.Tensor:
-        check_packed("AttentiveUpsampling (coarse)", coarse_points, coarse_features, coarse_offset,
-                     self.point_dim, self.coarse_dim)
-        check_packed("AttentiveUpsampling (fine)", fine_points, fine_features, fine_offset,
-                     self.point_dim, self.skip_dim)
-        if coarse_offset.shape != fine_offset.shape:
-            raise ValueError(f"AttentiveUpsampling: coarse_offset {tuple(coarse_offset.shape)} and fine_offset "
-                             f"{tuple(fine_offset.shape)} must describe the same number of clouds")
+        name = type(self).__name__
+        if np.shape(coarse_offset)[:1] != np.shape(fine_offset)[:1]:
+            raise ValueError(f"{name}: coarse_offset {tuple(np.shape(coarse_offset))} and fine_offset "
+                             f"{tuple(np.shape(fine_offset))} must describe the same number of clouds")
+        coarse_offset = check_packed(name, coarse_points, coarse_features, coarse_offset, self.point_dim,
+                                     self.coarse_dim, offset_name="coarse_offset")
+        fine_offset = check_packed(name, fine_points, fine_features, fine_offset, self.point_dim,
+                                   self.skip_dim, offset_name="fine_offset")
+        _check_coarse_covers_fine(name, coarse_offset, fine_offset)
         # separate FC - Norm - GELU for the skip connection and the coarse features
         skip = self.skip_proj(fine_features)
         f = self.coarse_proj(coarse_features)
         # the k nearest coarse points of every fine point, same cloud
         idx, dist2 = ops.knn(fine_points, fine_offset, coarse_points, coarse_offset, self.num_neighbors)
-        valid = idx >= 0
-        f_j = gather_rows(f, idx)  # (N, k, out_dim)
 
         if self.mode == "attentive":
-            # attention weights from [f_j, p_i - p_j], normalised over all pairs of the cloud
-            rel = relative_positions(fine_points, coarse_points, idx).to(f.dtype)
-            scores = gather_rows(self.score_feat(f), idx) + self.score_pos(rel)
-            weights = segment_softmax(scores, cloud_ids(fine_offset, fine_points.shape[0]),
-                                      fine_offset.shape[0], mask=valid, mean_one=True)
+            # one gather of [f_j, W_f f_j, p_j] for all pairs (in the wider of the feature and point
+            # dtypes; padding neighbours are masked below)
+            d = f.shape[1]
+            pairs = gather_rows(torch.cat([f, self.score_feat(f), coarse_points], dim=-1), idx)
+            f_j, score_j, p_j = pairs[..., :d], pairs[..., d:2 * d], pairs[..., 2 * d:]
+            # attention weights from W [f_j, p_i - p_j], normalised over all pairs of the cloud
+            scores = score_j + self.score_pos((fine_points.unsqueeze(1) - p_j).to(f.dtype))
+            weights = segment_softmax(scores, batch_from_offsets(fine_offset, fine_points.shape[0]),
+                                      fine_offset.shape[0], mask=idx >= 0, mean_one=True)
             # y_i = sum_j a_ij * f_j, then FC - Norm - GELU, added to the skip features
             y = (weights * f_j).sum(dim=1).to(f.dtype)
             return skip + self.out_proj(y)
 
         # inverse-distance weighted average of the 3 nearest coarse features
-        inv = torch.where(valid, 1.0 / (dist2.clamp_min(0).sqrt() + 1e-8), torch.zeros_like(dist2))
+        # (padding neighbours: dist2 = +inf, so their weight 1 / (inf + 1e-8) is 0)
+        inv = (dist2.sqrt() + 1e-8).reciprocal()
         w = inv / inv.sum(dim=1, keepdim=True).clamp_min(torch.finfo(inv.dtype).tiny)
-        return skip + (w.unsqueeze(-1).to(f.dtype) * f_j).sum(dim=1)
+        return skip + (w.unsqueeze(-1).to(f.dtype) * gather_rows(f, idx)).sum(dim=1)
+
+
+def _check_coarse_covers_fine(name: str, coarse_offset: torch.Tensor, fine_offset: torch.Tensor) -> None:
+    """Where the offsets are host-readable: no non-empty fine cloud lies over an empty coarse cloud."""
+    if not (host_readable(coarse_offset) and host_readable(fine_offset)):
+        return
+    coarse, fine = coarse_offset.tolist(), fine_offset.tolist()
+    for b in range(len(fine)):
+        n_fine = fine[b] - (fine[b - 1] if b else 0)
+        if n_fine and coarse[b] == (coarse[b - 1] if b else 0):
+            raise ValueError(f"{name}: cloud {b} has {n_fine} fine points but no coarse point (see "
+                             f"coarse_offset): every non-empty fine cloud needs a coarse point to take features from")

@@ -1,34 +1,24 @@
 """Reductions over the clouds of a packed batch, without Python loops over clouds.
 
-A packed batch holds ``B`` clouds in ``N`` rows; ``offset`` ``(B,)`` is the
-cumulative END row of each cloud (no leading zero, ``offset[-1] == N``, empty
-clouds allowed).  Every function here works on the per-row cloud id
-``cloud_ids(offset, N)`` with scatter / index-add kernels, so it costs a fixed
-number of kernel launches whatever ``B`` is and never reads a device tensor
-back to the host.
+A packed batch holds ``B`` clouds in ``N`` rows (:mod:`grt.packed`).  Every
+function here works on the per-row cloud id
+``grt.packed.batch_from_offsets(offset, N)`` with scatter / index-add kernels,
+so it costs a fixed number of kernel launches whatever ``B`` is and never reads
+a device tensor back to the host.
+
+Determinism: the per-cloud maximum (``scatter_reduce`` ``"amax"``) is exact
+in any order.  The sums use ``index_add``: on CUDA it accumulates with
+atomics by default, so sums (and the network's forward) may differ in the last
+bits run to run; under ``torch.use_deterministic_algorithms(True)`` PyTorch
+runs a sorted, atomic-free ``index_add`` and the results are bitwise
+repeatable.  On the CPU they always are.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["cloud_ids", "segment_softmax", "segment_sum"]
-
-
-def cloud_ids(offset: torch.Tensor, num_rows: int) -> torch.Tensor:
-    """Cloud index of every row of a packed batch.
-
-    Args:
-        offset: ``(B,)`` int32/int64 cumulative end rows (``offset[-1] == num_rows``).
-        num_rows: ``N``, the number of rows.
-
-    Returns:
-        ``(N,)`` int64: ``ids[r] = b`` where ``offset[b-1] <= r < offset[b]``
-        (``offset[-1]`` read as 0).  Empty clouds own no row.
-    """
-    rows = torch.arange(num_rows, device=offset.device, dtype=offset.dtype)
-    # Number of cloud ends <= r, i.e. the first cloud whose end lies beyond r.
-    return torch.searchsorted(offset, rows, right=True)
+__all__ = ["segment_softmax", "segment_sum"]
 
 
 def segment_sum(src: torch.Tensor, ids: torch.Tensor, num_segments: int) -> torch.Tensor:
@@ -51,7 +41,7 @@ def segment_softmax(
             row, e.g. one per neighbour pair); the softmax runs over every
             entry of rows ``r`` with ``ids[r] == b`` (all ``K`` of each row),
             separately for each channel ``c``.
-        ids: ``(N,)`` int64 segment of each row (see :func:`cloud_ids`).
+        ids: ``(N,)`` int64 segment of each row (see :func:`grt.packed.batch_from_offsets`).
         num_segments: ``B``.
         mask: optional ``(N, K)`` bool for 3-D ``scores``: ``False`` entries
             (padding neighbours) take no part and get weight 0.
