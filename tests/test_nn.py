@@ -142,7 +142,13 @@ def test_gtl_padding_neighbours_take_no_part():
     small = GaussianTransformerLayer(8, num_neighbors=5)
     small.load_state_dict(big.state_dict())
     assert (big.neighbors(points, offset) == -1).any()
-    torch.testing.assert_close(big(points, features, offset), small(points, features, offset))
+    out_big, out_small = big(points, features, offset), small(points, features, offset)
+    torch.testing.assert_close(out_big, out_small)
+    # the padding pairs' positional encodings (finite, unmasked) get no gradient either
+    out_big.square().sum().backward()
+    out_small.square().sum().backward()
+    for (name, a), b in zip(big.named_parameters(), small.parameters()):
+        torch.testing.assert_close(a.grad, b.grad, msg=lambda m: f"{name}: {m}")
 
 
 def test_gtl_rejects_bad_input():
@@ -452,11 +458,29 @@ def test_autocast_bf16_runs(config):
     assert all(torch.isfinite(p.grad).all() for p in model.parameters())
 
 
+def _assert_grads_close(grads, eager_grads, names):
+    """float32 gradients of two orderings of the same sums agree to their rounding error.
+
+    The tolerance is relative to the gradients' size, not absolute: against a float64 run, the float32
+    gradients of the test model (``widths=(8, 16)``, 93 points) are off by up to 5e-5 of each tensor's
+    largest entry (4e-3 absolute on entries of ~100: every weight gradient sums over all points and
+    neighbour pairs), and a compiled graph reorders those sums, so two float32 runs may differ by twice
+    that; ``1e-4 * max|g|`` per tensor covers it.  A parameter whose exact gradient is 0 (the AUS score
+    bias: the cloud-wide softmax is invariant to it) carries only rounding noise of the network's
+    gradient scale: the floor ``1e-6 * max`` over all tensors.
+    """
+    scale = max(e.abs().max().item() for e in eager_grads)
+    for name, g, e in zip(names, grads, eager_grads):
+        atol = 1e-4 * e.abs().max().item() + 1e-6 * scale
+        torch.testing.assert_close(g, e, rtol=1e-4, atol=atol, msg=lambda m: f"{name}: {m}")
+
+
 def _compile_matches_eager(model, batch, **compile_kwargs):
     """torch.compile(model) forward + backward == eager, both through the default path (one graph
     break at the host read of the sample totals) and fullgraph with ``num_samples`` given."""
     points, features, offset = batch
     counts = model.sample_counts(offset)
+    names = [name for name, _ in model.named_parameters()]
     eager = model(points, features, offset)
     eager_grads = torch.autograd.grad(eager.square().sum(), list(model.parameters()))
     torch._dynamo.reset()
@@ -466,8 +490,7 @@ def _compile_matches_eager(model, batch, **compile_kwargs):
         out = compiled(points, features, offset, **call_kw)
         torch.testing.assert_close(out, eager, rtol=1e-4, atol=1e-5)
         grads = torch.autograd.grad(out.square().sum(), list(model.parameters()))
-        for g, e in zip(grads, eager_grads):
-            torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-4)
+        _assert_grads_close(grads, eager_grads, names)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -477,6 +500,19 @@ def test_torch_compile_agrees_with_eager(device):
     model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16))).to(device)
     batch = [t.to(device) for t in make_batch([50, 12, 0, 31], seed=12)]
     _compile_matches_eager(model, batch, backend="aot_eager" if device == "cpu" else "inductor")
+
+
+@pytest.mark.xfail(strict=True, reason="needs grt.ops.fps to take an unbacked num_samples under "
+                   "torch.compile and GaussianRadarTransformer.sample_counts to mark its counts as sizes")
+def test_torch_compile_fullgraph_without_num_samples():
+    """fullgraph=True with the sample totals read inside the graph (unbacked ints): same as eager."""
+    model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16)))
+    points, features, offset = make_batch([50, 12, 0, 31], seed=12)
+    eager = model(points, features, offset)
+    torch._dynamo.reset()
+    with torch._dynamo.config.patch(capture_scalar_outputs=True):
+        out = torch.compile(model, fullgraph=True, backend="aot_eager")(points, features, offset)
+    torch.testing.assert_close(out, eager, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.slow
@@ -508,6 +544,28 @@ def test_cuda_graph_capture_matches_eager():
         expected = model(points, features, offset)
     torch.testing.assert_close(static, expected, rtol=1e-4, atol=1e-4)
     assert not torch.allclose(static, eager)
+
+
+@requires_cuda
+def test_cuda_forward_backward_bitwise_repeatable_under_deterministic_algorithms(monkeypatch):
+    """Under torch.use_deterministic_algorithms(True) the CUDA forward and backward repeat bit for bit
+    (index_add runs sorted, the attention backward gathers instead of using atomics)."""
+    monkeypatch.setenv("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL)).cuda()
+    points, features, offset = [t.cuda() for t in make_batch([300, 12, 0, 90, 600, 1], seed=16)]
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        runs = []
+        for _ in range(3):
+            out = model(points, features, offset)
+            runs.append([out] + list(torch.autograd.grad(out.square().sum(), list(model.parameters()))))
+    finally:
+        torch.use_deterministic_algorithms(previous)
+    names = ["logits"] + [name for name, _ in model.named_parameters()]
+    for run in runs[1:]:
+        for name, a, b in zip(names, run, runs[0]):
+            assert torch.equal(a, b), f"{name} differs between identical runs"
 
 
 def test_gtl_drops_into_a_3d_point_model_and_trains():

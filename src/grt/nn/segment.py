@@ -77,22 +77,20 @@ def segment_softmax(
     with torch.no_grad():
         seg_max = x.new_full((num_segments, channels), torch.finfo(x.dtype).min)
         seg_max = seg_max.scatter_reduce(0, ids.unsqueeze(-1).expand(-1, channels), row_max, "amax", include_self=True)
-    shift = seg_max.index_select(0, ids)
-    if x.dim() == 3:
-        shift = shift.unsqueeze(1)
+
+    def per_row(t: torch.Tensor) -> torch.Tensor:  # (B, C) per segment -> broadcast against x
+        t = t.index_select(0, ids)
+        return t.unsqueeze(1) if x.dim() == 3 else t
 
     # 2. exponentials (masked entries: exp(-inf) = 0) and per-segment sums.
-    e = torch.exp(x - shift)
+    e = torch.exp(x - per_row(seg_max))
     row_sum = e.sum(dim=1) if x.dim() == 3 else e
-    seg_sum = segment_sum(row_sum, ids, num_segments)
-    if mean_one:
-        # divide by the segment mean instead of the sum
-        if x.dim() == 3:
-            entries = mask.sum(dim=1).to(x.dtype) if mask is not None else x.new_full((x.shape[0],), x.shape[1])
-        else:
-            entries = x.new_ones(x.shape[0])
-        seg_sum = seg_sum / segment_sum(entries, ids, num_segments).clamp_min(1.0).unsqueeze(-1)
-    denom = seg_sum.clamp_min(torch.finfo(x.dtype).tiny).index_select(0, ids)
+    seg_sum = segment_sum(row_sum, ids, num_segments).clamp_min(torch.finfo(x.dtype).tiny)
+    if not mean_one:
+        return e / per_row(seg_sum)
+    # 3. weights that average 1: e * (entries / sum) per segment, 0 for an all-masked segment
     if x.dim() == 3:
-        denom = denom.unsqueeze(1)
-    return e / denom
+        entries = mask.sum(dim=1).to(x.dtype) if mask is not None else x.new_full((x.shape[0],), x.shape[1])
+    else:
+        entries = x.new_ones(x.shape[0])
+    return e * per_row(segment_sum(entries, ids, num_segments).unsqueeze(-1) / seg_sum)
