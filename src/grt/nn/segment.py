@@ -63,7 +63,7 @@ def segment_softmax(
     channels = x.shape[-1]
     if x.dim() == 3:
         if mask is not None:
-            x = x.masked_fill(~mask.unsqueeze(-1), float("-inf"))
+            x = torch.where(mask.unsqueeze(-1), x, float("-inf"))
         row_max = x.amax(dim=1)
     else:
         if mask is not None:
