@@ -502,8 +502,9 @@ def test_torch_compile_agrees_with_eager(device):
     _compile_matches_eager(model, batch, backend="aot_eager" if device == "cpu" else "inductor")
 
 
-@pytest.mark.xfail(strict=True, reason="needs grt.ops.fps to take an unbacked num_samples under "
-                   "torch.compile and GaussianRadarTransformer.sample_counts to mark its counts as sizes")
+@pytest.mark.xfail(strict=False, reason="needs grt.ops.fps to take an unbacked num_samples under "
+                   "torch.compile and GaussianRadarTransformer.sample_counts to mark its counts as sizes; "
+                   "drop this mark once it passes")
 def test_torch_compile_fullgraph_without_num_samples():
     """fullgraph=True with the sample totals read inside the graph (unbacked ints): same as eager."""
     model = seeded(lambda: GaussianRadarTransformer(widths=(8, 16)))

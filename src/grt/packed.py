@@ -33,7 +33,6 @@ __all__ = [
     "packed_from_padded",
     "gather_rows",
     "relative_positions",
-    "as_offset",
     "check_packed",
     "check_neighbors",
     "host_readable",
@@ -186,17 +185,13 @@ def relative_positions(query_points: torch.Tensor, ref_points: torch.Tensor, idx
 # --------------------------------------------------------------------------- checks
 
 
-def as_offset(name: str, offset, device) -> torch.Tensor:
-    """``offset`` as a tensor: tensors pass through; lists / numpy arrays of ints become int64 on ``device``."""
-    return _as_index_tensor(name, offset, device)
-
-
 def _check_offset_arg(name: str, offset, n: int, device) -> torch.Tensor:
-    """``offset`` converted (:func:`as_offset`), 1-D int32/int64 on ``device``; values checked where host-readable."""
+    """``offset`` as a 1-D int32/int64 tensor on ``device`` (lists and numpy arrays converted to int64);
+    its values checked where host-readable."""
     host = None
     if not isinstance(offset, torch.Tensor):
         host = list(np.asarray(offset).reshape(-1))
-        offset = as_offset(name, offset, device)
+        offset = _as_index_tensor(name, offset, device)
     if offset.dim() != 1 or offset.dtype not in _INDEX_DTYPES:
         raise ValueError(f"{name} must be a 1-D int32/int64 tensor of cumulative end rows, got shape "
                          f"{tuple(offset.shape)} and dtype {offset.dtype}")
