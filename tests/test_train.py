@@ -239,10 +239,11 @@ class _Clouds(torch.utils.data.Dataset):
 
 
 def _cfg(tmp_path, name, **kw):
-    from grt.train import TrainConfig
+    from grt.config import TrainConfig
+    from grt.nn.model import ModelConfig
 
     base = dict(data="", out=str(tmp_path / name), epochs=2, batch_size=4, lr=0.02, device="cpu", workers=0,
-                seed=3, widths=TINY, num_neighbors=8, progress=False, quiet=True, augment=False)
+                seed=3, model=ModelConfig(widths=TINY, num_neighbors=8), progress=False, quiet=True, augment=False)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -295,8 +296,10 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path):
         assert torch.equal(wf[k], wr[k]), k
     # best.pt / last.pt hold unwrapped weights and everything needed to continue
     last = load_checkpoint(tmp_path / "part" / "last.pt")
-    for key in ("optimizer", "scheduler", "normalizer", "class_names", "model_config", "train_config"):
+    for key in ("optimizer", "scheduler", "class_names", "model_config", "train_config"):
         assert last[key] is not None, key
+    # the feature normaliser is part of the model: fitted statistics in its buffers
+    assert "normalizer" not in last and not torch.equal(last["model"]["input_norm.std"], torch.ones(4))
     assert (tmp_path / "part" / "best.pt").is_file()
 
     # a run that defines another schedule cannot be resumed from this checkpoint
@@ -308,13 +311,14 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path):
 
 
 def test_checkpoint_of_another_config_is_rejected(tmp_path):
-    from grt.predict import load_model
+    from grt.checkpoint import load_model
     from grt.train import train
 
-    train(_cfg(tmp_path, "run", epochs=1), train_set=_Clouds(4, seed=1), val_set=_Clouds(2, seed=2))
+    res = train(_cfg(tmp_path, "run", epochs=1), train_set=_Clouds(4, seed=1), val_set=_Clouds(2, seed=2))
     state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)  # plain values only: safe to load
-    model, norm, st = load_model(tmp_path / "run" / "last.pt", "cpu")
-    assert st["class_names"][5] == "static" and norm is not None
+    model, st = load_model(tmp_path / "run" / "last.pt", "cpu")
+    assert st["class_names"][5] == "static" and not model.training
+    assert torch.equal(model.input_norm.mean, res.model.input_norm.mean)
     state["model_config"]["widths"] = [8, 16, 16, 16, 32]
     torch.save(state, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="do not fit"):

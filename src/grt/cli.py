@@ -5,6 +5,8 @@ Subcommands::
     grt demo    [--out DIR]                       synthetic data -> train -> eval -> plots (CPU, minutes)
     grt synth   --out DIR [...]                   write a synthetic RadarScenes-format data set
     grt train   --data DIR --out RUN [...]        train (single process, or DDP under torchrun)
+    grt train   --config run.yaml [...]           options from a YAML/TOML/JSON file, flags override it
+    grt train   --resume RUN [--epochs N]         continue (or extend) the run in RUN
     grt eval    --data DIR --checkpoint CKPT      Table-I metrics, metrics.json, confusion-matrix PNG
     grt predict --data DIR --checkpoint CKPT --out DIR   viewer prediction JSON + BEV PNGs
 
@@ -13,25 +15,27 @@ Multi-GPU: ``torchrun --standalone --nproc_per_node=G -m grt train --data DIR --
 User errors (bad ``--data``, missing/corrupt/mismatched checkpoint, bad option
 values) print one line ``grt <command>: error: ...`` and exit with status 2;
 set ``GRT_DEBUG=1`` to see the traceback instead.  Ctrl-C during training
-saves ``last.pt`` and exits with status 130.
+saves ``last.pt`` and exits with status 130, SIGTERM likewise with status 143.
+Options are never abbreviated (``--epoch`` is an error, not ``--epochs``).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
 from pathlib import Path
 from typing import List, Optional
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "train_config_from_args"]
 
-
-def _defaults():
-    from .train import TrainConfig
-
-    return TrainConfig()
+# grt train flags that set fields of the model config (TrainConfig.model)
+_MODEL_FLAGS = ("ads", "aus", "attention", "widths", "num_neighbors")
+_CACHE_HELP = ("folder of the data reader's index cache (default: $XDG_CACHE_HOME/grt/index/..., "
+               "i.e. ~/.cache/grt; never inside the data set)")
+_STOP_EXIT = {"ctrl-c": 130, "sigterm": 143}
 
 
 def _int_list(text: str):
@@ -44,127 +48,187 @@ def _int_list(text: str):
     return vals
 
 
+def _int_in(lo: int, hi: Optional[int] = None):
+    """argparse type: an int in ``[lo, hi]`` (no upper bound without ``hi``)."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            bound = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+            raise argparse.ArgumentTypeError(f"expected an integer {bound}, got {v}")
+        return v
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return v
+
+
 def _features(text: str):
-    names = tuple(s.strip() for s in text.split(","))
-    allowed = ("x", "y", "v", "rcs")
-    if not names or any(n not in allowed for n in names) or len(set(names)) != len(names):
-        raise argparse.ArgumentTypeError(f"expected distinct names from x,y,v,rcs, got {text!r}")
-    return names
+    from .config import parse_features
+
+    try:
+        return parse_features(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).replace("--features must be", "expected")) from None
 
 
 def _add_model_args(p: argparse.ArgumentParser, d) -> None:
+    from .ops.knn import MAX_K
+
+    S = argparse.SUPPRESS
     g = p.add_argument_group("model (Table II switches)")
-    g.add_argument("--no-ads", dest="ads", action="store_false",
+    g.add_argument("--no-ads", dest="ads", action="store_false", default=S,
                    help="replace attentive downsampling by kNN max pooling (default: ADS on)")
-    g.add_argument("--no-aus", dest="aus", action="store_false",
+    g.add_argument("--no-aus", dest="aus", action="store_false", default=S,
                    help="replace attentive upsampling by inverse-distance interpolation (default: AUS on)")
-    g.add_argument("--attention", choices=("gaussian", "softmax"), default=d.attention,
-                   help="attention of the transformer layers: the paper's Gaussian, or softmax (default: %(default)s)")
-    g.add_argument("--widths", type=_int_list, default=",".join(map(str, d.widths)),
-                   help="channel widths of the stem and the 4 encoder stages (default: %(default)s)")
-    g.add_argument("--num-neighbors", type=int, default=d.num_neighbors,
-                   help="kNN size of the Gaussian transformer layers (default: %(default)s)")
-    p.set_defaults(ads=d.ads, aus=d.aus)
+    g.add_argument("--attention", choices=("gaussian", "softmax"), default=S,
+                   help=f"attention of the transformer layers: the paper's Gaussian, or softmax "
+                        f"(default: {d.attention})")
+    g.add_argument("--widths", type=_int_list, default=S,
+                   help=f"channel widths of the stem and the 4 encoder stages (default: {','.join(map(str, d.widths))})")
+    g.add_argument("--num-neighbors", type=_int_in(1, MAX_K), default=S,
+                   help=f"kNN size of the Gaussian transformer layers, at most {MAX_K} (default: {d.num_neighbors})")
 
 
 def _add_train_args(p: argparse.ArgumentParser) -> None:
-    d = _defaults()
-    p.add_argument("--data", required=True, help="RadarScenes root (the folder holding data/sequences.json)")
-    p.add_argument("--out", default=d.out, help="run directory for checkpoints and logs (default: %(default)s)")
-    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs (default: %(default)s)")
-    p.add_argument("--batch-size", type=int, default=d.batch_size,
-                   help="clouds per optimiser step, over all processes (default: %(default)s)")
-    p.add_argument("--lr", type=float, default=d.lr, help="initial SGD learning rate (default: %(default)s)")
-    p.add_argument("--momentum", type=float, default=d.momentum, help="SGD momentum (default: %(default)s)")
-    p.add_argument("--weight-decay", type=float, default=d.weight_decay,
-                   help="SGD weight decay of the weight matrices, not biases/norms; the paper gives none, "
-                        "Point Transformer uses 1e-4 (default: %(default)s)")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device,
-                   help="auto = CUDA if available, else CPU (default: %(default)s)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt, exactly")
-    p.add_argument("--overwrite", action="store_true", help="start over even if --out already holds a run")
-    p.add_argument("--amp", action="store_true", help="mixed precision on CUDA (autocast; see --amp-dtype)")
-    p.add_argument("--amp-dtype", choices=("bf16", "fp16"), default=d.amp_dtype,
-                   help="autocast dtype for --amp; fp16 adds a gradient scaler (default: %(default)s)")
-    p.add_argument("--compile", action="store_true", help="wrap the model in torch.compile")
-    p.add_argument("--workers", type=int, default=d.workers, help="DataLoader worker processes (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=d.seed, help="random seed of init, data order and augmentation (default: %(default)s)")
-    p.add_argument("--features", type=_features, default=",".join(d.features),
-                   help="input features, a subset of x,y,v,rcs as in Table III (default: %(default)s)")
-    p.add_argument("--no-augment", dest="augment", action="store_false",
+    """Every option defaults to 'not given' (SUPPRESS), so the config file and the resumed run's
+    options are overridden only by flags that are on the command line."""
+    from .config import ON_NONFINITE, TrainConfig
+    from .data.labels import SPLITS
+
+    d, S = TrainConfig(), argparse.SUPPRESS
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="YAML, TOML or JSON file of options (a run's config.json is one); flags override it")
+    p.add_argument("--data", default=S, help="RadarScenes root (the folder holding data/sequences.json)")
+    p.add_argument("--out", default=S, help=f"run directory for checkpoints and logs (default: {d.out})")
+    p.add_argument("--resume", dest="resume_run", nargs="?", const="", default=None, metavar="RUN",
+                   help="continue the run in RUN (default: --out) from its last.pt, exactly, with its own options; "
+                        "a larger --epochs extends it (the cosine schedule is rebuilt for the new length)")
+    p.add_argument("--overwrite", action="store_true", default=S, help="start over even if --out already holds a run")
+    p.add_argument("--epochs", type=_int_in(1), default=S, help=f"training epochs (default: {d.epochs})")
+    p.add_argument("--batch-size", type=_int_in(1), default=S,
+                   help=f"clouds per optimiser step, over all processes (default: {d.batch_size})")
+    p.add_argument("--lr", type=_positive_float, default=S, help=f"initial SGD learning rate (default: {d.lr})")
+    p.add_argument("--momentum", type=float, default=S, help=f"SGD momentum, in [0, 1) (default: {d.momentum})")
+    p.add_argument("--weight-decay", type=float, default=S,
+                   help=f"SGD weight decay of the weight matrices, not biases/norms; the paper gives none, "
+                        f"Point Transformer uses 1e-4 (default: {d.weight_decay})")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=S,
+                   help=f"auto = CUDA if available, else CPU (default: {d.device})")
+    p.add_argument("--amp", action="store_true", default=S, help="mixed precision on CUDA (autocast; see --amp-dtype)")
+    p.add_argument("--amp-dtype", choices=("bf16", "fp16"), default=S,
+                   help=f"autocast dtype for --amp; fp16 adds a gradient scaler (default: {d.amp_dtype})")
+    p.add_argument("--compile", action="store_true", default=S,
+                   help="wrap the model in torch.compile (point dimension dynamic: no recompile per batch)")
+    p.add_argument("--workers", type=_int_in(0), default=S,
+                   help=f"DataLoader worker processes, kept between epochs (default: {d.workers})")
+    p.add_argument("--seed", type=int, default=S,
+                   help=f"random seed of init, data order and augmentation (default: {d.seed})")
+    p.add_argument("--features", type=_features, default=S,
+                   help=f"input features, a subset of x,y,v,rcs as in Table III (default: {','.join(d.features)})")
+    p.add_argument("--no-augment", dest="augment", action="store_false", default=S,
                    help="disable training augmentation (scaling, rotation, jitter, instance augmentation)")
-    p.add_argument("--val-split", default=d.val_split, help="split validated on after epochs (default: %(default)s)")
-    p.add_argument("--val-every", type=int, default=d.val_every, help="validate every N epochs, and after the last (default: %(default)s)")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="stop after this many optimiser steps in all (saves a resumable last.pt; the LR schedule still spans --epochs)")
-    p.add_argument("--limit-train", type=int, default=None, help="use only N training clouds, evenly spread (default: all)")
-    p.add_argument("--limit-val", type=int, default=None, help="validate on only N clouds, evenly spread (default: all)")
-    p.add_argument("--normalizer-items", type=int, default=d.normalizer_items,
-                   help="clouds used to fit the feature normaliser (default: %(default)s)")
-    p.add_argument("--cache-dir", default=None, help="cache folder for the data reader (default: none)")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm progress bars")
-    _add_model_args(p, d)
+    p.add_argument("--val-split", choices=SPLITS, default=S,
+                   help=f"split validated on after epochs (default: {d.val_split})")
+    p.add_argument("--val-every", type=_int_in(1), default=S,
+                   help=f"validate every N epochs, and after the last (default: {d.val_every})")
+    p.add_argument("--max-steps", type=_int_in(0), default=S,
+                   help="stop after this many optimiser steps in all (saves a resumable last.pt; the LR schedule "
+                        "still spans --epochs; not carried over by --resume)")
+    p.add_argument("--limit-train", type=_int_in(1), default=S,
+                   help="use only N training clouds, evenly spread (default: all)")
+    p.add_argument("--limit-val", type=_int_in(1), default=S,
+                   help="validate on only N clouds, evenly spread (default: all)")
+    p.add_argument("--normalizer-items", type=_int_in(1), default=S,
+                   help=f"clouds used to fit the feature normaliser (default: {d.normalizer_items})")
+    p.add_argument("--on-nonfinite", choices=ON_NONFINITE, default=S,
+                   help=f"on a NaN/inf loss: stop with an error naming the step, or skip the batch and count it "
+                        f"(default: {d.on_nonfinite})")
+    p.add_argument("--tensorboard", action="store_true", default=S,
+                   help="also log to RUN/tensorboard (needs the tensorboard package: pip install 'grt[tensorboard]')")
+    p.add_argument("--cache-dir", default=S, help=_CACHE_HELP)
+    p.add_argument("--no-progress", dest="progress", action="store_false", default=S, help="no tqdm progress bars")
+    _add_model_args(p, d.model)
 
 
 def _add_eval_args(p: argparse.ArgumentParser, out_required: bool = False, default_split: str = "test") -> None:
+    from .data.labels import SPLITS
+
     p.add_argument("--data", required=True, help="RadarScenes root (the folder holding data/sequences.json)")
     p.add_argument("--checkpoint", required=True, help="checkpoint written by grt train (best.pt or last.pt)")
-    p.add_argument("--split", default=default_split,
-                   help="split to run on: train, val, test or all (default: %(default)s)")
+    p.add_argument("--split", choices=SPLITS, default=default_split, help="split to run on (default: %(default)s)")
     p.add_argument("--out", required=out_required, default=None,
                    help="output folder" + ("" if out_required else " (default: <checkpoint dir>/eval_<split>)"))
-    p.add_argument("--batch-size", type=int, default=16, help="clouds per forward pass (default: %(default)s)")
+    p.add_argument("--batch-size", type=_int_in(1), default=16, help="clouds per forward pass (default: %(default)s)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                    help="auto = CUDA if available, else CPU (default: %(default)s)")
-    p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes (default: %(default)s)")
-    p.add_argument("--limit", type=int, default=None, help="only N clouds of the split, evenly spread (default: all)")
-    p.add_argument("--cache-dir", default=None, help="cache folder for the data reader (default: none)")
+    p.add_argument("--workers", type=_int_in(0), default=2, help="DataLoader worker processes (default: %(default)s)")
+    p.add_argument("--limit", type=_int_in(1), default=None, help="only N clouds of the split, evenly spread (default: all)")
+    p.add_argument("--cache-dir", default=None, help=_CACHE_HELP)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    import torch
+
+    from . import __version__
+
     parser = argparse.ArgumentParser(
-        prog="grt",
+        prog="grt", allow_abbrev=False,
         description="Gaussian Radar Transformer: semantic segmentation of moving objects in radar point clouds.",
         epilog="multi-GPU: torchrun --standalone --nproc_per_node=G -m grt train --data DIR --out RUN",
     )
+    parser.add_argument("--version", action="version", version=f"grt {__version__} (torch {torch.__version__})")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    p = sub.add_parser("train", help="train a model", description="Train GRT (DESIGN.md §5 recipe).")
+    p = sub.add_parser("train", help="train a model", allow_abbrev=False,
+                       description="Train GRT with the paper's recipe (docs/model.md). Options come from the "
+                                   "defaults, then --config FILE (or the run being resumed), then the flags given.")
     _add_train_args(p)
 
-    p = sub.add_parser("eval", help="metrics of a checkpoint on a split (Table I layout)",
+    p = sub.add_parser("eval", help="metrics of a checkpoint on a split (Table I layout)", allow_abbrev=False,
                        description="Evaluate over all points of a split: per-class IoU/F1, mIoU, macro F1, "
                                    "confusion matrix; writes metrics.json and confusion_matrix.png.")
     _add_eval_args(p)
 
-    p = sub.add_parser("predict", help="viewer prediction JSON and BEV plots of a checkpoint",
+    p = sub.add_parser("predict", help="viewer prediction JSON and BEV plots of a checkpoint", allow_abbrev=False,
                        description="Per-detection predictions in the RadarScenes viewer format, plus "
                                    "bird's-eye-view PNGs (ground truth beside prediction).")
     _add_eval_args(p, out_required=True, default_split="val")
-    p.add_argument("--num-plots", type=int, default=6, help="number of BEV PNGs to draw (default: %(default)s)")
+    p.add_argument("--num-plots", type=_int_in(0), default=6, help="number of BEV PNGs to draw (default: %(default)s)")
 
-    p = sub.add_parser("demo", help="synthetic data -> train -> eval -> plots, in minutes on a CPU",
+    p = sub.add_parser("demo", help="synthetic data -> train -> eval -> plots, in minutes on a CPU", allow_abbrev=False,
                        description="Generate a small synthetic set, train a small GRT briefly, evaluate it "
                                    "against the majority-class baseline and plot predictions.")
     p.add_argument("--out", default="grt-demo", help="output folder (default: %(default)s)")
-    p.add_argument("--sequences", type=int, default=12, help="synthetic sequences to generate (default: %(default)s)")
-    p.add_argument("--epochs", type=int, default=8, help="training epochs (default: %(default)s)")
-    p.add_argument("--batch-size", type=int, default=8, help="clouds per step (default: %(default)s)")
-    p.add_argument("--lr", type=float, default=0.05, help="initial learning rate (default: %(default)s)")
+    p.add_argument("--sequences", type=_int_in(1), default=12, help="synthetic sequences to generate (default: %(default)s)")
+    p.add_argument("--epochs", type=_int_in(1), default=8, help="training epochs (default: %(default)s)")
+    p.add_argument("--batch-size", type=_int_in(1), default=8, help="clouds per step (default: %(default)s)")
+    p.add_argument("--lr", type=_positive_float, default=0.05, help="initial learning rate (default: %(default)s)")
     p.add_argument("--widths", type=_int_list, default="16,32,48,64,96",
                    help="model widths, smaller than the paper's for speed (default: %(default)s)")
-    p.add_argument("--num-neighbors", type=int, default=8,
+    p.add_argument("--num-neighbors", type=_int_in(1, 128), default=8,
                    help="kNN size of the transformer layers, half the paper's 16 for speed (default: %(default)s)")
-    p.add_argument("--limit-train", type=int, default=1000, help="use only N training clouds, evenly spread (default: %(default)s)")
-    p.add_argument("--limit-val", type=int, default=160, help="validate on only N clouds, evenly spread (default: %(default)s)")
+    p.add_argument("--limit-train", type=_int_in(1), default=1000,
+                   help="use only N training clouds, evenly spread (default: %(default)s)")
+    p.add_argument("--limit-val", type=_int_in(1), default=160,
+                   help="validate on only N clouds, evenly spread (default: %(default)s)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                    help="auto = CUDA if available, else CPU (default: %(default)s)")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: %(default)s)")
+    p.add_argument("--workers", type=_int_in(0), default=0, help="DataLoader worker processes (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of data generation and training (default: %(default)s)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm progress bars")
 
-    p = sub.add_parser("synth", help="write a synthetic RadarScenes-format data set",
+    p = sub.add_parser("synth", help="write a synthetic RadarScenes-format data set", allow_abbrev=False,
                        description="Generate synthetic sequences in the RadarScenes file layout.")
     try:
         from .data import synthetic
@@ -178,40 +242,59 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------- commands
 
 
-def _train_config_from_args(args):
-    from .train import TrainConfig
+def train_config_from_args(args):
+    """The ``TrainConfig`` of parsed ``grt train`` arguments: defaults, then ``--config`` or the
+    resumed run's options (without its ``max_steps``), then the flags given."""
+    from dataclasses import fields
 
-    fields = TrainConfig.__dataclass_fields__
-    kw = {k: getattr(args, k) for k in fields if hasattr(args, k)}
-    return TrainConfig(**kw)
+    from .checkpoint import load_checkpoint
+    from .config import TrainConfig, merge_options, read_config_file
+
+    given = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)}
+    flags = {**given, "model": {k: getattr(args, k) for k in _MODEL_FLAGS if hasattr(args, k)}}
+    base, source = {}, "command line"
+    if args.resume_run is not None:
+        if args.config:
+            raise ValueError("--config and --resume cannot be combined: a resumed run keeps its own options "
+                             "(override single ones with flags)")
+        run = Path(args.resume_run or given.get("out") or TrainConfig.out)
+        base = dict(load_checkpoint(run / "last.pt")["train_config"], max_steps=None)
+        flags.update(out=str(run), resume=True)
+        source = f"the run in {str(run)!r}"
+    elif args.config:
+        base, source = read_config_file(args.config), f"--config {args.config!r}"
+    return TrainConfig.from_dict(merge_options(base, flags), source=source)
 
 
 def cmd_train(args) -> int:
-    from .train import check_data_root, train
+    from .runs import check_data_root
+    from .train import train
 
-    check_data_root(args.data)
-    res = train(_train_config_from_args(args))
-    if res.stop_reason == "ctrl-c":
-        return 130
+    cfg = train_config_from_args(args)
+    check_data_root(cfg.data)
+    res = train(cfg)
+    if res.stop_reason in _STOP_EXIT:
+        return _STOP_EXIT[res.stop_reason]
     if res.rank == 0:
         best = f"{100 * res.best_miou:.1f}" if res.best_miou >= 0 else "n/a"
-        print(f"[grt] done: {res.epochs_done} epochs, {res.global_step} steps, best val mIoU {best}; "
+        skipped = f", {res.skipped_nonfinite} batches skipped (non-finite loss)" if res.skipped_nonfinite else ""
+        print(f"[grt] done: {res.epochs_done} epochs, {res.global_step} steps{skipped}, best val mIoU {best}; "
               f"checkpoints in {res.out}")
     return 0
 
 
 def _open_eval_data(args, features):
-    from .train import open_split
+    from .runs import open_split
 
     return open_split(args.data, args.split, features, args.cache_dir, args.limit)
 
 
 def cmd_eval(args) -> int:
     from . import distributed as gdist
+    from .checkpoint import load_model
     from .data import IGNORE_INDEX
     from .evaluate import evaluate_model, format_table, majority_baseline, plot_confusion_matrix, write_metrics
-    from .predict import load_model
-    from .train import check_data_root, make_loader, resolve_device
+    from .runs import check_data_root, make_loader, resolve_device
 
     check_data_root(args.data)
     device = resolve_device(args.device)
@@ -221,15 +304,14 @@ def cmd_eval(args) -> int:
             import torch
 
             device = torch.device("cuda", torch.cuda.current_device())
-        model, normalizer, state = load_model(args.checkpoint, device)
+        model, state = load_model(args.checkpoint, device)
         names = list(state["class_names"])
-        features = state.get("features") or state["train_config"]["features"]
-        ds = _open_eval_data(args, features)
-        loader = make_loader(ds, args.batch_size, shuffle=False, workers=args.workers,
-                             sampler=gdist.ShardSampler(len(ds)))
+        ds = _open_eval_data(args, state["features"])
+        loader = make_loader(ds, args.batch_size, workers=args.workers, sampler=gdist.ShardSampler(len(ds)),
+                             pin=device.type == "cuda")
         t0 = time.perf_counter()
-        cm = evaluate_model(model, loader, num_classes=len(names), device=device, normalizer=normalizer,
-                            ignore_index=IGNORE_INDEX, progress=gdist.is_main())
+        cm = evaluate_model(model, loader, num_classes=len(names), device=device, ignore_index=IGNORE_INDEX,
+                            progress=gdist.is_main())
         dt = time.perf_counter() - t0
         if not gdist.is_main():
             return 0
@@ -251,21 +333,21 @@ def cmd_eval(args) -> int:
 
 
 def cmd_predict(args) -> int:
+    from .checkpoint import load_model
     from .data import IGNORE_INDEX
     from .evaluate import format_table
-    from .predict import load_model, predict_split, write_viewer_predictions
-    from .train import check_data_root, make_loader, resolve_device
+    from .predict import predict_split, write_viewer_predictions
+    from .runs import check_data_root, make_loader, resolve_device
 
     check_data_root(args.data)
     device = resolve_device(args.device)
-    model, normalizer, state = load_model(args.checkpoint, device)
+    model, state = load_model(args.checkpoint, device)
     names = list(state["class_names"])
-    features = state.get("features") or state["train_config"]["features"]
-    ds = _open_eval_data(args, features)
-    loader = make_loader(ds, args.batch_size, shuffle=False, workers=args.workers)
+    ds = _open_eval_data(args, state["features"])
+    loader = make_loader(ds, args.batch_size, workers=args.workers, pin=device.type == "cuda")
     out = Path(args.out)
     every = max(1, len(ds) // max(1, args.num_plots))
-    preds, cm, pngs = predict_split(model, loader, device=device, normalizer=normalizer, num_classes=len(names),
+    preds, cm, pngs = predict_split(model, loader, device=device, num_classes=len(names),
                                     ignore_index=IGNORE_INDEX, plot_dir=out / "bev", num_plots=args.num_plots,
                                     plot_every=every, class_names=names, progress=True)
     path = write_viewer_predictions(out / f"predictions_{args.split}.json", preds, names)
@@ -291,7 +373,11 @@ def cmd_demo(args) -> int:
     from .data import CLASS_NAMES, IGNORE_INDEX, synthetic
     from .evaluate import format_table, majority_baseline, plot_confusion_matrix, write_metrics
     from .predict import predict_split, write_viewer_predictions
-    from .train import TrainConfig, make_loader, open_split, resolve_device, train
+    from .checkpoint import load_model
+    from .config import TrainConfig
+    from .nn.model import ModelConfig
+    from .runs import make_loader, open_split, resolve_device
+    from .train import train
 
     t_start = time.perf_counter()
     out = Path(args.out)
@@ -307,24 +393,22 @@ def cmd_demo(args) -> int:
     print(f"[demo] 2/4 training a small GRT (widths {','.join(map(str, args.widths))}) for {args.epochs} epochs ...",
           flush=True)
     cfg = TrainConfig(data=str(data_root), out=str(out / "run"), epochs=args.epochs, batch_size=args.batch_size,
-                      lr=args.lr, device=args.device, workers=args.workers, seed=args.seed, widths=args.widths,
-                      num_neighbors=args.num_neighbors,
+                      lr=args.lr, device=args.device, workers=args.workers, seed=args.seed,
+                      model=ModelConfig(widths=args.widths, num_neighbors=args.num_neighbors),
                       limit_train=args.limit_train, limit_val=args.limit_val, overwrite=True,
                       progress=args.progress)
     res = train(cfg)
-    if res.stop_reason == "ctrl-c":
-        return 130
+    if res.stop_reason in _STOP_EXIT:
+        return _STOP_EXIT[res.stop_reason]
     t_train = time.perf_counter() - t_start - t_data
 
     print("[demo] 3/4 evaluating the best checkpoint on the validation split ...", flush=True)
-    from .predict import load_model
-
     device = resolve_device(args.device)
-    model, normalizer, state = load_model(out / "run" / "best.pt", device)
+    model, _ = load_model(out / "run" / "best.pt", device)
     val = open_split(str(data_root), "val", cfg.features, None, args.limit_val)
-    loader = make_loader(val, args.batch_size, shuffle=False, workers=args.workers)
+    loader = make_loader(val, args.batch_size, workers=args.workers)
     every = max(1, len(val) // 4)
-    preds, cm, pngs = predict_split(model, loader, device=device, normalizer=normalizer,
+    preds, cm, pngs = predict_split(model, loader, device=device,
                                     num_classes=len(CLASS_NAMES), ignore_index=IGNORE_INDEX,
                                     plot_dir=out / "bev", num_plots=4, plot_every=every,
                                     class_names=CLASS_NAMES)
@@ -365,11 +449,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from .checkpoint import CheckpointError
+    from .runs import DataError
 
-    try:
-        from .train import DataError
-    except ImportError:  # pragma: no cover - broken install
-        DataError = ValueError
     try:
         return _COMMANDS[args.command](args)
     except (DataError, CheckpointError, FileNotFoundError, NotADirectoryError, PermissionError, ValueError,

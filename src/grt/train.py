@@ -1,34 +1,55 @@
-"""Training loop of the Gaussian Radar Transformer (DESIGN.md §5).
+"""Training loop of the Gaussian Radar Transformer (recipe: docs/model.md).
 
-Reads top to bottom: config -> process group -> data -> model -> optimiser and
-schedule -> (resume) -> epochs of (train, validate, checkpoint) -> summary.
+Reads top to bottom: :func:`train` joins the process group and runs a
+:class:`Trainer`, whose steps are: set up (run directory, data, model,
+optimiser and schedule, resume), then per epoch :meth:`Trainer.train_epoch`
+(optimiser steps over the training split) and :meth:`Trainer.end_epoch`
+(summary, validation, checkpoints, log).  The counters a checkpoint carries
+live in one :class:`RunState`.
 
-Recipe: SGD (lr 0.05, momentum 0.9), cosine annealing stepped once per
-optimiser step over ``epochs * steps_per_epoch`` steps, batch 32 clouds,
-50 epochs, loss = Lovász-softmax + cross-entropy weighted 8.0 (moving
-classes) / 0.5 (static), ignore index ``grt.data.IGNORE_INDEX``, training
-augmentation from ``grt.data.transforms.train_transform``, input features
-standardised by a ``grt.data.FeatureNormalizer`` fit on the training split.
+Recipe: SGD (lr 0.05, momentum 0.9), cosine annealing stepped once per batch
+over ``epochs * steps_per_epoch`` steps, batch 32 clouds, 50 epochs, loss =
+Lovász-softmax + cross-entropy weighted 8.0 (moving classes) / 0.5 (static),
+ignore index ``grt.data.labels.IGNORE_INDEX``, training augmentation from
+``grt.data.transforms.train_transform``, input features standardised by the
+model's ``input_norm`` buffers, filled from a ``grt.data.FeatureNormalizer``
+fit on the training split.
 
 Commands::
 
     grt train --data /data/radarscenes --out runs/grt
-    grt train --data ... --out runs/grt --resume          # continue exactly
+    grt train --config run.yaml --epochs 10       # a config file, flags override it
+    grt train --resume runs/grt                   # continue exactly (Ctrl-C, SIGTERM, --max-steps)
+    grt train --resume runs/grt --epochs 80       # extend a run: the cosine schedule is rebuilt
     torchrun --standalone --nproc_per_node=4 -m grt train --data ... --out runs/grt
 
-Outputs in ``--out``: ``config.json``, ``log.jsonl`` (one JSON object per
-epoch: loss, lr, throughput, validation metrics), ``last.pt`` (after every
-epoch, and on Ctrl-C / ``--max-steps``) and ``best.pt`` (best validation mIoU).
+Outputs in ``--out``: ``config.json`` (the run's options, a valid ``--config``),
+``run.json`` (world size, device, data sizes), ``log.jsonl`` (one JSON object per
+epoch: loss, lr, throughput, validation metrics), ``last.pt`` (after every epoch,
+and on Ctrl-C / SIGTERM / ``--max-steps``), ``best.pt`` (best validation mIoU) and,
+with ``--tensorboard``, ``tensorboard/``.
 
 Determinism / exact resume: the data order of epoch ``e`` comes from
-``DistributedSampler(seed=seed).set_epoch(e)`` and every RNG (python, numpy,
-torch, and the DataLoader worker seeds) is re-seeded from ``(seed, epoch,
-rank)`` at the start of each epoch, so a run resumed from a checkpoint taken
-mid-epoch continues with the same remaining batches (the augmentation of a
-cloud depends only on ``(seed, epoch, index)``) and ends with the same weights
-as an uninterrupted run.
+``DistributedSampler(seed=seed).set_epoch(e)``, the augmentation of a cloud from
+``(seed, e, index)`` (:mod:`grt.runs`), and every global RNG is re-seeded from
+``(seed, e, rank)`` at the start of each epoch, so a run resumed mid-epoch ends
+with the same weights as an uninterrupted one.
 
-``--batch-size`` is the global batch: under DDP each of the ``W`` ranks loads
+Non-finite losses: the loss is checked after every backward (one host sync per
+step, and one all-reduce under DDP so all ranks decide alike).  With
+``on_nonfinite="stop"`` training raises :class:`NonFiniteError` naming the step;
+with ``"skip"`` the batch makes no update (the schedule still advances) and is
+counted in the log.  Weights are checked before every save: NaN/inf weights are
+never written.
+
+Speed: offsets come from the loader on the CPU, so the per-level sample counts
+are computed there (``model.sample_counts``, no device sync) and passed as
+``num_samples``; ``compile`` wraps the model in ``torch.compile`` with the point
+dimension marked dynamic (one graph for every batch size instead of one per
+batch; padding to buckets would waste compute on every step).  The loader pins
+memory on CUDA, keeps its workers between epochs and prefetches.
+
+``batch_size`` is the global batch: under DDP each of the ``W`` ranks loads
 ``batch_size / W`` clouds per step (it must divide evenly).
 """
 
@@ -41,72 +62,43 @@ import random
 import signal
 import sys
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch
 
 from . import distributed as gdist
-from .checkpoint import CheckpointError, check_config_matches, load_checkpoint, save_checkpoint, unwrap_model
+from ._io import atomic_write_text, remove_stale_temporaries
+from .checkpoint import CheckpointError, check_config_matches, load_checkpoint, nonfinite_entry, save_checkpoint, \
+    unwrap_model
+from .config import RUN_DEFINING, TrainConfig
+from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
 from .evaluate import evaluate_model
 from .losses import GRTLoss, class_weights
+from .nn.model import GaussianRadarTransformer
+# run helpers, importable from here until evaluate/predict import them from grt.runs
+from .runs import DataError, EpochSampler, Limited, TrainItems, build_model, check_data_root, make_loader, \
+    open_split, resolve_device  # noqa: F401
 
-__all__ = ["TrainConfig", "TrainResult", "train", "build_model", "make_loader", "resolve_device", "parse_features", "DataError"]
-
-DEFAULT_WIDTHS = (32, 64, 128, 256, 512)
-
-# Options that define a run: resuming with a different value is refused.
-RUN_DEFINING = ("epochs", "batch_size", "lr", "momentum", "weight_decay", "seed", "features", "augment", "limit_train")
+__all__ = ["TrainConfig", "TrainResult", "RunState", "Trainer", "NonFiniteError", "train"]
 
 
-class DataError(ValueError):
-    """The --data directory does not hold a usable data set."""
+class NonFiniteError(RuntimeError):
+    """Training produced a non-finite loss or non-finite weights."""
 
 
 @dataclass
-class TrainConfig:
-    """All options of ``grt train`` (see ``grt train --help`` for each)."""
+class RunState:
+    """The position of a run, saved in every checkpoint."""
 
-    data: str = ""
-    out: str = "runs/grt"
-    epochs: int = 50
-    batch_size: int = 32
-    lr: float = 0.05
-    momentum: float = 0.9
-    weight_decay: float = 1e-4
-    device: str = "auto"
-    resume: bool = False
-    overwrite: bool = False
-    amp: bool = False
-    amp_dtype: str = "bf16"
-    compile: bool = False
-    workers: int = 2
-    seed: int = 0
-    ads: bool = True
-    aus: bool = True
-    attention: str = "gaussian"
-    features: Tuple[str, ...] = ("x", "y", "v", "rcs")
-    widths: Tuple[int, ...] = DEFAULT_WIDTHS
-    num_neighbors: int = 16
-    augment: bool = True
-    val_split: str = "val"
-    val_every: int = 1
-    max_steps: Optional[int] = None
-    limit_train: Optional[int] = None
-    limit_val: Optional[int] = None
-    normalizer_items: Optional[int] = 5000
-    cache_dir: Optional[str] = None
-    progress: bool = True
-    quiet: bool = False
-
-    def to_dict(self) -> Dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["features"] = list(self.features)
-        d["widths"] = list(self.widths)
-        return d
+    epoch: int = 0  # completed epochs
+    step_in_epoch: int = 0  # batches done in the current epoch
+    global_step: int = 0
+    best_miou: float = -1.0
+    metrics: Optional[dict] = None  # last validation metrics
+    skipped_nonfinite: int = 0
 
 
 @dataclass
@@ -117,51 +109,11 @@ class TrainResult:
     best_miou: float
     last_metrics: Optional[dict]
     interrupted: bool
-    stop_reason: Optional[str] = None  # "ctrl-c", "max-steps" or None (all epochs done)
+    stop_reason: Optional[str] = None  # "ctrl-c", "sigterm", "max-steps" or None (all epochs done)
     history: List[dict] = field(default_factory=list)
     out: Optional[Path] = None
     rank: int = 0  # this process's rank (0 when single-process)
-
-
-# --------------------------------------------------------------------------- helpers
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` -> CUDA if available else CPU; ``cuda`` without a GPU -> error."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda requested but no CUDA device is available (this torch build: "
-                         f"{torch.__version__}, cuda={torch.version.cuda})")
-    if dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"--device must be auto, cpu or cuda, got {name!r}")
-    return dev
-
-
-def parse_features(spec) -> Tuple[str, ...]:
-    """``"x,y,v,rcs"`` (or a sequence) -> validated tuple of feature names."""
-    from .data import FEATURE_NAMES
-
-    names = tuple(s.strip() for s in spec.split(",")) if isinstance(spec, str) else tuple(spec)
-    if not names or any(n not in FEATURE_NAMES for n in names) or len(set(names)) != len(names):
-        raise ValueError(f"--features must be distinct names from {','.join(FEATURE_NAMES)}, got {spec!r}")
-    return names
-
-
-def check_data_root(path) -> Path:
-    """Fail early, in one line, when ``path`` is not a RadarScenes-style root
-    (``<path>/data/sequences.json`` or ``<path>/sequences.json``)."""
-    p = Path(path)
-    if not str(path):
-        raise DataError("--data is required (a RadarScenes root holding data/sequences.json)")
-    if not p.exists():
-        raise DataError(f"--data {str(path)!r} does not exist")
-    if not p.is_dir():
-        raise DataError(f"--data {str(path)!r} is not a directory")
-    if not ((p / "data" / "sequences.json").is_file() or (p / "sequences.json").is_file()):
-        raise DataError(f"--data {str(path)!r} holds no RadarScenes data (no data/sequences.json inside)")
-    return p
+    skipped_nonfinite: int = 0
 
 
 def seed_everything(seed: int) -> None:
@@ -174,202 +126,9 @@ def _epoch_seed(seed: int, epoch: int, rank: int) -> int:
     return (int(seed) * 1_000_003 + epoch * 7919 + rank * 104_729) % (2**31 - 1)
 
 
-def _worker_init(_worker_id: int) -> None:
-    # Ctrl-C is handled by the main process (it finishes the step and saves);
-    # workers must survive it so the main process can shut them down cleanly.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-class _Augmented(torch.utils.data.Dataset):
-    """``dataset`` with the training augmentation of ``grt.data.transforms``.
-
-    The augmentation of item ``i`` in epoch ``epoch`` is drawn from its own
-    generator seeded by ``(seed, epoch, i)``, so it does not depend on the
-    number of DataLoader workers, their pids or the order items are loaded in:
-    an interrupted-and-resumed run sees exactly the augmented clouds of an
-    uninterrupted one.  The instance bank (moving objects to paste) is built
-    once from the un-augmented dataset.  Set ``epoch`` before each epoch's
-    DataLoader is created (workers get a copy of the dataset).
-    """
-
-    def __init__(self, dataset, features, seed: int):
-        from .data import transforms as T
-
-        self.dataset, self.features, self.seed, self.epoch = dataset, tuple(features), int(seed), 0
-        self.bank = None
-        self._fallback = None
-        if hasattr(T, "InstanceBank"):
-            try:
-                n = len(dataset)
-                ids = np.unique(np.linspace(0, n - 1, min(n, 2000)).round().astype(np.int64)) if n else []
-                get = getattr(dataset, "load", None) or dataset.__getitem__
-                inst = [x for i in ids for x in T.InstanceBank.instances_of(get(int(i)))]
-                self.bank = T.InstanceBank(inst, self.features)
-            except KeyError as exc:  # items without track ids: no instance pasting
-                warnings.warn(f"instance augmentation disabled: {exc}")
-                self.bank = None
-        else:  # pragma: no cover - older grt.data without InstanceBank: unseeded pipeline
-            self._fallback = T.train_transform(dataset)
-
-    def __len__(self):
-        return len(self.dataset)
-
-    def __getitem__(self, i):
-        item = self.dataset[i]
-        if self._fallback is not None:
-            return self._fallback(item)
-        from .data.transforms import train_transform
-
-        item_seed = ((self.seed % 100_003) * 1_000_003 + self.epoch * 100_019 + int(i)) * 10
-        return train_transform(self.bank, features=self.features, seed=item_seed)(item)
-
-
-class _Skip(torch.utils.data.Sampler):
-    """The indices of ``sampler`` (one epoch) without the first ``n``."""
-
-    def __init__(self, sampler, n: int):
-        self.sampler, self.n = sampler, int(n)
-
-    def __iter__(self):
-        return iter(list(self.sampler)[self.n:])
-
-    def __len__(self):
-        return max(0, len(self.sampler) - self.n)
-
-
-class _Mapped(torch.utils.data.Dataset):
-    """``dataset`` with ``fn`` applied to every item."""
-
-    def __init__(self, dataset, fn):
-        self.dataset, self.fn = dataset, fn
-
-    def __len__(self):
-        return len(self.dataset)
-
-    def __getitem__(self, i):
-        return self.fn(self.dataset[i])
-
-
-class _Limited(torch.utils.data.Dataset):
-    """The first ``n`` items of ``dataset`` (evenly spread when ``spread``)."""
-
-    def __init__(self, dataset, n: int, spread: bool = True):
-        total = len(dataset)
-        n = min(int(n), total)
-        self.dataset = dataset
-        self.index = np.linspace(0, total - 1, n).round().astype(np.int64) if (spread and n > 0) else np.arange(n)
-        self.index = np.unique(self.index)
-
-    @property
-    def features(self):
-        return getattr(self.dataset, "features", None)
-
-    def load(self, i):
-        get = getattr(self.dataset, "load", None) or self.dataset.__getitem__
-        return get(int(self.index[i]))
-
-    def __len__(self):
-        return len(self.index)
-
-    def __getitem__(self, i):
-        return self.dataset[int(self.index[i])]
-
-
-def open_split(root, split: str, features, cache_dir=None, limit: Optional[int] = None):
-    """``grt.data.RadarScenes`` of ``split`` with a clear error when unusable."""
-    from .data import RadarScenes
-
-    check_data_root(root)
-    try:
-        ds = RadarScenes(root, split=split, features=tuple(features), cache_dir=cache_dir)
-    except (OSError, KeyError, ValueError, RuntimeError) as exc:
-        raise DataError(f"--data {str(root)!r}: cannot read split {split!r}: {exc}") from None
-    if limit is not None:
-        ds = _Limited(ds, limit)
-    return ds
-
-
-def make_loader(dataset, batch_size: int, *, shuffle: bool, workers: int, seed: int = 0, sampler=None, pin: bool = False):
-    """DataLoader over packed clouds (``grt.data.collate``)."""
-    from .data import collate
-
-    return torch.utils.data.DataLoader(
-        dataset,
-        batch_size=batch_size,
-        shuffle=shuffle if sampler is None else False,
-        sampler=sampler,
-        num_workers=workers,
-        collate_fn=collate,
-        pin_memory=pin,
-        drop_last=False,
-        worker_init_fn=_worker_init if workers > 0 else None,
-        persistent_workers=False,
-        generator=torch.Generator().manual_seed(seed),
-    )
-
-
-def model_config_from(cfg: TrainConfig, num_classes: int) -> Dict[str, Any]:
-    return dict(
-        in_channels=len(cfg.features),
-        num_classes=num_classes,
-        widths=tuple(int(w) for w in cfg.widths),
-        ads=bool(cfg.ads),
-        aus=bool(cfg.aus),
-        attention=str(cfg.attention),
-        num_neighbors=int(cfg.num_neighbors),
-    )
-
-
-def build_model(model_config: Dict[str, Any]) -> torch.nn.Module:
-    """``GaussianRadarTransformer(**model_config)`` (widths as a tuple)."""
-    from .nn import GaussianRadarTransformer
-
-    kw = dict(model_config)
-    if "widths" in kw and kw["widths"] is not None:
-        kw["widths"] = tuple(int(w) for w in kw["widths"])
-    return GaussianRadarTransformer(**kw)
-
-
-def _model_config_of(model: torch.nn.Module, fallback: Dict[str, Any]) -> Dict[str, Any]:
-    cfg = getattr(unwrap_model(model), "config", None)
-    d = dict(cfg()) if callable(cfg) else dict(fallback)
-    if "widths" in d and d["widths"] is not None:
-        d["widths"] = [int(w) for w in d["widths"]]
-    return d
-
-
 def _log(msg: str, quiet: bool = False) -> None:
     if not quiet and gdist.is_main():
         print(msg, flush=True)
-
-
-class _StopFlag:
-    """First Ctrl-C (SIGINT) asks the loop to stop after the current step;
-    a second one interrupts immediately."""
-
-    def __init__(self):
-        self.requested = False
-        self._previous = None
-
-    def __enter__(self):
-        try:
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-        except ValueError:  # not the main thread: leave signals alone
-            self._previous = None
-        return self
-
-    def _handle(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        if gdist.is_main():
-            print("\n[grt] Ctrl-C: finishing the current step, saving last.pt and exiting "
-                  "(press again to abort without saving)", file=sys.stderr, flush=True)
-
-    def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-        return False
 
 
 def _any_rank(flag: bool, device) -> bool:
@@ -381,7 +140,52 @@ def _any_rank(flag: bool, device) -> bool:
     return bool(t.item())
 
 
-# --------------------------------------------------------------------------- main entry
+def _cosine_lr(base: float, step: int, total: int) -> float:
+    """``CosineAnnealingLR`` (eta_min 0) at ``step`` of ``total``, in closed form."""
+    return base * (1 + math.cos(math.pi * step / total)) / 2
+
+
+class StopSignals:
+    """The first Ctrl-C (SIGINT) or SIGTERM asks the loop to stop after the current step
+    (and save last.pt); a second one interrupts immediately."""
+
+    NAMES = {signal.SIGINT: "ctrl-c", signal.SIGTERM: "sigterm"}
+
+    def __init__(self):
+        self.reason: Optional[str] = None
+        self._previous = {}
+
+    def __enter__(self):
+        for sig in self.NAMES:
+            try:
+                self._previous[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: leave signals alone
+                pass
+        return self
+
+    def _handle(self, signum, frame):
+        if self.reason is not None:
+            raise KeyboardInterrupt
+        self.reason = self.NAMES[signum]
+        if gdist.is_main():
+            what = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
+            print(f"\n[grt] {what}: finishing the current step, saving last.pt and exiting "
+                  "(signal again to abort without saving)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc):
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        return False
+
+
+def _mark_dynamic(*tensors: torch.Tensor) -> None:
+    """Mark dim 0 dynamic for torch.compile (sizes 0/1 stay specialised, as dynamo requires)."""
+    for t in tensors:
+        if t.shape[0] >= 2:
+            torch._dynamo.mark_dynamic(t, 0)
+
+
+# --------------------------------------------------------------------------- entry point
 
 
 def train(cfg: TrainConfig, *, train_set=None, val_set=None) -> TrainResult:
@@ -391,294 +195,442 @@ def train(cfg: TrainConfig, *, train_set=None, val_set=None) -> TrainResult:
     from ``cfg.data``.  Under torchrun (or inside an initialised process group)
     it trains with DDP.
     """
-    from .data import CLASS_NAMES, IGNORE_INDEX, FeatureNormalizer
-
-    cfg = dataclasses.replace(cfg, features=parse_features(cfg.features), widths=tuple(int(w) for w in cfg.widths))
-    if cfg.epochs < 1:
-        raise ValueError(f"--epochs must be >= 1, got {cfg.epochs}")
-    if cfg.batch_size < 1:
-        raise ValueError(f"--batch-size must be >= 1, got {cfg.batch_size}")
-    if cfg.attention not in ("gaussian", "softmax"):
-        raise ValueError(f"--attention must be gaussian or softmax, got {cfg.attention!r}")
-    if cfg.amp_dtype not in ("bf16", "fp16"):
-        raise ValueError(f"--amp-dtype must be bf16 or fp16, got {cfg.amp_dtype!r}")
     device = resolve_device(cfg.device)
     info = gdist.setup(device.type)
     if device.type == "cuda" and info.distributed:
         device = torch.device("cuda", torch.cuda.current_device())
-    quiet = cfg.quiet
-    out = Path(cfg.out)
+    trainer = None
     try:
-        return _train(cfg, info, device, out, quiet, CLASS_NAMES, IGNORE_INDEX, FeatureNormalizer, train_set, val_set)
+        trainer = Trainer(cfg, info, device, train_set, val_set)
+        return trainer.run()
     finally:
+        if trainer is not None:
+            trainer.close()
         gdist.cleanup(info)
 
 
-def _train(cfg, info, device, out, quiet, CLASS_NAMES, IGNORE_INDEX, FeatureNormalizer, train_set, val_set) -> TrainResult:
-    num_classes = len(CLASS_NAMES)
-    world, rank = info.world_size, info.rank
-    if cfg.batch_size % world != 0:
-        raise ValueError(f"--batch-size {cfg.batch_size} must be divisible by the number of processes ({world})")
-    per_rank_batch = cfg.batch_size // world
+class Trainer:
+    """One training run over a :class:`RunState`: ``Trainer(...)`` sets up, :meth:`run` trains."""
 
-    # ---- run directory / resume state
-    last_path, best_path = out / "last.pt", out / "best.pt"
-    resume_state = None
-    if cfg.resume:
-        if not last_path.is_file():
-            raise CheckpointError(f"--resume: no checkpoint to resume in {str(out)!r} (expected {last_path.name})")
-        resume_state = load_checkpoint(last_path, map_location="cpu")
-        check_config_matches(resume_state, cfg.to_dict(), keys=RUN_DEFINING, what="train_config")
-    elif last_path.exists() and not cfg.overwrite:
-        raise CheckpointError(
-            f"--out {str(out)!r} already holds a run (last.pt); pass --resume to continue it or --overwrite to start over"
-        )
+    def __init__(self, cfg: TrainConfig, info: gdist.DistInfo, device: torch.device, train_set=None, val_set=None):
+        self.cfg, self.info, self.device = cfg, info, device
+        self.rank, self.world = info.rank, info.world_size
+        if cfg.batch_size % self.world != 0:
+            raise ValueError(f"--batch-size {cfg.batch_size} must be divisible by the number of processes "
+                             f"({self.world})")
+        self.per_rank_batch = cfg.batch_size // self.world
+        self.out = Path(cfg.out)
+        self.last_path, self.best_path = self.out / "last.pt", self.out / "best.pt"
+        self.tensorboard = self._open_tensorboard_module()
+        self.state, self.history, self.stop_reason = RunState(), [], None
+        self.ddp = self.train_loader = self.val_loader = self.writer = None
+        resume = self._read_resume()
+        self._setup_data(train_set, val_set)
+        self._setup_model(resume)
+        self._setup_optimizer()
+        if resume is not None:
+            self._restore(resume)
+        self._write_run_files(fresh=resume is None)
 
-    # ---- data
-    if train_set is None:
-        train_set = open_split(cfg.data, "train", cfg.features, cfg.cache_dir, cfg.limit_train)
-    elif cfg.limit_train is not None:
-        train_set = _Limited(train_set, cfg.limit_train)
-    if val_set is None and cfg.data and cfg.val_split:
-        val_set = open_split(cfg.data, cfg.val_split, cfg.features, cfg.cache_dir, cfg.limit_val)
-    elif val_set is not None and cfg.limit_val is not None:
-        val_set = _Limited(val_set, cfg.limit_val)
-    if len(train_set) == 0:
-        raise DataError(f"--data {cfg.data!r}: the training split is empty")
-    if val_set is not None and len(val_set) == 0:
-        _log(f"[grt] warning: validation split {cfg.val_split!r} is empty; best.pt follows the last epoch", quiet)
-        val_set = None
+    # ---- set up
 
-    # feature normaliser, fit on the (un-augmented) training split; rank 0 fits, all use it
-    if resume_state is not None and resume_state.get("normalizer") is not None:
-        normalizer = FeatureNormalizer.from_state_dict(resume_state["normalizer"])
-    else:
-        state = None
-        if rank == 0:
-            state = FeatureNormalizer().fit(train_set, max_items=cfg.normalizer_items).state_dict()
-        normalizer = FeatureNormalizer.from_state_dict(gdist.broadcast_object(state))
-
-    train_data = _Augmented(train_set, cfg.features, cfg.seed) if cfg.augment else train_set
-    sampler = torch.utils.data.DistributedSampler(
-        train_data, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=False
-    )
-    steps_per_epoch = math.ceil(len(sampler) / per_rank_batch)
-    total_steps = cfg.epochs * steps_per_epoch
-
-    # ---- model, loss, optimiser, schedule
-    seed_everything(cfg.seed)
-    model_cfg = model_config_from(cfg, num_classes)
-    model = build_model(model_cfg).to(device)
-    model_cfg = _model_config_of(model, model_cfg)
-    if resume_state is not None:
-        check_config_matches(resume_state, model_cfg, what="model_config")
+    def _open_tensorboard_module(self):
+        if not self.cfg.tensorboard:
+            return None
         try:
-            model.load_state_dict(resume_state["model"])
-        except RuntimeError as exc:
-            raise CheckpointError(f"checkpoint weights do not fit the model: {str(exc).splitlines()[0]}") from None
-    criterion = GRTLoss(class_weights(num_classes, static_index=list(CLASS_NAMES).index("static")),
-                        ignore_index=IGNORE_INDEX).to(device)
-    decay, no_decay = [], []
-    for name, p in model.named_parameters():
-        (no_decay if p.dim() < 2 else decay).append(p)
-    optimizer = torch.optim.SGD(
-        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.lr, momentum=cfg.momentum,
-    )
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, total_steps), eta_min=0.0)
-    use_amp = bool(cfg.amp) and device.type == "cuda"
-    if cfg.amp and not use_amp:
-        _log("[grt] --amp ignored on CPU (the fused CPU kernels are float32/float64)", quiet)
-    amp_dtype = torch.bfloat16 if cfg.amp_dtype == "bf16" else torch.float16
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and amp_dtype == torch.float16)
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            raise ValueError("--tensorboard needs the tensorboard package: pip install 'grt[tensorboard]' "
+                             "(or tensorboard)") from None
+        return SummaryWriter
 
-    start_epoch, skip_steps, global_step, best_miou, last_metrics = 0, 0, 0, -1.0, None
-    history: List[dict] = []
-    if resume_state is not None:
-        optimizer.load_state_dict(resume_state["optimizer"])
-        scheduler.load_state_dict(resume_state["scheduler"])
-        if resume_state.get("scaler") is not None and scaler.is_enabled():
-            scaler.load_state_dict(resume_state["scaler"])
-        start_epoch = int(resume_state["epoch"])
-        skip_steps = int(resume_state.get("step_in_epoch", 0))
-        global_step = int(resume_state.get("global_step", start_epoch * steps_per_epoch + skip_steps))
-        best_miou = float(resume_state.get("best_miou", -1.0))
-        last_metrics = resume_state.get("metrics")
-        _log(f"[grt] resuming {last_path} at epoch {start_epoch + 1}/{cfg.epochs}, step {skip_steps}/{steps_per_epoch}", quiet)
+    def _read_resume(self) -> Optional[Dict[str, Any]]:
+        cfg = self.cfg
+        if not cfg.resume:
+            if self.last_path.exists() and not cfg.overwrite:
+                raise CheckpointError(f"--out {str(self.out)!r} already holds a run (last.pt); pass --resume to "
+                                      f"continue it or --overwrite to start over")
+            return None
+        if not self.last_path.is_file():
+            raise CheckpointError(f"--resume: no checkpoint to resume in {str(self.out)!r} "
+                                  f"(expected {self.last_path.name})")
+        ck = load_checkpoint(self.last_path, map_location="cpu")
+        check_config_matches(ck, cfg.to_dict(), keys=RUN_DEFINING, what="train_config")
+        for key in ("optimizer", "scheduler"):
+            if not isinstance(ck.get(key), dict):
+                raise CheckpointError(f"{str(self.last_path)!r} holds no {key} state, so it cannot be resumed "
+                                      f"(it can still be evaluated); start a new run with --overwrite")
+        done = int(ck["epoch"]) + (1 if int(ck.get("step_in_epoch", 0)) else 0)
+        if cfg.epochs < done:
+            raise CheckpointError(f"--epochs {cfg.epochs} is below the {done} epochs this run has begun")
+        return ck
 
-    ddp_model = model
-    if info.distributed:
-        ddp_model = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None
-        )
-    run_model = torch.compile(ddp_model) if cfg.compile else ddp_model
+    def _setup_data(self, train_set, val_set) -> None:
+        cfg = self.cfg
+        if train_set is None:
+            train_set = open_split(cfg.data, "train", cfg.features, cfg.cache_dir, cfg.limit_train)
+        elif cfg.limit_train is not None:
+            train_set = Limited(train_set, cfg.limit_train)
+        if val_set is None and cfg.data and cfg.val_split:
+            val_set = open_split(cfg.data, cfg.val_split, cfg.features, cfg.cache_dir, cfg.limit_val)
+        elif val_set is not None and cfg.limit_val is not None:
+            val_set = Limited(val_set, cfg.limit_val)
+        if len(train_set) == 0:
+            raise DataError(f"--data {cfg.data!r}: the training split is empty")
+        if val_set is not None and len(val_set) == 0:
+            _log(f"[grt] warning: validation split {cfg.val_split!r} is empty; best.pt follows the last epoch",
+                 cfg.quiet)
+            val_set = None
+        self.train_set, self.val_set = train_set, val_set
+        self.sampler = EpochSampler(torch.utils.data.DistributedSampler(
+            train_set, num_replicas=self.world, rank=self.rank, shuffle=True, seed=cfg.seed, drop_last=False))
+        self.steps_per_epoch = math.ceil(len(self.sampler.sampler) / self.per_rank_batch)
+        self.total_steps = max(1, cfg.epochs * self.steps_per_epoch)
+        pin = self.device.type == "cuda"
+        self.train_loader = make_loader(TrainItems(train_set, cfg.features, cfg.seed, cfg.augment),
+                                        self.per_rank_batch, workers=cfg.workers, seed=cfg.seed + self.rank,
+                                        sampler=self.sampler, pin=pin, persistent=True)
+        if val_set is not None:
+            self.val_loader = make_loader(val_set, self.per_rank_batch, workers=cfg.workers, pin=pin,
+                                          sampler=gdist.ShardSampler(len(val_set), self.rank, self.world),
+                                          persistent=True)
 
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        meta = {"train_config": cfg.to_dict(), "model_config": model_cfg, "world_size": world,
-                "device": str(device), "torch": torch.__version__,
-                "num_train": len(train_set), "num_val": len(val_set) if val_set is not None else 0,
-                "steps_per_epoch": steps_per_epoch,
-                "num_parameters": sum(p.numel() for p in model.parameters())}
-        (out / "config.json").write_text(json.dumps(meta, indent=2))
-        if resume_state is None:
-            (out / "log.jsonl").write_text("")
-    _log(f"[grt] training on {device} x{world}: {len(train_set)} train clouds, "
-         f"{len(val_set) if val_set is not None else 0} val clouds, {steps_per_epoch} steps/epoch, "
-         f"{sum(p.numel() for p in model.parameters()):,} parameters -> {out}", quiet)
+    def _setup_model(self, resume: Optional[Dict[str, Any]]) -> None:
+        cfg = self.cfg
+        seed_everything(cfg.seed)
+        self.model = GaussianRadarTransformer(cfg.model)
+        if resume is not None:
+            try:
+                self.model.load_state_dict(resume["model"])
+            except RuntimeError as exc:
+                raise CheckpointError(f"checkpoint weights do not fit the model: {str(exc).splitlines()[0]}") from None
+        else:  # statistics of the (un-augmented) training split; rank 0 fits, every rank uses them
+            from .data import FeatureNormalizer
 
-    val_loader = None
-    if val_set is not None:
-        val_loader = make_loader(val_set, per_rank_batch, shuffle=False, workers=cfg.workers,
-                                 sampler=gdist.ShardSampler(len(val_set), rank, world),
-                                 pin=device.type == "cuda")
+            stats = None
+            if self.rank == 0:
+                norm = FeatureNormalizer().fit(self.train_set, max_items=cfg.normalizer_items)
+                stats = (norm.mean.tolist(), norm.std.tolist())
+            self.model.input_norm.set_statistics(*gdist.broadcast_object(stats))
+        self.model.to(self.device)
+        self.ddp = self.model
+        if self.info.distributed:
+            self.ddp = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        self.run_model = torch.compile(self.ddp) if cfg.compile else self.ddp
+        self.criterion = GRTLoss(class_weights(len(CLASS_NAMES), static_index=STATIC),
+                                 ignore_index=IGNORE_INDEX).to(self.device)
 
-    def checkpoint_state(epoch_done: int, step_in_epoch: int) -> Dict[str, Any]:
+    def _setup_optimizer(self) -> None:
+        cfg = self.cfg
+        decay = [p for p in self.model.parameters() if p.dim() >= 2]
+        no_decay = [p for p in self.model.parameters() if p.dim() < 2]
+        self.optimizer = torch.optim.SGD(
+            [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=cfg.lr, momentum=cfg.momentum)
+        self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=self.total_steps,
+                                                                    eta_min=0.0)
+        self.use_amp = bool(cfg.amp) and self.device.type == "cuda"
+        if cfg.amp and not self.use_amp:
+            _log("[grt] --amp ignored on CPU (the fused CPU kernels are float32/float64)", cfg.quiet)
+        self.amp_dtype = torch.bfloat16 if cfg.amp_dtype == "bf16" else torch.float16
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.amp_dtype == torch.float16)
+
+    def _restore(self, ck: Dict[str, Any]) -> None:
+        st = self.state = RunState(
+            epoch=int(ck["epoch"]), step_in_epoch=int(ck.get("step_in_epoch", 0)),
+            global_step=int(ck.get("global_step", 0)), best_miou=float(ck.get("best_miou", -1.0)),
+            metrics=ck.get("metrics"), skipped_nonfinite=int(ck.get("skipped_nonfinite", 0)))
+        if st.global_step != st.epoch * self.steps_per_epoch + st.step_in_epoch:
+            raise CheckpointError(
+                f"{str(self.last_path)!r} is at epoch {st.epoch}, step {st.step_in_epoch} (global step "
+                f"{st.global_step}), which does not fit {self.steps_per_epoch} steps per epoch: the training "
+                f"split has changed since it was written")
+        try:
+            self.optimizer.load_state_dict(ck["optimizer"])
+        except (ValueError, KeyError, RuntimeError) as exc:
+            raise CheckpointError(f"{str(self.last_path)!r}: its optimizer state does not fit the model "
+                                  f"({exc})") from None
+        self._restore_schedule(ck["scheduler"], int(ck["train_config"]["epochs"]))
+        if ck.get("scaler") is not None and self.scaler.is_enabled():
+            self.scaler.load_state_dict(ck["scaler"])
+
+    def _restore_schedule(self, sd: Dict[str, Any], old_epochs: int) -> None:
+        """Load the scheduler state after checking it against the run; rebuild the cosine for a
+        new ``epochs``."""
+        old_total = max(1, old_epochs * self.steps_per_epoch)
+        expect = {"T_max": old_total, "eta_min": 0.0, "last_epoch": self.state.global_step,
+                  "base_lrs": [self.cfg.lr] * len(self.optimizer.param_groups)}
+        bad = [f"{k} {sd.get(k, '<absent>')!r}, expected {v!r}" for k, v in expect.items() if sd.get(k) != v]
+        if bad:
+            raise CheckpointError(f"{str(self.last_path)!r}: its scheduler state does not fit the run "
+                                  f"({'; '.join(bad)})")
+        self.scheduler.load_state_dict(sd)
+        if old_total != self.total_steps:
+            self.scheduler.T_max = self.total_steps
+            for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
+                group["lr"] = _cosine_lr(base, self.state.global_step, self.total_steps)
+            self.scheduler._last_lr = [g["lr"] for g in self.optimizer.param_groups]
+            _log(f"[grt] --epochs {old_epochs} -> {self.cfg.epochs}: cosine schedule rebuilt over "
+                 f"{self.total_steps} steps; lr at step {self.state.global_step} is now "
+                 f"{self.scheduler.get_last_lr()[0]:.5f}", self.cfg.quiet)
+
+    def _write_run_files(self, fresh: bool) -> None:
+        cfg, st = self.cfg, self.state
+        n_val = len(self.val_set) if self.val_set is not None else 0
+        n_params = sum(p.numel() for p in self.model.parameters())
+        if self.rank == 0:
+            saved = dataclasses.replace(cfg, resume=False, overwrite=False)
+            atomic_write_text(self.out / "config.json", json.dumps(saved.to_dict(), indent=2) + "\n")
+            run = {"world_size": self.world, "device": str(self.device), "torch": torch.__version__,
+                   "num_train": len(self.train_set), "num_val": n_val, "steps_per_epoch": self.steps_per_epoch,
+                   "num_parameters": n_params}
+            atomic_write_text(self.out / "run.json", json.dumps(run, indent=2) + "\n")
+            for path in (self.last_path, self.best_path):
+                remove_stale_temporaries(path)
+            if fresh:
+                atomic_write_text(self.out / "log.jsonl", "")
+            if self.tensorboard is not None:
+                self.writer = self.tensorboard(log_dir=str(self.out / "tensorboard"))
+        _log(f"[grt] training on {self.device} x{self.world}: {len(self.train_set)} train clouds, {n_val} val "
+             f"clouds, {self.steps_per_epoch} steps/epoch, {n_params:,} parameters -> {self.out}", cfg.quiet)
+        if st.epoch >= cfg.epochs:
+            _log(f"[grt] {str(self.out)!r} has finished its {cfg.epochs} epochs; nothing to do (raise --epochs "
+                 f"to extend it)", cfg.quiet)
+        elif not fresh:
+            _log(f"[grt] resuming {self.last_path} at epoch {st.epoch + 1}/{cfg.epochs}, step "
+                 f"{st.step_in_epoch}/{self.steps_per_epoch}", cfg.quiet)
+
+    # ---- the loop
+
+    def run(self) -> TrainResult:
+        cfg, st = self.cfg, self.state
+        with StopSignals() as self.signals:
+            while st.epoch < cfg.epochs:
+                if self._limit_reached():
+                    self.stop_reason = "max-steps"
+                else:
+                    meter = self.train_epoch()
+                if self.stop_reason is not None and st.step_in_epoch < self.steps_per_epoch:
+                    self._save_position()  # mid-epoch (or before its first step): stop here
+                    break
+                self.end_epoch(meter)  # (a stop on an epoch's last step finishes the epoch, then stops)
+                if self.stop_reason is None and st.epoch < cfg.epochs and _any_rank(self.signals.reason is not None,
+                                                                                   self.device):
+                    self.stop_reason = self.signals.reason or "ctrl-c"  # signalled during validation/saving
+                if self.stop_reason is not None:
+                    _log(f"[grt] stopped by {self._why()} after epoch {st.epoch} (global step {st.global_step}); "
+                         f"saved {self.last_path}; continue with grt train --resume {self.out}", cfg.quiet)
+                    break
+        return TrainResult(model=self.model, epochs_done=st.epoch, global_step=st.global_step,
+                           best_miou=st.best_miou, last_metrics=st.metrics, interrupted=self.stop_reason is not None,
+                           stop_reason=self.stop_reason, history=self.history, out=self.out, rank=self.rank,
+                           skipped_nonfinite=st.skipped_nonfinite)
+
+    def _limit_reached(self) -> bool:
+        return self.cfg.max_steps is not None and self.state.global_step >= self.cfg.max_steps
+
+    def _why(self) -> str:
+        return {"ctrl-c": "Ctrl-C", "sigterm": "SIGTERM"}.get(self.stop_reason, f"--max-steps {self.cfg.max_steps}")
+
+    def train_epoch(self) -> "_EpochMeter":
+        """Optimiser steps over the rest of the current epoch, until it ends or a stop is asked for."""
+        cfg, st = self.cfg, self.state
+        seed_everything(_epoch_seed(cfg.seed, st.epoch, self.rank))
+        self.sampler.set_epoch(st.epoch, st.step_in_epoch * self.per_rank_batch)
+        self.ddp.train()
+        meter = _EpochMeter(self.device)
+        bar = None
+        if cfg.progress and self.rank == 0 and not cfg.quiet:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.steps_per_epoch, initial=st.step_in_epoch, leave=False, dynamic_ncols=True,
+                       desc=f"epoch {st.epoch + 1}/{cfg.epochs}")
+        for batch in self.train_loader:
+            loss = self.train_step(batch, meter)
+            st.step_in_epoch += 1
+            st.global_step += 1
+            if bar is not None:
+                bar.update(1)
+                if st.step_in_epoch % 10 == 0 or st.step_in_epoch == self.steps_per_epoch:
+                    bar.set_postfix(loss=f"{float(loss):.3f}", lr=f"{self.scheduler.get_last_lr()[0]:.4f}")
+            if _any_rank(self.signals.reason is not None or self._limit_reached(), self.device):
+                self.stop_reason = self.signals.reason or ("max-steps" if self._limit_reached() else "ctrl-c")
+                break
+        if bar is not None:
+            bar.close()
+        meter.stop()
+        return meter
+
+    def train_step(self, batch: dict, meter: "_EpochMeter") -> torch.Tensor:
+        """One optimiser step on ``batch`` (or none, for a non-finite loss under ``skip``)."""
+        dev = self.device
+        points = batch["points"].to(dev, non_blocking=True)
+        feats = batch["features"].to(dev, non_blocking=True)
+        offset = batch["offset"].to(dev, non_blocking=True)
+        labels = batch["labels"].to(dev, non_blocking=True)
+        num_samples = self.model.sample_counts(batch["offset"])  # from the CPU offsets: no device sync
+        if self.cfg.compile:
+            _mark_dynamic(points, feats, offset)
+        with torch.autocast(dev.type, dtype=self.amp_dtype, enabled=self.use_amp):
+            logits = self.run_model(points, feats, offset, num_samples=num_samples)
+        loss, parts = self.criterion(logits, labels)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        loss = loss.detach()
+        if _any_rank(not bool(torch.isfinite(loss)), dev):  # the step's one host sync
+            self._nonfinite_loss(loss)
+            self.optimizer.zero_grad(set_to_none=True)
+        else:
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            meter.add(loss, parts, batch)
+        self.scheduler.step()
+        return loss
+
+    def _nonfinite_loss(self, loss: torch.Tensor) -> None:
+        cfg, st = self.cfg, self.state
+        where = (f"epoch {st.epoch + 1}, step {st.step_in_epoch + 1}/{self.steps_per_epoch} "
+                 f"(global step {st.global_step + 1})")
+        if cfg.on_nonfinite == "skip":
+            st.skipped_nonfinite += 1
+            _log(f"[grt] warning: non-finite loss ({float(loss)}) at {where}: batch skipped "
+                 f"({st.skipped_nonfinite} so far)", cfg.quiet)
+            return
+        raise NonFiniteError(
+            f"non-finite loss ({float(loss)}) at {where}: training stopped and nothing of this epoch was saved "
+            f"(last.pt holds the state after epoch {st.epoch}). Likely causes: a learning rate too high "
+            f"(--lr {cfg.lr}), non-finite or huge input features in the data, or fp16 overflow (--amp-dtype "
+            f"fp16); --on-nonfinite skip skips such batches instead")
+
+    def end_epoch(self, meter: "_EpochMeter") -> None:
+        """Epoch summary, validation, last.pt / best.pt, log line."""
+        cfg, st = self.cfg, self.state
+        record = {"epoch": st.epoch + 1, "global_step": st.global_step, **meter.summary(),
+                  "lr": self.scheduler.get_last_lr()[0], "skipped_nonfinite": st.skipped_nonfinite}
+        self._check_weights(f"after epoch {st.epoch + 1}")
+        improved = self._validate(record)
+        st.epoch, st.step_in_epoch = st.epoch + 1, 0
+        self.history.append(record)
+        if self.rank == 0:
+            state = self._checkpoint()
+            save_checkpoint(self.last_path, state)
+            if improved:
+                save_checkpoint(self.best_path, state)
+            with open(self.out / "log.jsonl", "a") as f:
+                f.write(json.dumps(record) + "\n")
+            self._tensorboard(record)
+            msg = (f"[grt] epoch {st.epoch}/{cfg.epochs}  loss {record['loss']:.4f}  lr {record['lr']:.5f}  "
+                   f"{record['train_clouds_per_s']:.1f} clouds/s")
+            if "val_miou" in record:
+                msg += f"  val mIoU {100 * record['val_miou']:.1f}  F1 {100 * record['val_f1']:.1f}"
+                msg += "  (best)" if improved else ""
+            _log(msg, cfg.quiet)
+        gdist.barrier()
+
+    def _validate(self, record: dict) -> bool:
+        """Validation metrics into ``record`` when due; whether best.pt should follow this epoch."""
+        cfg, st = self.cfg, self.state
+        due = (st.epoch + 1) % cfg.val_every == 0 or st.epoch + 1 == cfg.epochs
+        if self.val_loader is None or not due:
+            return self.val_loader is None  # no validation: best follows last
+        t = time.perf_counter()
+        cm = evaluate_model(self.model, self.val_loader, num_classes=len(CLASS_NAMES), device=self.device,
+                            ignore_index=IGNORE_INDEX, amp_dtype=self.amp_dtype if self.use_amp else None)
+        dt = time.perf_counter() - t
+        st.metrics = metrics = cm.compute(CLASS_NAMES)
+        record.update(val_miou=metrics["miou"], val_f1=metrics["f1"],
+                      val_iou={k: v["iou"] for k, v in metrics["per_class"].items()},
+                      val_clouds_per_s=len(self.val_set) / dt if dt > 0 else None)
+        if metrics["miou"] > st.best_miou:
+            st.best_miou = metrics["miou"]
+            return True
+        return False
+
+    def _check_weights(self, when: str) -> None:
+        bad = nonfinite_entry(self.model.state_dict())
+        if bad is not None:
+            raise NonFiniteError(f"the weights became non-finite ({bad}) {when}, though every loss was finite; "
+                                 f"they were not saved (last.pt holds epoch {self.state.epoch}). Lower --lr")
+
+    def _save_position(self) -> None:
+        """last.pt at the current (mid-epoch) position, after a stop request."""
+        st = self.state
+        self._check_weights(f"at epoch {st.epoch + 1}, step {st.step_in_epoch}")
+        if self.rank == 0:
+            save_checkpoint(self.last_path, self._checkpoint())
+        _log(f"[grt] stopped by {self._why()} at epoch {st.epoch + 1}, step {st.step_in_epoch}/"
+             f"{self.steps_per_epoch} (global step {st.global_step}); saved {self.last_path}; continue with "
+             f"grt train --resume {self.out}", self.cfg.quiet)
+
+    def _checkpoint(self) -> Dict[str, Any]:
+        st = self.state
         return {
-            "model": unwrap_model(model).state_dict(),
-            "model_config": model_cfg,
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "scaler": scaler.state_dict() if scaler.is_enabled() else None,
-            "epoch": epoch_done,
-            "step_in_epoch": step_in_epoch,
-            "global_step": global_step,
-            "train_config": cfg.to_dict(),
-            "normalizer": normalizer.state_dict(),
+            "model": self.model.state_dict(),
+            "model_config": self.cfg.model.to_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
+            "epoch": st.epoch,
+            "step_in_epoch": st.step_in_epoch,
+            "global_step": st.global_step,
+            "skipped_nonfinite": st.skipped_nonfinite,
+            "train_config": self.cfg.to_dict(),
             "class_names": list(CLASS_NAMES),
-            "features": list(cfg.features),
-            "best_miou": best_miou,
-            "metrics": last_metrics,
+            "features": list(self.cfg.features),
+            "best_miou": st.best_miou,
+            "metrics": st.metrics,
         }
 
-    interrupted = False
-    stop_reason = None
-    epochs_done = start_epoch
-    with _StopFlag() as stop:
-        for epoch in range(start_epoch, cfg.epochs):
-            seed_everything(_epoch_seed(cfg.seed, epoch, rank))
-            sampler.set_epoch(epoch)
-            if isinstance(train_data, _Augmented):
-                train_data.epoch = epoch
-            skip = skip_steps if epoch == start_epoch else 0
-            # a resumed epoch starts after the batches it already trained on (the augmentation
-            # of an item depends only on (seed, epoch, index), so skipping them changes nothing)
-            epoch_sampler = _Skip(sampler, skip * per_rank_batch) if skip else sampler
-            loader = make_loader(train_data, per_rank_batch, shuffle=False, workers=cfg.workers,
-                                 seed=_epoch_seed(cfg.seed, epoch, rank), sampler=epoch_sampler,
-                                 pin=device.type == "cuda")
-            ddp_model.train()
-            sums = torch.zeros(4, dtype=torch.float64, device=device)  # loss, lovasz, ce, batches
-            clouds = points = 0
-            t0 = time.perf_counter()
-            bar = None
-            if cfg.progress and rank == 0 and not quiet:
-                from tqdm import tqdm
+    def _tensorboard(self, record: dict) -> None:
+        if self.writer is None:
+            return
+        step = record["global_step"]
+        for key, value in record.items():
+            if isinstance(value, (int, float)) and key not in ("epoch", "global_step"):
+                self.writer.add_scalar(key.replace("val_", "val/", 1), value, step)
+        for name, iou in (record.get("val_iou") or {}).items():
+            if iou is not None:
+                self.writer.add_scalar(f"val/iou_{name}", iou, step)
+        self.writer.flush()
 
-                bar = tqdm(total=steps_per_epoch, initial=skip, desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                           dynamic_ncols=True, leave=False)
-            step = skip
-            for step, batch in enumerate(loader, start=skip + 1):
-                feats = normalizer(batch["features"])
-                pts = batch["points"].to(device, non_blocking=True)
-                feats = feats.to(device, non_blocking=True)
-                off = batch["offset"].to(device, non_blocking=True)
-                labels = batch["labels"].to(device, non_blocking=True)
-                with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp):
-                    logits = run_model(pts, feats, off)
-                loss, parts = criterion(logits, labels)
-                optimizer.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
-                scheduler.step()
-                global_step += 1
-                sums += torch.stack([loss.detach().double(), parts["lovasz"].double(), parts["ce"].double(),
-                                     torch.ones((), dtype=torch.float64, device=device)])
-                clouds += int(batch["offset"].numel())
-                points += int(batch["points"].shape[0])
-                if bar is not None:
-                    bar.update(1)
-                    if step % 10 == 0 or step == steps_per_epoch:
-                        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", lr=f"{scheduler.get_last_lr()[0]:.4f}")
-                limit_hit = cfg.max_steps is not None and global_step >= cfg.max_steps
-                if _any_rank(stop.requested or limit_hit, device):
-                    interrupted = True
-                    stop_reason = "ctrl-c" if stop.requested else "max-steps"
-                    break
-            if bar is not None:
-                bar.close()
-            del loader
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            dt = time.perf_counter() - t0
+    def close(self) -> None:
+        """Release the loaders' workers, the DDP wrapper (it holds the process group) and the log writer."""
+        self.train_loader = self.val_loader = None
+        self.ddp = self.run_model = None
+        if self.writer is not None:
+            self.writer.close()
 
-            why = "Ctrl-C" if stop.requested else f"--max-steps {cfg.max_steps}"
-            if interrupted and step < steps_per_epoch:  # mid-epoch: save the position and stop
-                if rank == 0:
-                    save_checkpoint(last_path, checkpoint_state(epoch, step))
-                _log(f"[grt] stopped by {why} at epoch {epoch + 1}, step {step}/{steps_per_epoch} "
-                     f"(global step {global_step}); saved {last_path}; continue with --resume", quiet)
-                break
-            # (a stop on the last step of an epoch finishes the epoch normally, then stops)
 
-            # ---- epoch summary, validation, checkpoints
-            if gdist.is_initialized() and world > 1:
-                torch.distributed.all_reduce(sums)
-                counts = torch.tensor([clouds, points], dtype=torch.float64, device=device)
-                torch.distributed.all_reduce(counts)
-                clouds, points = int(counts[0]), int(counts[1])
-            s = sums.cpu().tolist()
-            nb = max(s[3], 1.0)
-            record = {
-                "epoch": epoch + 1, "global_step": global_step,
-                "loss": s[0] / nb, "lovasz": s[1] / nb, "ce": s[2] / nb,
-                "lr": scheduler.get_last_lr()[0],
+class _EpochMeter:
+    """Loss sums (on the device, no sync per step), cloud/point counts and wall time of one epoch."""
+
+    def __init__(self, device):
+        self.device = device
+        self.sums = torch.zeros(4, dtype=torch.float64, device=device)  # loss, lovasz, ce, batches
+        self.clouds = self.points = 0
+        self.t0, self.seconds = time.perf_counter(), None
+
+    def add(self, loss: torch.Tensor, parts: dict, batch: dict) -> None:
+        one = torch.ones((), dtype=torch.float64, device=self.device)
+        self.sums += torch.stack([loss.double(), parts["lovasz"].double(), parts["ce"].double(), one])
+        self.clouds += int(batch["offset"].numel())
+        self.points += int(batch["points"].shape[0])
+
+    def stop(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self.seconds = time.perf_counter() - self.t0
+
+    def summary(self) -> dict:
+        """Mean losses and throughput over all ranks."""
+        sums = self.sums
+        counts = torch.tensor([self.clouds, self.points], dtype=torch.float64, device=self.device)
+        if gdist.is_initialized() and gdist.world_size() > 1:
+            torch.distributed.all_reduce(sums)
+            torch.distributed.all_reduce(counts)
+        s, (clouds, points) = sums.cpu().tolist(), counts.cpu().tolist()
+        nb, dt = max(s[3], 1.0), self.seconds
+        return {"loss": s[0] / nb, "lovasz": s[1] / nb, "ce": s[2] / nb,
                 "train_clouds_per_s": clouds / dt if dt > 0 else None,
-                "train_points_per_s": points / dt if dt > 0 else None,
-                "epoch_time_s": dt,
-            }
-            is_last = epoch + 1 == cfg.epochs
-            if val_loader is not None and ((epoch + 1) % max(1, cfg.val_every) == 0 or is_last):
-                tv = time.perf_counter()
-                cm = evaluate_model(unwrap_model(model), val_loader, num_classes=num_classes, device=device,
-                                    normalizer=normalizer, ignore_index=IGNORE_INDEX,
-                                    amp_dtype=amp_dtype if use_amp else None)
-                vt = time.perf_counter() - tv
-                metrics = cm.compute(CLASS_NAMES)
-                last_metrics = metrics
-                record["val_miou"] = metrics["miou"]
-                record["val_f1"] = metrics["f1"]
-                record["val_iou"] = {k: v["iou"] for k, v in metrics["per_class"].items()}
-                record["val_clouds_per_s"] = len(val_set) / vt if vt > 0 else None
-                improved = metrics["miou"] > best_miou
-                if improved:
-                    best_miou = metrics["miou"]
-            else:
-                improved = val_loader is None  # no validation: best follows last
-            history.append(record)
-            if rank == 0:
-                state = checkpoint_state(epoch + 1, 0)
-                save_checkpoint(last_path, state)
-                if improved:
-                    save_checkpoint(best_path, state)
-                with open(out / "log.jsonl", "a") as f:
-                    f.write(json.dumps(record) + "\n")
-                msg = (f"[grt] epoch {epoch + 1}/{cfg.epochs}  loss {record['loss']:.4f}  lr {record['lr']:.5f}  "
-                       f"{record['train_clouds_per_s']:.1f} clouds/s")
-                if "val_miou" in record:
-                    msg += f"  val mIoU {100 * record['val_miou']:.1f}  F1 {100 * record['val_f1']:.1f}"
-                    msg += "  (best)" if improved else ""
-                _log(msg, quiet)
-            epochs_done = epoch + 1
-            gdist.barrier()
-            if not interrupted and epochs_done < cfg.epochs and _any_rank(stop.requested, device):
-                interrupted, stop_reason, why = True, "ctrl-c", "Ctrl-C"  # pressed during validation/saving
-            if interrupted:
-                _log(f"[grt] stopped by {why} after epoch {epoch + 1} (global step {global_step}); "
-                     f"saved {last_path}; continue with --resume", quiet)
-                break
-
-    return TrainResult(model=unwrap_model(model), epochs_done=epochs_done, global_step=global_step,
-                       best_miou=best_miou, last_metrics=last_metrics, interrupted=interrupted,
-                       stop_reason=stop_reason, history=history, out=out, rank=rank)
+                "train_points_per_s": points / dt if dt > 0 else None, "epoch_time_s": dt}

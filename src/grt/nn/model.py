@@ -1,20 +1,26 @@
-"""The Gaussian Radar Transformer (paper Sec. III and IV) and its Table II ablations."""
+"""The Gaussian Radar Transformer (paper Sec. III and IV, docs/model.md), its one
+configuration dataclass :class:`ModelConfig`, the input normaliser it carries,
+and the switches of the paper's Table II ablation."""
 
 from __future__ import annotations
 
-from typing import Sequence
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
 
 import torch
 from torch import nn
 
 from .. import ops
+from ..ops.knn import MAX_K
 from .attention import GaussianTransformerBlock, check_packed
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
 
-__all__ = ["GaussianRadarTransformer", "TABLE_II"]
+__all__ = ["GaussianRadarTransformer", "ModelConfig", "InputNormalizer", "TABLE_II"]
 
-#: Constructor switches of the paper's Table II (component ablation on the
-#: RadarScenes validation set; paper mIoU A 61.0, B 64.7, C 65.5, D 66.8, E 68.3).
+#: ``ModelConfig`` switches of the paper's Table II (component ablation on the
+#: RadarScenes validation set; paper mIoU A 61.0, B 64.7, C 65.5, D 66.8, E 68.3):
+#: ``ModelConfig(**TABLE_II["A"])`` or :meth:`ModelConfig.table_ii`.
 #: A: every module replaced by its common substitute (kNN max pooling, inverse-
 #: distance interpolation, softmax vector attention) - Point-Transformer style;
 #: B: + attentive downsampling; C: attentive upsampling only; D: ADS + AUS;
@@ -27,18 +33,18 @@ TABLE_II = {
     "E": dict(ads=True, aus=True, attention="gaussian"),
 }
 
+ATTENTIONS = ("gaussian", "softmax")
 
-class GaussianRadarTransformer(nn.Module):
-    """U-Net of Gaussian transformer blocks for per-point semantic segmentation.
 
-    Layout (paper Sec. IV, widths ``w = (32, 64, 128, 256, 512)``):
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or int(value) != value or int(value) <= 0:
+        raise ValueError(f"ModelConfig: {name} must be a positive int, got {value!r}")
+    return int(value)
 
-    * stem: ``Linear(in_channels, w0)`` + GTB(w0) on all ``N`` points;
-    * encoder: 4 x (downsampling to half the points, ``w[l-1] -> w[l]``, + GTB(w[l])),
-      reaching ``N/16`` points (per cloud, rounded up, at least 1);
-    * decoder: 4 x (upsampling ``w[l] -> w[l-1]`` with the encoder features
-      of level ``l-1`` as skip connection, + GTB(w[l-1])), back to ``N`` points;
-    * head: ``Linear - LayerNorm - GELU - Linear -> num_classes``.
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every architecture option of :class:`GaussianRadarTransformer` (the paper's network by default).
 
     Args:
         in_channels: input features per point (radar: x, y, v_r, rcs = 4).
@@ -47,76 +53,165 @@ class GaussianRadarTransformer(nn.Module):
         ads: attentive downsampling (``False``: kNN max pooling).
         aus: attentive upsampling (``False``: 3-NN inverse-distance interpolation).
         attention: ``"gaussian"`` (GTL) or ``"softmax"`` vector attention.
-        num_neighbors: ``k`` of every GTL (16).
+        num_neighbors: ``k`` of every GTL (16; at most ``grt.ops.knn.MAX_K`` = 128).
         sampling_neighbors: ``k`` of ADS / AUS (9).
         ratio: fraction of points kept by each downsampling (0.5).
         point_dim: coordinates per point ``D`` (2 for radar; 3 works too).
 
-    ``forward(points (N, D) float, features (N, in_channels), offset (B,) int, *, num_samples=None)
-    -> logits (N, num_classes)``, rows in the order of ``points``.  Clouds are
-    processed independently (no information crosses clouds).  The per-level
-    sample totals are read from the device once per forward (one host sync,
-    see :meth:`sample_counts`) unless given as ``num_samples``, a sequence of
-    ``len(widths) - 1`` ints, which makes the forward sync-free (CUDA-graph
-    capture, ``torch.compile(fullgraph=True)``).  They must equal
-    ``model.sample_counts(offset)`` (checked on the CPU; trusted on CUDA,
-    where the kernels stay memory safe but the result would be wrong).
+    Invalid values raise ``ValueError`` naming the field when the config is made.
     """
 
-    def __init__(
-        self,
-        in_channels: int = 4,
-        num_classes: int = 6,
-        widths: Sequence[int] = (32, 64, 128, 256, 512),
-        ads: bool = True,
-        aus: bool = True,
-        attention: str = "gaussian",
-        num_neighbors: int = 16,
-        *,
-        sampling_neighbors: int = 9,
-        ratio: float = 0.5,
-        point_dim: int = 2,
-    ):
-        super().__init__()
-        widths = tuple(int(w) for w in widths)
-        if len(widths) < 1 or any(w <= 0 for w in widths):
-            raise ValueError(f"GaussianRadarTransformer: widths must be positive ints, got {widths}")
-        if in_channels <= 0 or num_classes <= 0:
-            raise ValueError(f"GaussianRadarTransformer: need in_channels > 0 and num_classes > 0, got "
-                             f"{in_channels}, {num_classes}")
-        self._config = dict(
-            in_channels=in_channels, num_classes=num_classes, widths=widths, ads=bool(ads), aus=bool(aus),
-            attention=attention, num_neighbors=num_neighbors, sampling_neighbors=sampling_neighbors,
-            ratio=ratio, point_dim=point_dim,
-        )
-        self.in_channels, self.num_classes, self.widths = in_channels, num_classes, widths
-        self.ratio, self.point_dim = ratio, point_dim
-        block = dict(num_neighbors=num_neighbors, mode=attention, point_dim=point_dim)
+    in_channels: int = 4
+    num_classes: int = 6
+    widths: Sequence[int] = (32, 64, 128, 256, 512)
+    ads: bool = True
+    aus: bool = True
+    attention: str = "gaussian"
+    num_neighbors: int = 16
+    sampling_neighbors: int = 9
+    ratio: float = 0.5
+    point_dim: int = 2
 
-        self.stem = nn.Linear(in_channels, widths[0])
+    def __post_init__(self):
+        widths = tuple(_positive_int("widths", w) for w in self.widths)
+        if not widths:
+            raise ValueError("ModelConfig: widths must hold at least one width")
+        object.__setattr__(self, "widths", widths)
+        for name in ("in_channels", "num_classes", "num_neighbors", "sampling_neighbors", "point_dim"):
+            object.__setattr__(self, name, _positive_int(name, getattr(self, name)))
+        for name in ("num_neighbors", "sampling_neighbors"):
+            if getattr(self, name) > MAX_K:
+                raise ValueError(f"ModelConfig: {name}={getattr(self, name)} exceeds the kNN limit "
+                                 f"grt.ops.knn.MAX_K = {MAX_K}")
+        if self.point_dim < 2:
+            raise ValueError(f"ModelConfig: point_dim must be >= 2, got {self.point_dim}")
+        if self.attention not in ATTENTIONS:
+            raise ValueError(f"ModelConfig: attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
+        if not 0.0 < float(self.ratio) <= 1.0:
+            raise ValueError(f"ModelConfig: ratio must be in (0, 1], got {self.ratio!r}")
+        object.__setattr__(self, "ratio", float(self.ratio))
+        object.__setattr__(self, "ads", bool(self.ads))
+        object.__setattr__(self, "aus", bool(self.aus))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
+        """A config from a mapping of its fields (a checkpoint's or config file's ``model`` entry);
+        an unknown key raises ``ValueError`` naming it."""
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown option(s) {', '.join(unknown)}")
+        return cls(**d)
+
+    @classmethod
+    def table_ii(cls, row: str, **overrides) -> "ModelConfig":
+        """The configuration of Table II row ``row`` (``"A"`` .. ``"E"``), other fields from ``overrides``."""
+        if row not in TABLE_II:
+            raise ValueError(f"ModelConfig.table_ii: row must be one of {', '.join(TABLE_II)}, got {row!r}")
+        return cls(**{**TABLE_II[row], **overrides})
+
+    def to_dict(self) -> dict:
+        """Plain values (``widths`` as a tuple): ``ModelConfig(**cfg.to_dict()) == cfg``."""
+        return dataclasses.asdict(self)
+
+
+class InputNormalizer(nn.Module):
+    """Per-channel standardisation ``(features - mean) / std``, the network's first step.
+
+    ``mean`` and ``std`` are buffers (in the ``state_dict``), so a loaded model is
+    right on raw features.  They start as 0 and 1 (identity); training copies the
+    statistics of a fitted ``grt.data.FeatureNormalizer`` in with :meth:`set_statistics`.
+    """
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(channels))
+        self.register_buffer("std", torch.ones(channels))
+
+    @torch.no_grad()
+    def set_statistics(self, mean, std) -> None:
+        """Copy ``mean``/``std`` (``(C,)`` sequences or tensors) in; ``std`` must be finite and > 0."""
+        mean = torch.as_tensor(mean, dtype=torch.float64).reshape(-1)
+        std = torch.as_tensor(std, dtype=torch.float64).reshape(-1)
+        if mean.shape != self.mean.shape or std.shape != self.std.shape:
+            raise ValueError(f"InputNormalizer: need {self.mean.numel()} mean and std values, got "
+                             f"{mean.numel()} and {std.numel()}")
+        if not (torch.isfinite(mean).all() and torch.isfinite(std).all() and (std > 0).all()):
+            raise ValueError(f"InputNormalizer: mean must be finite and std finite and > 0, got "
+                             f"mean={mean.tolist()}, std={std.tolist()}")
+        self.mean.copy_(mean)
+        self.std.copy_(std)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return (features - self.mean.to(features.dtype)) / self.std.to(features.dtype)
+
+
+class GaussianRadarTransformer(nn.Module):
+    """U-Net of Gaussian transformer blocks for per-point semantic segmentation.
+
+    Layout (paper Sec. IV, widths ``w = (32, 64, 128, 256, 512)``; docs/model.md):
+
+    * input: :class:`InputNormalizer` (``(features - mean) / std``, buffers);
+    * stem: ``Linear(in_channels, w0)`` + GTB(w0) on all ``N`` points;
+    * encoder: 4 x (downsampling to half the points, ``w[l-1] -> w[l]``, + GTB(w[l])),
+      reaching ``N/16`` points (per cloud, rounded up, at least 1);
+    * decoder: 4 x (upsampling ``w[l] -> w[l-1]`` with the encoder features
+      of level ``l-1`` as skip connection, + GTB(w[l-1])), back to ``N`` points;
+    * head: ``Linear - LayerNorm - GELU - Linear -> num_classes``.
+
+    Built from a :class:`ModelConfig` (``GaussianRadarTransformer(cfg)``) or from its
+    fields as keywords (``GaussianRadarTransformer(widths=(16, 32), ads=False)``);
+    keywords given with a config override its fields.  ``model.model_config`` is the
+    config, ``model.config()`` its fields as a dict.
+
+    ``forward(points (N, D) float, features (N, in_channels), offset (B,) int, *, num_samples=None)
+    -> logits (N, num_classes)``, rows in the order of ``points``; ``features`` are raw
+    (the model normalises them).  Clouds are processed independently (no information
+    crosses clouds).  The per-level sample totals are read from the device once per
+    forward (one host sync, see :meth:`sample_counts`) unless given as ``num_samples``,
+    a sequence of ``len(widths) - 1`` ints, which makes the forward sync-free (CUDA-graph
+    capture, ``torch.compile(fullgraph=True)``; a data loader computes them from its CPU
+    offsets with ``model.sample_counts(offset_cpu)``, which does not sync).  They must
+    equal ``model.sample_counts(offset)`` (checked on the CPU; trusted on CUDA, where
+    the kernels stay memory safe but the result would be wrong).
+    """
+
+    def __init__(self, config: ModelConfig | None = None, /, **fields):
+        super().__init__()
+        if config is not None and not isinstance(config, ModelConfig):
+            raise TypeError(f"GaussianRadarTransformer: config must be a grt.nn.ModelConfig, got "
+                            f"{type(config).__name__} (pass the other options as keywords)")
+        cfg = ModelConfig(**fields) if config is None else dataclasses.replace(config, **fields)
+        self.model_config = cfg
+        self.in_channels, self.num_classes, self.widths = cfg.in_channels, cfg.num_classes, cfg.widths
+        self.ratio, self.point_dim = cfg.ratio, cfg.point_dim
+        widths = cfg.widths
+        block = dict(num_neighbors=cfg.num_neighbors, mode=cfg.attention, point_dim=cfg.point_dim)
+
+        self.input_norm = InputNormalizer(cfg.in_channels)
+        self.stem = nn.Linear(cfg.in_channels, widths[0])
         self.stem_block = GaussianTransformerBlock(widths[0], **block)
         self.down = nn.ModuleList(
-            AttentiveDownsampling(widths[l - 1], widths[l], sampling_neighbors, ratio,
-                                  mode="attentive" if ads else "maxpool", point_dim=point_dim)
+            AttentiveDownsampling(widths[l - 1], widths[l], cfg.sampling_neighbors, cfg.ratio,
+                                  mode="attentive" if cfg.ads else "maxpool", point_dim=cfg.point_dim)
             for l in range(1, len(widths))
         )
         self.encoder = nn.ModuleList(GaussianTransformerBlock(widths[l], **block) for l in range(1, len(widths)))
         # decoder stage l (coarse level l -> fine level l-1), stored deepest first
         self.up = nn.ModuleList(
-            AttentiveUpsampling(widths[l], widths[l - 1], widths[l - 1], sampling_neighbors,
-                                mode="attentive" if aus else "interpolate", point_dim=point_dim)
+            AttentiveUpsampling(widths[l], widths[l - 1], widths[l - 1], cfg.sampling_neighbors,
+                                mode="attentive" if cfg.aus else "interpolate", point_dim=cfg.point_dim)
             for l in range(len(widths) - 1, 0, -1)
         )
         self.decoder = nn.ModuleList(GaussianTransformerBlock(widths[l - 1], **block)
                                      for l in range(len(widths) - 1, 0, -1))
         self.head = nn.Sequential(
             nn.Linear(widths[0], widths[0], bias=False), nn.LayerNorm(widths[0]), nn.GELU(),
-            nn.Linear(widths[0], num_classes),
+            nn.Linear(widths[0], cfg.num_classes),
         )
 
     def config(self) -> dict:
-        """Constructor kwargs: ``GaussianRadarTransformer(**model.config())`` rebuilds the architecture."""
-        return dict(self._config)
+        """The config's fields: ``GaussianRadarTransformer(**model.config())`` rebuilds the architecture."""
+        return self.model_config.to_dict()
 
     def level_offsets(self, offset: torch.Tensor) -> list[torch.Tensor]:
         """``offset`` of every level, finest first: ``len(widths)`` tensors ``(B,)`` (no host sync)."""
@@ -126,7 +221,8 @@ class GaussianRadarTransformer(nn.Module):
         return offsets
 
     def sample_counts(self, offset: torch.Tensor, level_offsets: list[torch.Tensor] | None = None) -> list[int]:
-        """Total points ``M_l`` of levels ``1 .. len(widths)-1`` (ints), read from the device in one sync."""
+        """Total points ``M_l`` of levels ``1 .. len(widths)-1`` (ints); one device->host copy
+        when ``offset`` is on the GPU, none when it is on the CPU."""
         level_offsets = self.level_offsets(offset) if level_offsets is None else level_offsets
         if len(level_offsets) < 2:
             return []
@@ -143,11 +239,11 @@ class GaussianRadarTransformer(nn.Module):
             num_samples = self.sample_counts(offset, offsets)  # the forward's one device->host sync
         elif len(num_samples) != stages:
             raise ValueError(f"GaussianRadarTransformer: num_samples needs {stages} ints, got {len(num_samples)}")
+        x = self.stem(self.input_norm(features))
         if points.shape[0] == 0:  # nothing to segment (every cloud empty)
-            return self.head(self.stem(features))
+            return self.head(x)
 
         # stem: FC to w0 and a GTB on all points
-        x = self.stem(features)
         neighbors = self.stem_block.neighbors(points, offset)
         x = self.stem_block(points, x, offset, neighbors, check_neighbors=False)
         levels = [(points, x, offset, neighbors)]

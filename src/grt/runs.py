@@ -1,0 +1,194 @@
+"""Run helpers shared by ``grt train``, ``grt eval`` and ``grt predict``: the
+device, the data set root and its splits, data loaders, the model from its
+config, and the dataset views training iterates over.
+
+Training data order and augmentation: :class:`EpochSampler` yields
+``(epoch, index)`` keys in the order of a ``DistributedSampler`` for that epoch
+(optionally without its first batches, to resume mid-epoch) and
+:class:`TrainItems` returns item ``index``, augmented with a generator seeded by
+``(seed, epoch, index)``.  The clouds of a batch therefore depend neither on the
+number of DataLoader workers nor on their lifetime, which lets one loader with
+persistent workers serve every epoch.
+"""
+
+from __future__ import annotations
+
+import signal
+import warnings
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+__all__ = ["DataError", "resolve_device", "check_data_root", "open_split", "make_loader", "build_model",
+           "Limited", "TrainItems", "EpochSampler"]
+
+
+class DataError(ValueError):
+    """The --data directory does not hold a usable data set."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA if available else CPU; ``cuda`` without a GPU -> error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda requested but no CUDA device is available (this torch build: "
+                         f"{torch.__version__}, cuda={torch.version.cuda})")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device must be auto, cpu or cuda, got {name!r}")
+    return dev
+
+
+def check_data_root(path) -> Path:
+    """Fail early, in one line, when ``path`` is not a RadarScenes-style root
+    (``<path>/data/sequences.json`` or ``<path>/sequences.json``)."""
+    p = Path(path)
+    if not str(path):
+        raise DataError("--data is required (a RadarScenes root holding data/sequences.json)")
+    if not p.exists():
+        raise DataError(f"--data {str(path)!r} does not exist")
+    if not p.is_dir():
+        raise DataError(f"--data {str(path)!r} is not a directory")
+    if not ((p / "data" / "sequences.json").is_file() or (p / "sequences.json").is_file()):
+        raise DataError(f"--data {str(path)!r} holds no RadarScenes data (no data/sequences.json inside)")
+    return p
+
+
+def open_split(root, split: str, features, cache_dir=None, limit: Optional[int] = None):
+    """``grt.data.RadarScenes`` of ``split`` (its first ``limit`` clouds, evenly spread) with a
+    clear error when unusable."""
+    from .data import RadarScenes
+    from .data.labels import SPLITS
+
+    if split not in SPLITS:
+        raise ValueError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+    check_data_root(root)
+    try:
+        ds = RadarScenes(root, split=split, features=tuple(features), cache_dir=cache_dir)
+    except (OSError, KeyError, ValueError, RuntimeError) as exc:
+        raise DataError(f"--data {str(root)!r}: cannot read split {split!r}: {exc}") from None
+    return ds if limit is None else Limited(ds, limit)
+
+
+def _worker_init(_worker_id: int) -> None:
+    # Ctrl-C and SIGTERM are handled by the main process (it finishes the step and
+    # saves); workers must survive them so the main process can shut them down.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def make_loader(dataset, batch_size: int, *, shuffle: bool = False, workers: int = 0, seed: int = 0, sampler=None,
+                pin: bool = False, persistent: bool = False, prefetch: int = 4):
+    """DataLoader of packed batches (``grt.data.collate``); ``pin`` for CUDA (pinned host memory,
+    so ``.to(device, non_blocking=True)`` overlaps), ``persistent`` keeps the ``workers`` alive
+    between epochs, each holding ``prefetch`` batches in flight."""
+    from .data import collate
+
+    return torch.utils.data.DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle if sampler is None else False,
+        sampler=sampler,
+        num_workers=workers,
+        collate_fn=collate,
+        pin_memory=pin,
+        drop_last=False,
+        worker_init_fn=_worker_init if workers > 0 else None,
+        persistent_workers=persistent and workers > 0,
+        prefetch_factor=prefetch if workers > 0 else None,
+        generator=torch.Generator().manual_seed(seed),
+    )
+
+
+def build_model(model_config) -> torch.nn.Module:
+    """``GaussianRadarTransformer`` of a ``ModelConfig`` or a mapping of its fields."""
+    from .nn.model import GaussianRadarTransformer, ModelConfig
+
+    cfg = model_config if isinstance(model_config, ModelConfig) else ModelConfig.from_dict(model_config)
+    return GaussianRadarTransformer(cfg)
+
+
+def _spread(n: int, m: int) -> np.ndarray:
+    """``min(n, m)`` distinct indices spread evenly over ``range(n)``."""
+    m = min(int(m), n)
+    return np.unique(np.linspace(0, n - 1, m).round().astype(np.int64)) if m > 0 else np.arange(0)
+
+
+class Limited(torch.utils.data.Dataset):
+    """``n`` items of ``dataset``, evenly spread over it."""
+
+    def __init__(self, dataset, n: int):
+        self.dataset = dataset
+        self.index = _spread(len(dataset), n)
+
+    @property
+    def features(self):
+        return getattr(self.dataset, "features", None)
+
+    def load(self, i):
+        get = getattr(self.dataset, "load", None) or self.dataset.__getitem__
+        return get(int(self.index[i]))
+
+    def __len__(self):
+        return len(self.index)
+
+    def __getitem__(self, i):
+        return self.dataset[int(self.index[i])]
+
+
+class TrainItems(torch.utils.data.Dataset):
+    """``dataset`` keyed by ``(epoch, index)``, with the training augmentation of
+    ``grt.data.transforms`` when ``augment``.
+
+    The augmentation of item ``index`` in ``epoch`` is drawn from its own generator
+    seeded by ``(seed, epoch, index)``, so it does not depend on the DataLoader
+    workers, their pids or the order items are loaded in: an interrupted-and-resumed
+    run sees exactly the augmented clouds of an uninterrupted one.  The instance
+    bank (moving objects to paste) is built once from the un-augmented dataset.
+    """
+
+    def __init__(self, dataset, features, seed: int, augment: bool = True):
+        from .data.transforms import InstanceBank
+
+        self.dataset, self.features, self.seed, self.bank = dataset, tuple(features), int(seed), None
+        self.augment = bool(augment)
+        if self.augment and len(dataset):
+            try:
+                self.bank = InstanceBank.from_dataset(dataset)
+            except KeyError as exc:  # items without track ids: no instance pasting
+                warnings.warn(f"instance augmentation disabled: {exc}")
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, key):
+        epoch, i = key
+        item = self.dataset[i]
+        if not self.augment:
+            return item
+        from .data.transforms import train_transform
+
+        item_seed = ((self.seed % 100_003) * 1_000_003 + epoch * 100_019 + int(i)) * 10
+        return train_transform(self.bank, features=self.features, seed=item_seed)(item)
+
+
+class EpochSampler(torch.utils.data.Sampler):
+    """``(epoch, index)`` keys of one epoch of ``sampler`` (a ``DistributedSampler``), after the
+    first ``skip`` of them; :meth:`set_epoch` chooses both before each pass."""
+
+    def __init__(self, sampler: torch.utils.data.DistributedSampler):
+        self.sampler, self.epoch, self.skip = sampler, 0, 0
+
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        self.sampler.set_epoch(epoch)
+        self.epoch, self.skip = int(epoch), int(skip)
+
+    def __iter__(self):
+        return iter([(self.epoch, int(i)) for i in list(self.sampler)[self.skip:]])
+
+    def __len__(self):
+        return max(0, len(self.sampler) - self.skip)
+
