@@ -334,29 +334,32 @@ def _ddp_worker(rank, world, init_file, tmp):
     import grt  # noqa: F401
     from grt.distributed import ShardSampler
     from grt.evaluate import evaluate_model
-    from grt.train import make_loader, train
+    from grt.runs import make_loader
+    from grt.train import train
 
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
-    tmp = Path(tmp)
-    tr, va = _Clouds(8, seed=1), _Clouds(5, seed=2)
-    res = train(_cfg(tmp, "ddp", epochs=1, batch_size=4), train_set=tr, val_set=va)
-    torch.save(_weights(res.model), tmp / f"w{rank}.pt")
-    loader = make_loader(va, 2, shuffle=False, workers=0, sampler=ShardSampler(len(va), rank, world))
-    from grt.data import FeatureNormalizer
-
-    norm = FeatureNormalizer().fit(tr)
-    cm = evaluate_model(res.model, loader, num_classes=6, device="cpu", normalizer=norm)
-    torch.save(cm.matrix, tmp / f"cm{rank}.pt")
-    dist.destroy_process_group()
+    try:
+        tmp = Path(tmp)
+        tr, va = _Clouds(8, seed=1), _Clouds(5, seed=2)
+        res = train(_cfg(tmp, "ddp", epochs=1, batch_size=4), train_set=tr, val_set=va)
+        torch.save(_weights(res.model), tmp / f"w{rank}.pt")
+        sampler = ShardSampler(len(va), rank, world)
+        loader = make_loader(va, 2, workers=0, sampler=sampler)
+        cm = evaluate_model(res.model, loader, num_classes=6, device="cpu")
+        with torch.no_grad():  # this rank's logits, per cloud of its shard
+            logits = [res.model(b["points"], b["features"], b["offset"]) for b in loader]
+        torch.save({"cm": cm.matrix, "clouds": list(sampler), "logits": torch.cat(logits)}, tmp / f"eval{rank}.pt")
+        dist.barrier()  # no rank tears down while another still talks to it
+    finally:
+        dist.destroy_process_group()
 
 
 def test_ddp_two_cpu_processes(tmp_path):
     import torch.multiprocessing as mp
 
-    from grt.data import FeatureNormalizer
-    from grt.evaluate import evaluate_model
-    from grt.train import build_model, make_loader
+    from grt.checkpoint import load_model
+    from grt.evaluate import confusion_matrix
 
     mp.spawn(_ddp_worker, args=(2, str(tmp_path / "store"), str(tmp_path)), nprocs=2, join=True)
     w0, w1 = torch.load(tmp_path / "w0.pt"), torch.load(tmp_path / "w1.pt")
@@ -364,16 +367,24 @@ def test_ddp_two_cpu_processes(tmp_path):
         assert torch.equal(w0[k], w1[k]), k
     ck = load_checkpoint(tmp_path / "ddp" / "last.pt")  # written by rank 0, unwrapped
     assert set(ck["model"]) == set(w0) and ck["global_step"] == 2  # 8 clouds / global batch 4
-    # distributed evaluation (confusion matrices all-reduced) == single-process evaluation
-    cm0, cm1 = torch.load(tmp_path / "cm0.pt"), torch.load(tmp_path / "cm1.pt")
-    assert torch.equal(cm0, cm1)
-    model = build_model(ck["model_config"])
-    model.load_state_dict(w0)
-    tr, va = _Clouds(8, seed=1), _Clouds(5, seed=2)
-    single = evaluate_model(model, make_loader(va, 3, shuffle=False, workers=0), num_classes=6, device="cpu",
-                            normalizer=FeatureNormalizer().fit(tr))
-    assert torch.equal(single.matrix, cm0)
-    assert int(cm0.sum()) == sum(int((it["labels"] != IGN).sum()) for it in va.items)
+    # distributed evaluation: the all-reduced matrix (the same on both ranks) counts every
+    # labelled point once, with the predictions each rank made on its shard
+    ev = [torch.load(tmp_path / f"eval{r}.pt") for r in (0, 1)]
+    assert torch.equal(ev[0]["cm"], ev[1]["cm"])
+    va = _Clouds(5, seed=2)
+    assert sorted(ev[0]["clouds"] + ev[1]["clouds"]) == list(range(5))
+    labels = torch.cat([torch.as_tensor(va.items[i]["labels"]) for e in ev for i in e["clouds"]])
+    pred = torch.cat([e["logits"] for e in ev]).argmax(1)
+    assert torch.equal(ev[0]["cm"], confusion_matrix(pred, labels, 6, IGN))
+    assert int(ev[0]["cm"].sum()) == sum(int((it["labels"] != IGN).sum()) for it in va.items)
+    # a single process gives the same logits up to float rounding (another batch packing may
+    # round differently, so argmax near-ties could flip: compare logits, not predictions)
+    model, _ = load_model(tmp_path / "ddp" / "last.pt")
+    with torch.no_grad():
+        single = {i: model(torch.as_tensor(it["points"]), torch.as_tensor(it["features"]),
+                           torch.tensor([len(it["points"])])) for i, it in enumerate(va.items)}
+    torch.testing.assert_close(torch.cat([e["logits"] for e in ev]),
+                               torch.cat([single[i] for e in ev for i in e["clouds"]]), rtol=1e-4, atol=1e-5)
 
 
 # --------------------------------------------------------------------------- viewer JSON, CLI
