@@ -353,6 +353,13 @@ def _ddp_worker(rank, world, init_file, tmp):
         dist.barrier()  # no rank tears down while another still talks to it
     finally:
         dist.destroy_process_group()
+    # DDP keeps gloo's worker threads alive past destroy_process_group (torch-internal); a gloo
+    # thread that drops a Python-owned tensor during interpreter finalisation aborts the process
+    # ("terminate called without an active exception", SIGABRT).  End the way forked workers do,
+    # without finalisation, once every file is written.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def test_ddp_two_cpu_processes(tmp_path):
