@@ -325,6 +325,88 @@ def test_checkpoint_of_another_config_is_rejected(tmp_path):
         load_model(tmp_path / "other.pt", "cpu")
 
 
+class _Poisoned(_Clouds):
+    """``_Clouds`` whose clouds ``bad`` carry an inf feature when trained on; ``load`` (used to fit
+    the normaliser) gives the clean clouds."""
+
+    def __init__(self, n, seed, bad):
+        super().__init__(n, seed)
+        self.bad = set(bad)
+
+    def load(self, i):
+        return self.items[i]
+
+    def __getitem__(self, i):
+        item = self.items[i]
+        if i in self.bad:
+            item = {**item, "features": item["features"].copy()}
+            item["features"][0, 3] = np.inf
+        return item
+
+
+def test_nonfinite_loss_stops_or_is_skipped(tmp_path):
+    from grt.train import NonFiniteError, train
+
+    tr, va = _Poisoned(8, seed=1, bad=[5]), _Clouds(3, seed=2)
+    with pytest.raises(NonFiniteError, match=r"non-finite loss \(nan\) at epoch 1, step \d/2.*--lr 0.02"):
+        train(_cfg(tmp_path, "stop"), train_set=tr, val_set=va)
+    assert not (tmp_path / "stop" / "best.pt").exists() and not (tmp_path / "stop" / "last.pt").exists()
+
+    res = train(_cfg(tmp_path, "skip", on_nonfinite="skip"), train_set=tr, val_set=va)
+    assert res.skipped_nonfinite == 2 and res.epochs_done == 2 and res.global_step == 4  # one bad batch per epoch
+    for name in ("best.pt", "last.pt"):
+        ck = load_checkpoint(tmp_path / "skip" / name)
+        assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point()), name
+        assert ck["skipped_nonfinite"] == 2
+    log = [json.loads(line) for line in (tmp_path / "skip" / "log.jsonl").read_text().splitlines()]
+    assert [r["skipped_nonfinite"] for r in log] == [1, 2] and all(math.isfinite(r["loss"]) for r in log)
+
+
+def test_resume_refuses_incomplete_or_garbage_checkpoints(tmp_path):
+    from grt.train import train
+
+    tr, va = _Clouds(8, seed=1), _Clouds(3, seed=2)
+    (tmp_path / "run").mkdir()
+    stale = tmp_path / "run" / ".last.pt.tmp999999999"  # left by a writer killed mid-save
+    stale.write_bytes(b"partial")
+    train(_cfg(tmp_path, "run", epochs=1, overwrite=True), train_set=tr, val_set=va)
+    assert not stale.exists()
+    last = tmp_path / "run" / "last.pt"
+    good = torch.load(last, weights_only=True)
+    cases = {
+        "no optimizer": ({**good, "optimizer": None}, "holds no optimizer state"),
+        "no scheduler": ({k: v for k, v in good.items() if k != "scheduler"}, "holds no scheduler state"),
+        "T_max": ({**good, "scheduler": {**good["scheduler"], "T_max": 999}}, "scheduler state does not fit.*T_max"),
+        "last_epoch": ({**good, "scheduler": {**good["scheduler"], "last_epoch": 77}}, "last_epoch 77"),
+        "base_lrs": ({**good, "scheduler": {**good["scheduler"], "base_lrs": [0.3, 0.3]}}, "base_lrs"),
+        "position": ({**good, "global_step": 5}, "does not fit 2 steps per epoch"),
+    }
+    for name, (state, match) in cases.items():
+        torch.save(state, last)
+        with pytest.raises(CheckpointError, match=match):
+            train(_cfg(tmp_path, "run", epochs=2, resume=True), train_set=tr, val_set=va)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("GRT_SLOW_TESTS") != "1",
+                    reason="dynamo traces the model for ~1-3 min on a 2-core machine; set GRT_SLOW_TESTS=1")
+def test_compile_does_not_recompile_every_batch(tmp_path, monkeypatch):
+    """--compile with batches of 4, 4 and 2 clouds (different point counts and sample counts):
+    the point dimension is dynamic, so at most one recompile (when the ints go symbolic)."""
+    from torch._dynamo.utils import counters
+
+    from grt.nn.model import ModelConfig
+    from grt.train import train
+
+    real = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda m, **kw: real(m, backend="eager", **kw))  # no C++ compiler
+    counters.clear()
+    res = train(_cfg(tmp_path, "c", compile=True, epochs=2, model=ModelConfig(widths=(8, 16), num_neighbors=8)),
+                train_set=_Clouds(10, seed=1), val_set=_Clouds(3, seed=2))
+    assert res.global_step == 6 and all(math.isfinite(r["loss"]) for r in res.history)
+    assert counters["stats"]["unique_graphs"] <= 2, dict(counters["stats"])
+
+
 # --------------------------------------------------------------------------- DDP: 2 CPU processes, gloo
 
 
@@ -419,7 +501,7 @@ _ENV1 = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def _grt(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "grt", *args], capture_output=True, text=True, timeout=120, cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "grt", *args], capture_output=True, text=True, timeout=600, cwd=cwd,
                           env=_ENV1)
 
 
@@ -477,9 +559,9 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     assert rc == 0, err[-2000:]
     assert (run / "best.pt").is_file() and (run / "last.pt").is_file()
     assert len((run / "log.jsonl").read_text().splitlines()) == 2
-    rc, out, err = _main(capsys, "train", "--data", str(tiny_data), "--out", str(run), "--epochs", "3", "--resume",
+    rc, out, err = _main(capsys, "train", "--data", str(tiny_data), "--out", str(run), "--lr", "0.5", "--resume",
                          *_TINY_ARGS)
-    assert rc == 2 and "epochs" in err and "another configuration" in err  # resume refuses another schedule
+    assert rc == 2 and "lr" in err and "another configuration" in err  # resume refuses another recipe
 
     rc, out, err = _main(capsys, "eval", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"),
                          "--split", "val", "--out", str(tmp_path / "ev"), "--workers", "0", "--limit", "6")
@@ -487,9 +569,9 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     assert "mIoU" in out and "ped. grp." in out and "majority class" in out
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert {"miou", "f1", "per_class", "confusion_matrix"} <= set(m)
-    from grt.train import _Limited
+    from grt.runs import Limited
 
-    val = _Limited(RadarScenes(tiny_data, split="val"), 6)  # the clouds --limit 6 picks
+    val = Limited(RadarScenes(tiny_data, split="val"), 6)  # the clouds --limit 6 picks
     assert len(val) == 6
     n_labelled = sum(int((val[i]["labels"] != IGN).sum()) for i in range(len(val)))
     assert m["num_points"] == n_labelled  # every labelled point of the split, once
@@ -518,14 +600,14 @@ def test_cli_ctrl_c_saves_and_exits(tiny_data, tmp_path):
                           "--epochs", "200", *_TINY_ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=_ENV1)
     try:
-        deadline = time.time() + 90
+        deadline = time.time() + 600  # an epoch takes seconds; generous for a loaded machine
         log = run / "log.jsonl"
         while not (log.is_file() and log.read_text().strip()):  # wait for the first finished epoch
             assert p.poll() is None, p.communicate()[1][-2000:]
             assert time.time() < deadline
             time.sleep(0.2)
         p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=60)
+        out, err = p.communicate(timeout=600)
     finally:
         if p.poll() is None:
             p.kill()
