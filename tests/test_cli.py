@@ -141,7 +141,8 @@ def test_max_steps_zero_takes_no_step(tiny_data, tmp_path, capsys):
     assert (run / "log.jsonl").read_text() == ""
 
 
-def test_sigterm_saves_a_resumable_checkpoint(tiny_data, tmp_path):
+@pytest.mark.parametrize("sig, rc, name", [(signal.SIGINT, 130, "Ctrl-C"), (signal.SIGTERM, 143, "SIGTERM")])
+def test_signal_saves_a_resumable_checkpoint(tiny_data, tmp_path, sig, rc, name):
     run = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "grt", "train", "--data", str(tiny_data), "--out", str(run),
                           "--epochs", "200", *_TINY], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -153,15 +154,15 @@ def test_sigterm_saves_a_resumable_checkpoint(tiny_data, tmp_path):
             assert p.poll() is None, p.communicate()[1][-2000:]
             assert time.time() < deadline
             time.sleep(0.2)
-        p.send_signal(signal.SIGTERM)
+        p.send_signal(sig)
         out, err = p.communicate(timeout=600)
     finally:
         if p.poll() is None:
             p.kill()
-    assert p.returncode == 143, err[-2000:]
-    assert "SIGTERM" in err and "Traceback" not in err
+    assert p.returncode == rc, err[-2000:]
+    assert name in err and "Traceback" not in err
     ck = load_checkpoint(run / "last.pt")
-    assert 1 <= ck["epoch"] < 200 and ck["global_step"] >= 3 and ck["optimizer"] is not None
+    assert 1 <= ck["epoch"] < 200 and ck["train_config"]["epochs"] == 200 and ck["optimizer"] is not None
 
 
 # --------------------------------------------------------------------------- TensorBoard

@@ -589,29 +589,3 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     uuids = {str(u) for i in range(len(val)) for u in val[i]["uuids"]}
     assert set(preds) == uuids and set(preds.values()) <= set(range(6))
     assert len(list((tmp_path / "pr" / "bev").glob("*.png"))) == 2
-
-
-def test_cli_ctrl_c_saves_and_exits(tiny_data, tmp_path):
-    import signal
-    import time
-
-    run = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-m", "grt", "train", "--data", str(tiny_data), "--out", str(run),
-                          "--epochs", "200", *_TINY_ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=_ENV1)
-    try:
-        deadline = time.time() + 600  # an epoch takes seconds; generous for a loaded machine
-        log = run / "log.jsonl"
-        while not (log.is_file() and log.read_text().strip()):  # wait for the first finished epoch
-            assert p.poll() is None, p.communicate()[1][-2000:]
-            assert time.time() < deadline
-            time.sleep(0.2)
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=600)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, err[-2000:]
-    assert "Ctrl-C" in err and "Traceback" not in err
-    ck = load_checkpoint(run / "last.pt")
-    assert 1 <= ck["epoch"] < 200 and ck["train_config"]["epochs"] == 200

@@ -370,12 +370,12 @@ def cmd_demo(args) -> int:
     """Synthetic data -> train -> evaluate (vs majority baseline) -> plots."""
     import torch
 
-    from .data import CLASS_NAMES, IGNORE_INDEX, synthetic
-    from .evaluate import format_table, majority_baseline, plot_confusion_matrix, write_metrics
-    from .predict import predict_split, write_viewer_predictions
     from .checkpoint import load_model
     from .config import TrainConfig
+    from .data import CLASS_NAMES, IGNORE_INDEX, synthetic
+    from .evaluate import format_table, majority_baseline, plot_confusion_matrix, write_metrics
     from .nn.model import ModelConfig
+    from .predict import predict_split, write_viewer_predictions
     from .runs import make_loader, open_split, resolve_device
     from .train import train
 

@@ -1,6 +1,6 @@
 """Training losses: Lovász-softmax and class-weighted cross-entropy.
 
-The GRT recipe (DESIGN.md §5, after Schumann et al.) is
+The GRT recipe (docs/model.md, after Schumann et al.) is
 
     loss = lovasz_softmax(softmax(logits), labels) + CE(logits, labels, weight=w)
 
@@ -27,15 +27,14 @@ from typing import Optional, Sequence
 import torch
 import torch.nn.functional as F
 
+from .data.labels import IGNORE_INDEX
+
 __all__ = [
-    "IGNORE_INDEX",
     "lovasz_grad",
     "lovasz_softmax",
     "class_weights",
     "GRTLoss",
 ]
-
-IGNORE_INDEX = -100  # mirrors grt.data.IGNORE_INDEX (kept here so losses import alone)
 
 
 def lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
