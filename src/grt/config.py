@@ -126,10 +126,10 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"{source}: unknown option(s) {', '.join(unknown)}")
         model = dict(d.pop("model", None) or {})
-        for key in ("lr", "momentum", "weight_decay"):  # PyYAML reads 5e-2 (no dot) as a string
-            if isinstance(d.get(key), str):
-                d[key] = _float(d[key], key)
         try:
+            for key in ("lr", "momentum", "weight_decay"):  # PyYAML reads 5e-2 (no dot) as a string
+                if isinstance(d.get(key), str):
+                    d[key] = _float(d[key], key)
             features = parse_features(d.get("features", cls.features))
             derived = {"in_channels": len(features), "num_classes": len(CLASS_NAMES)}
             for key, want in derived.items():
