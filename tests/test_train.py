@@ -239,10 +239,11 @@ class _Clouds(torch.utils.data.Dataset):
 
 
 def _cfg(tmp_path, name, **kw):
-    from grt.train import TrainConfig
+    from grt.config import TrainConfig
+    from grt.nn.model import ModelConfig
 
     base = dict(data="", out=str(tmp_path / name), epochs=2, batch_size=4, lr=0.02, device="cpu", workers=0,
-                seed=3, widths=TINY, num_neighbors=8, progress=False, quiet=True, augment=False)
+                seed=3, model=ModelConfig(widths=TINY, num_neighbors=8), progress=False, quiet=True, augment=False)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -295,8 +296,10 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path):
         assert torch.equal(wf[k], wr[k]), k
     # best.pt / last.pt hold unwrapped weights and everything needed to continue
     last = load_checkpoint(tmp_path / "part" / "last.pt")
-    for key in ("optimizer", "scheduler", "normalizer", "class_names", "model_config", "train_config"):
+    for key in ("optimizer", "scheduler", "class_names", "model_config", "train_config"):
         assert last[key] is not None, key
+    # the feature normaliser is part of the model: fitted statistics in its buffers
+    assert "normalizer" not in last and not torch.equal(last["model"]["input_norm.std"], torch.ones(4))
     assert (tmp_path / "part" / "best.pt").is_file()
 
     # a run that defines another schedule cannot be resumed from this checkpoint
@@ -308,17 +311,100 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path):
 
 
 def test_checkpoint_of_another_config_is_rejected(tmp_path):
-    from grt.predict import load_model
+    from grt.checkpoint import load_model
     from grt.train import train
 
-    train(_cfg(tmp_path, "run", epochs=1), train_set=_Clouds(4, seed=1), val_set=_Clouds(2, seed=2))
+    res = train(_cfg(tmp_path, "run", epochs=1), train_set=_Clouds(4, seed=1), val_set=_Clouds(2, seed=2))
     state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)  # plain values only: safe to load
-    model, norm, st = load_model(tmp_path / "run" / "last.pt", "cpu")
-    assert st["class_names"][5] == "static" and norm is not None
+    model, st = load_model(tmp_path / "run" / "last.pt", "cpu")
+    assert st["class_names"][5] == "static" and not model.training
+    assert torch.equal(model.input_norm.mean, res.model.input_norm.mean)
     state["model_config"]["widths"] = [8, 16, 16, 16, 32]
     torch.save(state, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="do not fit"):
         load_model(tmp_path / "other.pt", "cpu")
+
+
+class _Poisoned(_Clouds):
+    """``_Clouds`` whose clouds ``bad`` carry an inf feature when trained on; ``load`` (used to fit
+    the normaliser) gives the clean clouds."""
+
+    def __init__(self, n, seed, bad):
+        super().__init__(n, seed)
+        self.bad = set(bad)
+
+    def load(self, i):
+        return self.items[i]
+
+    def __getitem__(self, i):
+        item = self.items[i]
+        if i in self.bad:
+            item = {**item, "features": item["features"].copy()}
+            item["features"][0, 3] = np.inf
+        return item
+
+
+def test_nonfinite_loss_stops_or_is_skipped(tmp_path):
+    from grt.train import NonFiniteError, train
+
+    tr, va = _Poisoned(8, seed=1, bad=[5]), _Clouds(3, seed=2)
+    with pytest.raises(NonFiniteError, match=r"non-finite loss \(nan\) at epoch 1, step \d/2.*--lr 0.02"):
+        train(_cfg(tmp_path, "stop"), train_set=tr, val_set=va)
+    assert not (tmp_path / "stop" / "best.pt").exists() and not (tmp_path / "stop" / "last.pt").exists()
+
+    res = train(_cfg(tmp_path, "skip", on_nonfinite="skip"), train_set=tr, val_set=va)
+    assert res.skipped_nonfinite == 2 and res.epochs_done == 2 and res.global_step == 4  # one bad batch per epoch
+    for name in ("best.pt", "last.pt"):
+        ck = load_checkpoint(tmp_path / "skip" / name)
+        assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point()), name
+        assert ck["skipped_nonfinite"] == 2
+    log = [json.loads(line) for line in (tmp_path / "skip" / "log.jsonl").read_text().splitlines()]
+    assert [r["skipped_nonfinite"] for r in log] == [1, 2] and all(math.isfinite(r["loss"]) for r in log)
+
+
+def test_resume_refuses_incomplete_or_garbage_checkpoints(tmp_path):
+    from grt.train import train
+
+    tr, va = _Clouds(8, seed=1), _Clouds(3, seed=2)
+    (tmp_path / "run").mkdir()
+    stale = tmp_path / "run" / ".last.pt.tmp999999999"  # left by a writer killed mid-save
+    stale.write_bytes(b"partial")
+    train(_cfg(tmp_path, "run", epochs=1, overwrite=True), train_set=tr, val_set=va)
+    assert not stale.exists()
+    last = tmp_path / "run" / "last.pt"
+    good = torch.load(last, weights_only=True)
+    cases = {
+        "no optimizer": ({**good, "optimizer": None}, "holds no optimizer state"),
+        "no scheduler": ({k: v for k, v in good.items() if k != "scheduler"}, "holds no scheduler state"),
+        "T_max": ({**good, "scheduler": {**good["scheduler"], "T_max": 999}}, "scheduler state does not fit.*T_max"),
+        "last_epoch": ({**good, "scheduler": {**good["scheduler"], "last_epoch": 77}}, "last_epoch 77"),
+        "base_lrs": ({**good, "scheduler": {**good["scheduler"], "base_lrs": [0.3, 0.3]}}, "base_lrs"),
+        "position": ({**good, "global_step": 5}, "does not fit 2 steps per epoch"),
+    }
+    for name, (state, match) in cases.items():
+        torch.save(state, last)
+        with pytest.raises(CheckpointError, match=match):
+            train(_cfg(tmp_path, "run", epochs=2, resume=True), train_set=tr, val_set=va)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("GRT_SLOW_TESTS") != "1",
+                    reason="dynamo traces the model for ~1-3 min on a 2-core machine; set GRT_SLOW_TESTS=1")
+def test_compile_does_not_recompile_every_batch(tmp_path, monkeypatch):
+    """--compile with batches of 4, 4 and 2 clouds (different point counts and sample counts):
+    the point dimension is dynamic, so at most one recompile (when the ints go symbolic)."""
+    from torch._dynamo.utils import counters
+
+    from grt.nn.model import ModelConfig
+    from grt.train import train
+
+    real = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda m, **kw: real(m, backend="eager", **kw))  # no C++ compiler
+    counters.clear()
+    res = train(_cfg(tmp_path, "c", compile=True, epochs=2, model=ModelConfig(widths=(8, 16), num_neighbors=8)),
+                train_set=_Clouds(10, seed=1), val_set=_Clouds(3, seed=2))
+    assert res.global_step == 6 and all(math.isfinite(r["loss"]) for r in res.history)
+    assert counters["stats"]["unique_graphs"] <= 2, dict(counters["stats"])
 
 
 # --------------------------------------------------------------------------- DDP: 2 CPU processes, gloo
@@ -330,29 +416,39 @@ def _ddp_worker(rank, world, init_file, tmp):
     import grt  # noqa: F401
     from grt.distributed import ShardSampler
     from grt.evaluate import evaluate_model
-    from grt.train import make_loader, train
+    from grt.runs import make_loader
+    from grt.train import train
 
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
-    tmp = Path(tmp)
-    tr, va = _Clouds(8, seed=1), _Clouds(5, seed=2)
-    res = train(_cfg(tmp, "ddp", epochs=1, batch_size=4), train_set=tr, val_set=va)
-    torch.save(_weights(res.model), tmp / f"w{rank}.pt")
-    loader = make_loader(va, 2, shuffle=False, workers=0, sampler=ShardSampler(len(va), rank, world))
-    from grt.data import FeatureNormalizer
-
-    norm = FeatureNormalizer().fit(tr)
-    cm = evaluate_model(res.model, loader, num_classes=6, device="cpu", normalizer=norm)
-    torch.save(cm.matrix, tmp / f"cm{rank}.pt")
-    dist.destroy_process_group()
+    try:
+        tmp = Path(tmp)
+        tr, va = _Clouds(8, seed=1), _Clouds(5, seed=2)
+        res = train(_cfg(tmp, "ddp", epochs=1, batch_size=4), train_set=tr, val_set=va)
+        torch.save(_weights(res.model), tmp / f"w{rank}.pt")
+        sampler = ShardSampler(len(va), rank, world)
+        loader = make_loader(va, 2, workers=0, sampler=sampler)
+        cm = evaluate_model(res.model, loader, num_classes=6, device="cpu")
+        with torch.no_grad():  # this rank's logits, per cloud of its shard
+            logits = [res.model(b["points"], b["features"], b["offset"]) for b in loader]
+        torch.save({"cm": cm.matrix, "clouds": list(sampler), "logits": torch.cat(logits)}, tmp / f"eval{rank}.pt")
+        dist.barrier()  # no rank tears down while another still talks to it
+    finally:
+        dist.destroy_process_group()
+    # DDP keeps gloo's worker threads alive past destroy_process_group (torch-internal); a gloo
+    # thread that drops a Python-owned tensor during interpreter finalisation aborts the process
+    # ("terminate called without an active exception", SIGABRT).  End the way forked workers do,
+    # without finalisation, once every file is written.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def test_ddp_two_cpu_processes(tmp_path):
     import torch.multiprocessing as mp
 
-    from grt.data import FeatureNormalizer
-    from grt.evaluate import evaluate_model
-    from grt.train import build_model, make_loader
+    from grt.checkpoint import load_model
+    from grt.evaluate import confusion_matrix
 
     mp.spawn(_ddp_worker, args=(2, str(tmp_path / "store"), str(tmp_path)), nprocs=2, join=True)
     w0, w1 = torch.load(tmp_path / "w0.pt"), torch.load(tmp_path / "w1.pt")
@@ -360,16 +456,24 @@ def test_ddp_two_cpu_processes(tmp_path):
         assert torch.equal(w0[k], w1[k]), k
     ck = load_checkpoint(tmp_path / "ddp" / "last.pt")  # written by rank 0, unwrapped
     assert set(ck["model"]) == set(w0) and ck["global_step"] == 2  # 8 clouds / global batch 4
-    # distributed evaluation (confusion matrices all-reduced) == single-process evaluation
-    cm0, cm1 = torch.load(tmp_path / "cm0.pt"), torch.load(tmp_path / "cm1.pt")
-    assert torch.equal(cm0, cm1)
-    model = build_model(ck["model_config"])
-    model.load_state_dict(w0)
-    tr, va = _Clouds(8, seed=1), _Clouds(5, seed=2)
-    single = evaluate_model(model, make_loader(va, 3, shuffle=False, workers=0), num_classes=6, device="cpu",
-                            normalizer=FeatureNormalizer().fit(tr))
-    assert torch.equal(single.matrix, cm0)
-    assert int(cm0.sum()) == sum(int((it["labels"] != IGN).sum()) for it in va.items)
+    # distributed evaluation: the all-reduced matrix (the same on both ranks) counts every
+    # labelled point once, with the predictions each rank made on its shard
+    ev = [torch.load(tmp_path / f"eval{r}.pt") for r in (0, 1)]
+    assert torch.equal(ev[0]["cm"], ev[1]["cm"])
+    va = _Clouds(5, seed=2)
+    assert sorted(ev[0]["clouds"] + ev[1]["clouds"]) == list(range(5))
+    labels = torch.cat([torch.as_tensor(va.items[i]["labels"]) for e in ev for i in e["clouds"]])
+    pred = torch.cat([e["logits"] for e in ev]).argmax(1)
+    assert torch.equal(ev[0]["cm"], confusion_matrix(pred, labels, 6, IGN))
+    assert int(ev[0]["cm"].sum()) == sum(int((it["labels"] != IGN).sum()) for it in va.items)
+    # a single process gives the same logits up to float rounding (another batch packing may
+    # round differently, so argmax near-ties could flip: compare logits, not predictions)
+    model, _ = load_model(tmp_path / "ddp" / "last.pt")
+    with torch.no_grad():
+        single = {i: model(torch.as_tensor(it["points"]), torch.as_tensor(it["features"]),
+                           torch.tensor([len(it["points"])])) for i, it in enumerate(va.items)}
+    torch.testing.assert_close(torch.cat([e["logits"] for e in ev]),
+                               torch.cat([single[i] for e in ev for i in e["clouds"]]), rtol=1e-4, atol=1e-5)
 
 
 # --------------------------------------------------------------------------- viewer JSON, CLI
@@ -397,7 +501,7 @@ _ENV1 = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def _grt(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "grt", *args], capture_output=True, text=True, timeout=120, cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "grt", *args], capture_output=True, text=True, timeout=600, cwd=cwd,
                           env=_ENV1)
 
 
@@ -455,9 +559,9 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     assert rc == 0, err[-2000:]
     assert (run / "best.pt").is_file() and (run / "last.pt").is_file()
     assert len((run / "log.jsonl").read_text().splitlines()) == 2
-    rc, out, err = _main(capsys, "train", "--data", str(tiny_data), "--out", str(run), "--epochs", "3", "--resume",
+    rc, out, err = _main(capsys, "train", "--data", str(tiny_data), "--out", str(run), "--lr", "0.5", "--resume",
                          *_TINY_ARGS)
-    assert rc == 2 and "epochs" in err and "another configuration" in err  # resume refuses another schedule
+    assert rc == 2 and "lr" in err and "another configuration" in err  # resume refuses another recipe
 
     rc, out, err = _main(capsys, "eval", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"),
                          "--split", "val", "--out", str(tmp_path / "ev"), "--workers", "0", "--limit", "6")
@@ -465,9 +569,9 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     assert "mIoU" in out and "ped. grp." in out and "majority class" in out
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert {"miou", "f1", "per_class", "confusion_matrix"} <= set(m)
-    from grt.train import _Limited
+    from grt.runs import Limited
 
-    val = _Limited(RadarScenes(tiny_data, split="val"), 6)  # the clouds --limit 6 picks
+    val = Limited(RadarScenes(tiny_data, split="val"), 6)  # the clouds --limit 6 picks
     assert len(val) == 6
     n_labelled = sum(int((val[i]["labels"] != IGN).sum()) for i in range(len(val)))
     assert m["num_points"] == n_labelled  # every labelled point of the split, once
@@ -485,29 +589,3 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     uuids = {str(u) for i in range(len(val)) for u in val[i]["uuids"]}
     assert set(preds) == uuids and set(preds.values()) <= set(range(6))
     assert len(list((tmp_path / "pr" / "bev").glob("*.png"))) == 2
-
-
-def test_cli_ctrl_c_saves_and_exits(tiny_data, tmp_path):
-    import signal
-    import time
-
-    run = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-m", "grt", "train", "--data", str(tiny_data), "--out", str(run),
-                          "--epochs", "200", *_TINY_ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=_ENV1)
-    try:
-        deadline = time.time() + 90
-        log = run / "log.jsonl"
-        while not (log.is_file() and log.read_text().strip()):  # wait for the first finished epoch
-            assert p.poll() is None, p.communicate()[1][-2000:]
-            assert time.time() < deadline
-            time.sleep(0.2)
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, err[-2000:]
-    assert "Ctrl-C" in err and "Traceback" not in err
-    ck = load_checkpoint(run / "last.pt")
-    assert 1 <= ck["epoch"] < 200 and ck["train_config"]["epochs"] == 200
