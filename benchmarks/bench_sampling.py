@@ -15,7 +15,8 @@ distribution named by ``GRT_TORCH_CLUSTER_SRC`` (``pip download --no-deps
 
 ``cdist+topk`` loops over the clouds (one ``cdist`` and one ``topk`` each);
 ``cdist+topk batched`` (equal-size clouds only) does all clouds in one call.
-FPS samples ``ratio`` of every cloud; kNN takes the FPS samples as queries and
+FPS samples ``ratio`` of every cloud (on CUDA also with each ``--fps-warps``
+setting of the small-cloud kernel, ``GRT_FPS_SMALL_WARPS``); kNN takes the FPS samples as queries and
 all points of the same cloud as refs.  Prints the device, the median time of
 every method and its ratio to grt (``x`` = how many times slower than grt).
 """
@@ -23,6 +24,7 @@ every method and its ratio to grt (``x`` = how many times slower than grt).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -123,6 +125,37 @@ def cdist_topk_batched(query, points, clouds, k):
     return (j + base).view(-1, k), (val * val).view(-1, k)
 
 
+# ----------------------------------------------------------------- FPS kernel variants
+
+
+@contextlib.contextmanager
+def env_var(name: str, value: str):
+    old = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ[name]
+        else:
+            os.environ[name] = old
+
+
+def fps_kernel_variants(points, off, new, m, warps, timer):
+    """ms of grt's CUDA FPS with ``GRT_FPS_SMALL_WARPS`` set to each of ``warps``
+    (0: the multi-block kernel; 1-8 warps per cloud in the small-cloud kernel),
+    each checked to pick the default's indices."""
+    expect = grt.ops.fps(points, off, new, num_samples=m)
+    res = {}
+    for w in warps:
+        with env_var("GRT_FPS_SMALL_WARPS", str(w)):
+            fn = lambda: grt.ops.fps(points, off, new, num_samples=m)  # noqa: E731
+            if not torch.equal(fn(), expect):
+                raise AssertionError(f"fps with GRT_FPS_SMALL_WARPS={w} picks other rows than the default")
+            res["grt multi-block" if w == 0 else f"grt {w} warps/cloud"] = timer(fn)
+    return res
+
+
 # ----------------------------------------------------------------- main
 
 
@@ -185,6 +218,8 @@ def run(args):
         if tc is not None:
             fns["torch_cluster"] = lambda: tc[0](points, ptr, ratio)
         res = measure(fns, reps)
+        if device.type == "cuda" and not big:
+            res.update(fps_kernel_variants(points, off, new, m, args.fps_warps, lambda fn: timer(fn, reps)))
         if (not big or args.slow) and not args.skip_reference:
             res["reference"] = timer(lambda: reference.fps(points, off, new, m), 1 if big else 3)
         b2b = {}
@@ -250,6 +285,8 @@ def main(argv=None):
     p.add_argument("--no-torch-cluster", action="store_true")
     p.add_argument("--skip-reference", action="store_true", help="do not time the pure-PyTorch reference")
     p.add_argument("--json", default=None, help="write the rows to this JSON file")
+    p.add_argument("--fps-warps", nargs="*", type=int, default=[0, 1, 2, 4, 8],
+                   help="CUDA, small sizes: also time grt's FPS forced to these warps per cloud (0: multi-block)")
     p.add_argument("--quick", action="store_true", help="radar sizes only, 10 repetitions, no reference")
     p.add_argument("--build-torch-cluster-only", action="store_true", help="only JIT-build torch_cluster's fps/knn")
     args = p.parse_args(argv)
