@@ -1,27 +1,38 @@
-"""Micro-benchmark of the fused Gaussian vector attention (grt.ops.gaussian_vector_attention).
+"""Benchmark of the fused Gaussian vector attention (grt.ops.gaussian_vector_attention)
+against what a user could write instead, all in one run on one device.
 
-For each (N, C, K), dtype and index pattern it times
+Implementations (``--impls``):
 
-* ``grt``: the fused kernels,
-* ``eager``: the pure-PyTorch reference (grt.ops.reference),
-* ``compile``: ``torch.compile`` of the reference,
-* ``grt_det`` (optional): grt with ``torch.use_deterministic_algorithms(True)``
-  (the CSR backward instead of atomics),
+* ``grt``: the fused kernels (``grt_det``: with ``torch.use_deterministic_algorithms(True)``,
+  the CSR backward instead of atomics);
+* ``compile``: ``torch.compile`` of the PLAIN formula
+  ``(torch.exp(-0.5 * (q[:, None] - k[idx] + pe) ** 2) * (v[idx] + pe)).sum(1)``;
+* ``compile_masked``: the same with ``-1`` neighbours masked out (what grt computes);
+* ``eager``: the plain formula in eager PyTorch;
+* ``triton``: a small Triton forward written here (``BLOCK_N`` rows x ``BLOCK_C``
+  channels per program, unrolled over K; the best of a few block shapes), forward
+  only, as a reference point.  Triton is imported lazily; it is no grt dependency.
 
-forward (under ``no_grad``) and forward+backward (``autograd.grad`` of all
-four inputs), with CUDA events, warm-up, L2 flushed between repetitions and
-the median taken.  It reports achieved bandwidth against the minimum bytes
+For each (N, C, K), dtype and index pattern it times the forward (under
+``no_grad``) and the forward+backward (``autograd.grad`` of q, k, v, pe), with
+CUDA events, warm-up, L2 flushed between repetitions and the median taken, and
+reports each with the fraction of the roofline: the minimal bytes
 
 * forward: q, k, v, pe, idx read once, out written once;
 * forward+backward: that pass twice (the backward re-reads the inputs, and
   grad_out in place of out) plus writing the four gradients,
 
-as a fraction of the device's measured copy bandwidth, and the peak extra
-memory of forward+backward.  Index patterns: ``knn`` = exact K nearest
-neighbours of uniformly random 2-D points stored in Morton (Z-curve) order,
-what a real model sees; ``random`` = uniform random rows (worst case).
+divided by the device's measured device-to-device copy bandwidth; ``x`` = the
+time over grt's (how many times slower than grt).  Index patterns: ``knn`` =
+exact K nearest neighbours of uniformly random 2-D points stored in Morton
+(Z-curve) order, what a real model sees; ``random`` = uniform random rows.
+
+Host overhead (CUDA): eager forward+backward at (20k, 32, 16) fp32 as the wall
+time per call of many back-to-back calls with one synchronize at the end, grt
+against ``torch.compile`` of the plain formula (``--no-overhead`` skips it).
 
     python benchmarks/bench_attention.py                       # CUDA, full table
+    python benchmarks/bench_attention.py --quick               # 2 sizes, fp32 + bf16
     python benchmarks/bench_attention.py --device cpu          # CPU, (20000, 32, 16)
     python benchmarks/bench_attention.py --json out.json
     python benchmarks/bench_attention.py --smoke               # tiny fwd+bwd (compute-sanitizer)
@@ -33,6 +44,7 @@ import argparse
 import math
 import os
 import sys
+import time
 
 import torch
 
@@ -41,10 +53,12 @@ from _common import copy_bandwidth, device_name, peak_memory, print_table, time_
 
 import grt  # noqa: E402
 from grt.ops import gaussian_vector_attention as gva  # noqa: E402
-from grt.ops.reference import gaussian_vector_attention as ref_gva  # noqa: E402
 
-SIZES = [(20_000, 32, 16), (20_000, 128, 16), (200_000, 64, 16), (1_000_000, 32, 16)]
+SIZES = [(20_000, 32, 16), (200_000, 64, 16), (1_000_000, 32, 16)]
+QUICK_SIZES = [(20_000, 32, 16), (200_000, 64, 16)]
 DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16, "float64": torch.float64}
+COLUMNS = ["N", "C", "K", "dtype", "idx", "impl", "fwd_ms", "fwd_roof", "fwd_x", "fb_ms", "fb_roof", "fb_x",
+           "peak_over_grads"]
 
 
 # --------------------------------------------------------------------------- index patterns
@@ -118,65 +132,209 @@ def random_indices(n: int, m: int, k: int, device, seed: int = 0) -> torch.Tenso
 
 
 def min_bytes(n, m, k, c, es):
+    """Minimal bytes of the forward, the forward+backward, and of the four gradients."""
     fwd = es * (n * c + 2 * m * c + n * k * c + n * c) + 8 * n * k
     grads = es * (n * c + 2 * m * c + n * k * c)
     return fwd, 2 * fwd + grads, grads
 
 
+# --------------------------------------------------------------------------- baselines
+
+
+def plain(q, k, v, pe, idx):
+    """The plain formula a user would write (every neighbour index valid)."""
+    return (torch.exp(-0.5 * (q[:, None] - k[idx] + pe) ** 2) * (v[idx] + pe)).sum(1)
+
+
+def plain_masked(q, k, v, pe, idx):
+    """The plain formula with ``-1`` neighbours excluded, as grt defines it."""
+    valid = (idx >= 0)[..., None]
+    j = idx.clamp_min(0)
+    return torch.where(valid, torch.exp(-0.5 * (q[:, None] - k[j] + pe) ** 2) * (v[j] + pe), 0).sum(1)
+
+
+def compiled_baselines() -> dict:
+    """torch.compile of both formulas, allowed to specialise on every size and dtype."""
+    cfg = torch._dynamo.config
+    cfg.recompile_limit = max(cfg.recompile_limit, 64)
+    return {"compile": torch.compile(plain, dynamic=False), "compile_masked": torch.compile(plain_masked, dynamic=False)}
+
+
+_TRITON_KERNEL = None
+
+
+def triton_kernel():
+    """The Triton forward (compiled on first use), or None without Triton."""
+    global _TRITON_KERNEL
+    if _TRITON_KERNEL is not None:
+        return _TRITON_KERNEL
+    try:
+        import triton
+        import triton.language as tl
+    except ImportError:
+        return None
+
+    @triton.jit
+    def fwd(q, k, v, pe, idx, out, n, C: tl.constexpr, K: tl.constexpr, BLOCK_N: tl.constexpr,
+            BLOCK_C: tl.constexpr):
+        rows = (tl.program_id(0) * BLOCK_N + tl.arange(0, BLOCK_N)).to(tl.int64)
+        cols = tl.program_id(1) * BLOCK_C + tl.arange(0, BLOCK_C)
+        rmask = rows < n
+        mask = rmask[:, None] & (cols < C)[None, :]
+        qv = tl.load(q + rows[:, None] * C + cols[None, :], mask=mask, other=0.0).to(tl.float32)
+        acc = tl.zeros((BLOCK_N, BLOCK_C), dtype=tl.float32)
+        for j in tl.static_range(K):
+            nb = tl.load(idx + rows * K + j, mask=rmask, other=0)
+            kv = tl.load(k + nb[:, None] * C + cols[None, :], mask=mask, other=0.0).to(tl.float32)
+            vv = tl.load(v + nb[:, None] * C + cols[None, :], mask=mask, other=0.0).to(tl.float32)
+            pv = tl.load(pe + (rows[:, None] * K + j) * C + cols[None, :], mask=mask, other=0.0).to(tl.float32)
+            z = qv - kv + pv
+            acc += tl.exp(-0.5 * z * z) * (vv + pv)
+        tl.store(out + rows[:, None] * C + cols[None, :], acc.to(out.dtype.element_ty), mask=mask)
+
+    def launch(q, k, v, pe, idx, block_n, block_c, warps):
+        n, c = q.shape
+        out = torch.empty_like(q)
+        grid = (triton.cdiv(n, block_n), triton.cdiv(c, block_c))
+        fwd[grid](q, k, v, pe, idx, out, n, C=c, K=idx.shape[1], BLOCK_N=block_n, BLOCK_C=block_c, num_warps=warps)
+        return out
+
+    _TRITON_KERNEL = launch
+    return launch
+
+
+def triton_forward(q, k, v, pe, idx, device):
+    """(forward callable, its block shape): the fastest of a few (BLOCK_N, BLOCK_C, warps)."""
+    launch = triton_kernel()
+    if launch is None:
+        return None, "triton not importable"
+    c = q.shape[1]
+    block_cs = sorted({min(triton_next_pow2(c), b) for b in (32, 64)})
+    best = None
+    for block_n in (16, 32, 64):
+        for block_c in block_cs:
+            for warps in (2, 4):
+                fn = lambda bn=block_n, bc=block_c, w=warps: launch(q, k, v, pe, idx, bn, bc, w)  # noqa: E731
+                ms = time_fn(fn, device, warmup=2, reps=5)
+                if best is None or ms < best[0]:
+                    best = (ms, fn, f"BLOCK_N={block_n} BLOCK_C={block_c} warps={warps}")
+    return best[1], best[2]
+
+
+def triton_next_pow2(x: int) -> int:
+    return 1 << max(0, (x - 1).bit_length())
+
+
 # --------------------------------------------------------------------------- runs
 
 
-def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, compiled):
+def inputs(n, c, kk, dtype, device):
     g = torch.Generator(device="cpu").manual_seed(n + c)
     mk = lambda *s: torch.randn(*s, generator=g).to(device=device, dtype=dtype)  # noqa: E731
-    q, k, v = mk(n, c), mk(n, c), mk(n, c)
-    pe = mk(n, kk, c)
-    gout = mk(n, c)
-    fbytes, fbbytes, gbytes = min_bytes(n, n, kk, c, torch.finfo(dtype).bits // 8)
+    return mk(n, c), mk(n, c), mk(n, c), mk(n, kk, c), mk(n, c)
+
+
+def impl_fn(impl, baselines):
+    if impl in ("grt", "grt_det"):
+        return lambda *a: gva(*a, check_idx=False)
+    if impl == "eager":
+        return plain
+    return baselines[impl]
+
+
+def time_impl(impl, f, tensors, idx, device, reps, with_backward):
+    """(forward ms, forward+backward ms or None, peak bytes of forward+backward or 0)."""
+    q, k, v, pe, gout = tensors
     leaves = [t.detach().clone().requires_grad_(True) for t in (q, k, v, pe)]
+
+    def fwd():
+        with torch.no_grad():
+            return f(q, k, v, pe, idx)
+
+    def fwdbwd():
+        prev = torch.are_deterministic_algorithms_enabled()
+        torch.use_deterministic_algorithms(impl == "grt_det" or prev)
+        try:
+            return torch.autograd.grad(f(*leaves, idx), leaves, gout)
+        finally:
+            torch.use_deterministic_algorithms(prev)
+
+    tf = time_fn(fwd, device, warmup=3, reps=reps)
+    if not with_backward:
+        return tf, None, 0
+    return tf, time_fn(fwdbwd, device, warmup=3, reps=reps), peak_memory(fwdbwd, device)
+
+
+def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, baselines):
+    tensors = inputs(n, c, kk, dtype, device)
+    fbytes, fbbytes, gbytes = min_bytes(n, n, kk, c, torch.finfo(dtype).bits // 8)
+    roof = lambda nbytes, ms: nbytes / (ms * 1e-3) / copy_bw if copy_bw else float("nan")  # noqa: E731
     rows = []
+    with torch.no_grad():
+        expect = gva(*tensors[:4], idx, check_idx=False)
     for impl in impls:
-        if impl in ("grt", "grt_det"):
-            f = lambda *a: gva(*a, check_idx=False)  # noqa: E731
-        elif impl == "eager":
-            f = ref_gva
-        else:
-            f = compiled
-
-        def fwd():
-            with torch.no_grad():
-                return f(q, k, v, pe, idx)
-
-        def fwdbwd():
-            prev = torch.are_deterministic_algorithms_enabled()
-            torch.use_deterministic_algorithms(impl == "grt_det" or prev)
-            try:
-                out = f(*leaves, idx)
-                return torch.autograd.grad(out, leaves, gout)
-            finally:
-                torch.use_deterministic_algorithms(prev)
-
         row = dict(N=n, C=c, K=kk, dtype=str(dtype).replace("torch.", ""), idx=pattern, impl=impl)
         try:
-            tf = time_fn(fwd, device, warmup=3, reps=reps)
-            tfb = time_fn(fwdbwd, device, warmup=3, reps=reps)
-            mem = peak_memory(fwdbwd, device)
+            if impl == "triton":
+                f, row["config"] = triton_forward(*tensors[:4], idx, device)
+                if f is None:
+                    rows.append({**row, "fwd_ms": float("nan"), "note": row.pop("config")})
+                    continue
+                tf, tfb, mem = time_fn(f, device, warmup=3, reps=reps), None, 0
+            else:
+                fn = impl_fn(impl, baselines)
+                f = lambda fn=fn: fn(*tensors[:4], idx)  # noqa: E731
+                tf, tfb, mem = time_impl(impl, fn, tensors, idx, device, reps, True)
+            with torch.no_grad():
+                row["max_abs_err_vs_grt"] = float((f() - expect).abs().max())
         except torch.OutOfMemoryError:
             torch.cuda.empty_cache()
-            rows.append({**row, "fwd_ms": float("nan")})
+            rows.append({**row, "fwd_ms": float("nan"), "note": "out of memory"})
             continue
-        row.update(
-            fwd_ms=tf,
-            fwd_GBs=fbytes / tf / 1e6,
-            fwd_roof=fbytes / tf / 1e-3 / copy_bw if copy_bw else float("nan"),
-            fb_ms=tfb,
-            fb_GBs=fbbytes / tfb / 1e6,
-            fb_roof=fbbytes / tfb / 1e-3 / copy_bw if copy_bw else float("nan"),
-            fb_peak_MB=mem / 2**20,
-            peak_over_grads=mem / gbytes,
-        )
+        except Exception as exc:  # a baseline that fails (compiler, Triton) is reported, not fatal
+            if impl.startswith("grt"):
+                raise
+            rows.append({**row, "fwd_ms": float("nan"), "note": f"{type(exc).__name__}: {str(exc)[:200]}"})
+            print(f"  {impl} failed: {rows[-1]['note']}", flush=True)
+            continue
+        row.update(fwd_ms=tf, fwd_roof=roof(fbytes, tf))
+        if tfb is not None:
+            row.update(fb_ms=tfb, fb_roof=roof(fbbytes, tfb), fb_peak_MB=mem / 2**20, peak_over_grads=mem / gbytes)
         rows.append(row)
-        del fwd, fwdbwd
+    grt_row = next((r for r in rows if r["impl"] == "grt" and "fwd_ms" in r), None)
+    for r in rows:
+        if grt_row:
+            r["fwd_x"] = r["fwd_ms"] / grt_row["fwd_ms"]
+            if "fb_ms" in r and "fb_ms" in grt_row:
+                r["fb_x"] = r["fb_ms"] / grt_row["fb_ms"]
+    return rows
+
+
+def back_to_back_ms(fn, device, calls: int) -> float:
+    """Wall milliseconds per call of ``calls`` back-to-back calls, one synchronize at the end."""
+    for _ in range(10):
+        fn()
+    torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    torch.cuda.synchronize(device)
+    return (time.perf_counter() - t0) * 1e3 / calls
+
+
+def host_overhead(device, baselines, calls: int) -> list[dict]:
+    """Eager grt vs compiled plain formula at (20k, 32, 16) fp32, forward+backward back to back."""
+    n, c, kk = 20_000, 32, 16
+    q, k, v, pe, gout = inputs(n, c, kk, torch.float32, device)
+    idx = knn_indices(n, kk, device)
+    leaves = [t.detach().clone().requires_grad_(True) for t in (q, k, v, pe)]
+    rows = []
+    for impl, f in (("grt", gva), ("compile", baselines["compile"]), ("eager", plain)):
+        fb = lambda f=f: torch.autograd.grad(f(*leaves, idx), leaves, gout)  # noqa: E731
+        rows.append(dict(case="fwd+bwd (20000, 32, 16) float32 knn", impl=impl, b2b_ms=back_to_back_ms(fb, device, calls),
+                         event_ms=time_fn(fb, device, warmup=3, reps=20, flush_l2=False)))
+    for r in rows:
+        r["x"] = r["b2b_ms"] / rows[0]["b2b_ms"]
     return rows
 
 
@@ -202,66 +360,83 @@ def smoke(device):
     print("smoke: ok")
 
 
-def main(argv=None):
+def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--dtypes", default=None, help="comma list (default: float32,float16,bfloat16 on CUDA; float32 on CPU)")
     p.add_argument("--sizes", default=None, help="comma list of NxCxK, e.g. 20000x32x16")
     p.add_argument("--patterns", default="knn,random")
-    p.add_argument("--impls", default="grt,eager,compile")
-    p.add_argument("--baseline-dtypes", default="float32", help="dtypes for which eager/compile are timed too")
+    p.add_argument("--impls", default=None,
+                   help="comma list of grt,grt_det,compile,compile_masked,eager,triton "
+                        "(default: all but grt_det on CUDA; grt,eager on the CPU)")
     p.add_argument("--reps", type=int, default=20)
+    p.add_argument("--calls", type=int, default=200, help="back-to-back calls of the host-overhead case")
+    p.add_argument("--no-overhead", action="store_true", help="skip the host-overhead case")
+    p.add_argument("--quick", action="store_true", help="(20k, 32, 16) and (200k, 64, 16), fp32 and bf16, "
+                   "no masked compile, 10 repetitions")
     p.add_argument("--json", default=None)
     p.add_argument("--smoke", action="store_true")
     args = p.parse_args(argv)
+    cuda = args.device.startswith("cuda")
+    if args.impls is None:
+        args.impls = ("grt,compile,eager,triton" if args.quick else "grt,compile,compile_masked,eager,triton") \
+            if cuda else "grt,eager"
+    if args.dtypes is None:
+        args.dtypes = ("float32,bfloat16" if args.quick else "float32,float16,bfloat16") if cuda else "float32"
+    if args.sizes is None:
+        sizes = (QUICK_SIZES if args.quick else SIZES) if cuda else SIZES[:1]
+        args.sizes = ",".join("x".join(map(str, s)) for s in sizes)
+    if args.quick:
+        args.reps = min(args.reps, 10)
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     device = torch.device(args.device)
     if args.smoke:
         smoke(device)
         return
-    if args.dtypes:
-        dtypes = args.dtypes.split(",")
-    else:
-        dtypes = ["float32", "float16", "bfloat16"] if device.type == "cuda" else ["float32"]
-    if args.sizes:
-        sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
-    else:
-        sizes = SIZES if device.type == "cuda" else [SIZES[0]]
+    cuda = device.type == "cuda"
+    sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
     impls = args.impls.split(",")
-    copy_bw = copy_bandwidth(device) if device.type == "cuda" else 0.0
-    compiled = torch.compile(ref_gva, dynamic=True) if "compile" in impls else None
-    print(f"device: {device_name(device)}; copy bandwidth {copy_bw / 1e12:.3f} TB/s", flush=True)
+    copy_bw = copy_bandwidth(device) if cuda else 0.0
+    baselines = compiled_baselines()
+    name = device_name(device)
+    print(f"device: {name}; copy bandwidth {copy_bw / 1e12:.3f} TB/s; torch {torch.__version__}", flush=True)
+    meta = {"device": name, "copy_bandwidth_Bps": copy_bw, "grt": grt.__version__}
+    if cuda and not args.no_overhead:
+        overhead = host_overhead(device, baselines, args.calls)
+        print_table(overhead, ["case", "impl", "b2b_ms", "event_ms", "x"])
+        meta["host_overhead"] = overhead
     rows = []
     for n, c, kk in sizes:
-        patterns = {}
-        for pat in args.patterns.split(","):
-            patterns[pat] = knn_indices(n, kk, device) if pat == "knn" else random_indices(n, n, kk, device)
-        for dname in dtypes:
-            dtype = DTYPES[dname]
-            use = [i for i in impls if i.startswith("grt") or dname in args.baseline_dtypes.split(",")]
+        patterns = {pat: knn_indices(n, kk, device) if pat == "knn" else random_indices(n, n, kk, device)
+                    for pat in args.patterns.split(",")}
+        for dname in args.dtypes.split(","):
             for pat, idx in patterns.items():
-                rows += bench_case(n, c, kk, dtype, pat, idx, use, device, copy_bw, args.reps, compiled)
-                print_table(rows[-len(use):], COLUMNS)
+                case = bench_case(n, c, kk, DTYPES[dname], pat, idx, impls, device, copy_bw, args.reps, baselines)
+                print_table(case, COLUMNS)
+                rows += case
                 sys.stdout.flush()
         del patterns
-        if device.type == "cuda":
+        if cuda:
             torch.cuda.empty_cache()
-    print()
-    print(f"== {device_name(device)}, copy bandwidth {copy_bw / 1e12:.3f} TB/s ==")
+    print(f"\n== {name}, copy bandwidth {copy_bw / 1e12:.3f} TB/s; roof = fraction of the copy-bandwidth "
+          f"roofline, x = time / grt's time ==")
     print_table(rows, COLUMNS)
-    # speed-ups of grt against the baselines
-    print()
+    print("\nforward max |out - grt| per case, Triton block shapes, failures:")
     for r in rows:
-        if r["impl"] != "grt" or "fb_ms" not in r:
-            continue
-        same = [o for o in rows if not o["impl"].startswith("grt") and all(o[key] == r[key] for key in ("N", "C", "K", "dtype", "idx"))]
-        msg = ", ".join(f"{o['impl']}: fwd x{o['fwd_ms'] / r['fwd_ms']:.2f} fb x{o['fb_ms'] / r['fb_ms']:.2f}" for o in same if "fb_ms" in o)
-        if msg:
-            print(f"grt speed-up at ({r['N']}, {r['C']}, {r['K']}) {r['dtype']} {r['idx']}: {msg}")
+        what = r.get("note") or f"max |out - grt| {r.get('max_abs_err_vs_grt', float('nan')):.3g}" + (
+            f", {r['config']}" if "config" in r else "")
+        print(f"  ({r['N']}, {r['C']}, {r['K']}) {r['dtype']} {r['idx']} {r['impl']}: {what}")
+    if "host_overhead" in meta:
+        print("\nhost overhead, back-to-back wall ms per call:")
+        print_table(meta["host_overhead"], ["case", "impl", "b2b_ms", "event_ms", "x"])
+    print(f"device: {name}")
     if args.json:
-        write_json(args.json, rows, {"device": device_name(device), "copy_bandwidth_Bps": copy_bw, "grt": grt.__version__})
+        write_json(args.json, rows, meta)
 
-
-COLUMNS = ["N", "C", "K", "dtype", "idx", "impl", "fwd_ms", "fwd_GBs", "fwd_roof", "fb_ms", "fb_GBs", "fb_roof", "fb_peak_MB", "peak_over_grads"]
 
 if __name__ == "__main__":
     main()
