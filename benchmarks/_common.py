@@ -7,6 +7,7 @@ and prints the device that produced each number.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import time
@@ -135,3 +136,54 @@ def write_json(path: str, rows: Sequence[dict], meta: dict | None = None) -> Non
     meta = dict(meta or {})
     meta.setdefault("torch", torch.__version__)
     atomic_write_text(path, json.dumps({"meta": meta, "rows": list(rows)}, indent=1))
+
+
+def load_torch_cluster(device: torch.device):
+    """torch_cluster's ``(fps, knn)`` as callables, or None where it is unavailable.
+
+    ``torch_cluster`` is no dependency of grt: if it is not installed, only its
+    fps and knn sources are JIT-compiled (ninja) from the unpacked source
+    distribution named by ``GRT_TORCH_CLUSTER_SRC`` (``pip download --no-deps
+    --no-binary :all: torch-cluster``).  ``fps(points, ptr, ratio)`` and
+    ``knn(query, qptr, points, ptr, k)`` take torch_cluster's ``ptr`` (offsets
+    with a leading 0); knn returns its ``(2, E)`` edge index (query row, ref row).
+    """
+    try:
+        import torch_cluster  # noqa: F401
+
+        ns = torch.ops.torch_cluster
+    except Exception:
+        src = os.environ.get("GRT_TORCH_CLUSTER_SRC")
+        if not src:
+            return None
+        from torch.utils.cpp_extension import load
+
+        csrc = os.path.join(os.path.abspath(src), "csrc")
+        sources = [os.path.join(csrc, f) for f in ("fps.cpp", "knn.cpp", "cpu/fps_cpu.cpp", "cpu/knn_cpu.cpp")]
+        cflags = ["-O2", "-fopenmp", "-DAT_PARALLEL_OPENMP", "-Wno-sign-compare"]
+        cuda = device.type == "cuda"
+        if cuda:
+            sources += [os.path.join(csrc, f) for f in ("cuda/fps_cuda.cu", "cuda/knn_cuda.cu")]
+            cflags.append("-DWITH_CUDA")
+        build = os.path.join(os.path.abspath(src), "build-" + ("cuda" if cuda else "cpu"))
+        os.makedirs(build, exist_ok=True)
+        load(
+            name="tc_fps_knn_" + ("cuda" if cuda else "cpu"),
+            sources=sources,
+            extra_include_paths=[csrc],
+            extra_cflags=cflags,
+            extra_cuda_cflags=["-O3", "-DWITH_CUDA", "--expt-relaxed-constexpr"],
+            extra_ldflags=["-fopenmp"],
+            build_directory=build,
+            is_python_module=False,
+            verbose=False,
+        )
+        ns = torch.ops.torch_cluster
+
+    def tc_fps(points, ptr, ratio):
+        return ns.fps(points, ptr, torch.tensor([ratio], dtype=points.dtype, device=points.device), False)
+
+    def tc_knn(query, qptr, points, ptr, k):
+        return ns.knn(points, query, ptr, qptr, k, False, torch.get_num_threads())
+
+    return tc_fps, tc_knn

@@ -10,8 +10,7 @@ Run::
 
 ``torch_cluster`` is not a dependency.  If it is not installed, the script
 JIT-compiles only its fps and knn sources from an unpacked source
-distribution named by ``GRT_TORCH_CLUSTER_SRC`` (``pip download --no-deps
---no-binary :all: --no-build-isolation torch-cluster``), with ninja.
+distribution named by ``GRT_TORCH_CLUSTER_SRC`` (see ``_common.load_torch_cluster``).
 
 ``cdist+topk`` loops over the clouds (one ``cdist`` and one ``topk`` each);
 ``cdist+topk batched`` (equal-size clouds only) does all clouds in one call.
@@ -32,7 +31,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import copy_bandwidth, device_name, median, print_table, time_cpu, time_cuda, write_json  # noqa: E402
+from _common import copy_bandwidth, device_name, load_torch_cluster, median, print_table, time_cpu, time_cuda, write_json  # noqa: E402
 
 grt = reference = None  # imported in run(), so --build-torch-cluster-only works before grt is built
 
@@ -47,52 +46,6 @@ SIZES = {
     "8x16384": (8, 16384, 0.25),
     "1x100000": (1, 100_000, 0.25),
 }
-
-
-# ----------------------------------------------------------------- torch_cluster
-
-
-def load_torch_cluster(device: torch.device):
-    """(fps, knn) callables in grt's conventions, or None."""
-    try:
-        import torch_cluster  # noqa: F401
-
-        ns = torch.ops.torch_cluster
-    except Exception:
-        src = os.environ.get("GRT_TORCH_CLUSTER_SRC")
-        if not src:
-            return None
-        from torch.utils.cpp_extension import load
-
-        csrc = os.path.join(os.path.abspath(src), "csrc")
-        sources = [os.path.join(csrc, f) for f in ("fps.cpp", "knn.cpp", "cpu/fps_cpu.cpp", "cpu/knn_cpu.cpp")]
-        cflags = ["-O2", "-fopenmp", "-DAT_PARALLEL_OPENMP", "-Wno-sign-compare"]
-        cuda = device.type == "cuda"
-        if cuda:
-            sources += [os.path.join(csrc, f) for f in ("cuda/fps_cuda.cu", "cuda/knn_cuda.cu")]
-            cflags.append("-DWITH_CUDA")
-        build = os.path.join(os.path.abspath(src), "build-" + ("cuda" if cuda else "cpu"))
-        os.makedirs(build, exist_ok=True)
-        load(
-            name="tc_fps_knn_" + ("cuda" if cuda else "cpu"),
-            sources=sources,
-            extra_include_paths=[csrc],
-            extra_cflags=cflags,
-            extra_cuda_cflags=["-O3", "-DWITH_CUDA", "--expt-relaxed-constexpr"],
-            extra_ldflags=["-fopenmp"],
-            build_directory=build,
-            is_python_module=False,
-            verbose=False,
-        )
-        ns = torch.ops.torch_cluster
-
-    def tc_fps(points, ptr, ratio):
-        return ns.fps(points, ptr, torch.tensor([ratio], dtype=points.dtype, device=points.device), False)
-
-    def tc_knn(query, qptr, points, ptr, k):
-        return ns.knn(points, query, ptr, qptr, k, False, torch.get_num_threads())
-
-    return tc_fps, tc_knn
 
 
 # ----------------------------------------------------------------- baselines
