@@ -1,29 +1,35 @@
-"""Benchmark of the full Gaussian Radar Transformer: grt's fused ops vs the same
-network on the pure-PyTorch reference ops (``grt.ops.use_reference()``).
+"""Benchmark of the full Gaussian Radar Transformer, three stacks side by side in one run:
 
-Cases (paper configuration E by default, widths 32..512):
+* ``grt eager``: the network as a user calls it (one host sync per forward);
+* ``grt compiled``: ``torch.compile(model)`` with the per-level sample counts
+  given as ``num_samples`` (sync-free); for one cloud also
+  ``torch.compile(mode="reduce-overhead")`` and a manually captured CUDA graph;
+* ``anchor``: what a user would assemble from existing parts - the same
+  network and weights with ``torch_cluster``'s fps and knn and ``torch.compile``
+  of the plain attention formula (``bench_attention.plain``), swapped in for
+  ``grt.ops.fps`` / ``knn`` / ``gaussian_vector_attention`` by :func:`anchor_ops`
+  without touching grt's sources.  torch_cluster is loaded as in
+  ``bench_sampling.py`` (``GRT_TORCH_CLUSTER_SRC``); without it the anchor rows
+  are skipped and the reason printed;
+* ``reference`` (``--reference``): grt's pure-PyTorch reference ops.
 
-* ``train_b32``: forward + cross-entropy + backward of a batch of 32 radar-sized
-  clouds (300-900 points each, ~19k points), the training step without the
-  optimiser;
-* ``forward_b32``: inference forward (``no_grad``, eval mode) of that batch;
-* ``infer_1``: inference latency of a single 600-point cloud; on CUDA also
-  replayed from a manually captured CUDA graph (the sample totals are passed
-  as ``num_samples`` so the forward has no host sync) and through
-  ``torch.compile(mode="reduce-overhead")``;
-* on CUDA, ``train_b32`` also under ``torch.autocast(dtype=torch.bfloat16)``.
+Cases (paper configuration E by default, widths 32..512): ``train_b32`` (forward
++ cross-entropy + backward, no optimiser) of a batch of 32 radar-sized clouds
+(300-900 points, ~19k points), the same under ``torch.autocast(bfloat16)`` on
+CUDA (``train_b32_bf16``), ``forward_b32`` (eval, ``no_grad``) and ``infer_1``
+(one 600-point cloud, eval).  Every row gives the median milliseconds (CUDA
+events on a GPU, wall clock on the CPU) and the extra peak memory; the summary
+gives each stack's time per case and the anchor's time over grt's.
 
-Every row gives the median milliseconds (CUDA events on a GPU, wall clock on
-the CPU), the extra peak memory on CUDA and the device; ``meta`` holds the
-parameter count and the speedups.
-
-    python benchmarks/bench_model.py --device cpu --json /tmp/model_cpu.json
-    python benchmarks/bench_model.py --device cuda --json model_cuda.json
+    python benchmarks/bench_model.py --json model.json
+    python benchmarks/bench_model.py --quick            # 10 reps, no bf16 compile
+    python benchmarks/bench_model.py --device cpu --no-compile
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -37,16 +43,158 @@ import grt  # noqa: E402
 from grt import ops  # noqa: E402
 from grt.nn import TABLE_II, GaussianRadarTransformer  # noqa: E402
 
-from _common import device_name, median, peak_memory, print_table, radar_batch, time_cpu, time_cuda, write_json  # noqa: E402
+from _common import (device_name, load_torch_cluster, median, peak_memory, print_table, radar_batch,  # noqa: E402
+                     time_cpu, time_cuda, write_json)
+from bench_attention import plain as plain_attention  # noqa: E402
+
+STACKS = ("grt eager", "grt compiled", "grt reduce-overhead", "grt CUDA graph", "anchor", "reference")
 
 
-def timer(device, warmup, reps):
-    if device.type == "cuda":
-        return lambda fn: median(time_cuda(fn, warmup, reps, flush_l2=False))
-    return lambda fn: median(time_cpu(fn, warmup, reps))
+# --------------------------------------------------------------------------- the anchor stack
 
 
-def main(argv=None):
+def padded_neighbours(edge: torch.Tensor, m: int, k: int) -> torch.Tensor:
+    """torch_cluster's ``(2, E)`` kNN edges (query row, ref row; grouped by query, nearest
+    first) as grt's ``(m, k)`` index with ``-1`` padding."""
+    row, col = edge[0], edge[1]
+    if col.numel() == m * k:  # every query has k neighbours (no host sync: a shape)
+        return col.view(m, k)
+    counts = torch.bincount(row, minlength=m)
+    pos = torch.arange(row.numel(), device=row.device) - (counts.cumsum(0) - counts)[row]
+    idx = torch.full((m, k), -1, dtype=torch.int64, device=row.device)
+    idx[row, pos] = col
+    return idx
+
+
+@contextlib.contextmanager
+def anchor_ops(torch_cluster, ratio: float):
+    """Within the block, grt.nn runs on torch_cluster's fps / knn and the compiled plain attention."""
+    tc_fps, tc_knn = torch_cluster
+    attention = torch.compile(plain_attention)
+    ptr = lambda offset: torch.cat([offset.new_zeros(1), offset])  # noqa: E731
+
+    def fps(points, offset, new_offset, num_samples=None):
+        return tc_fps(points, ptr(offset), ratio)  # ceil(n * ratio) per cloud, like sample_offsets
+
+    def knn(query, query_offset, ref, ref_offset, k):
+        idx = padded_neighbours(tc_knn(query, ptr(query_offset), ref, ptr(ref_offset), k), query.shape[0], k)
+        dist2 = ((query[:, None] - ref[idx.clamp_min(0)]) ** 2).sum(-1).masked_fill(idx < 0, float("inf"))
+        return idx, dist2
+
+    def gaussian_vector_attention(q, k, v, pe, idx, mode="gaussian", pe_in_value=True, *, check_idx=None):
+        if mode != "gaussian" or not pe_in_value:
+            raise NotImplementedError("the anchor stack has the Gaussian attention with pe in the value only")
+        return attention(q, k, v, pe, idx)
+
+    saved = {name: getattr(ops, name) for name in ("fps", "knn", "gaussian_vector_attention")}
+    ops.fps, ops.knn, ops.gaussian_vector_attention = fps, knn, gaussian_vector_attention
+    try:
+        yield
+    finally:
+        for name, fn in saved.items():
+            setattr(ops, name, fn)
+
+
+# --------------------------------------------------------------------------- cases
+
+
+def case_fns(model, net, batch, single, given: bool) -> dict:
+    """The callables of every case, running ``net`` (the model or a compiled wrapper of it);
+    ``given`` passes the per-level sample counts as ``num_samples``."""
+    def kwargs(offset):
+        return dict(num_samples=model.sample_counts(offset)) if given else {}
+
+    points, features, offset, labels = batch
+    kb, k1 = kwargs(offset), kwargs(single[2])
+
+    def train_step():
+        model.train()
+        model.zero_grad(set_to_none=True)
+        F.cross_entropy(net(points, features, offset, **kb), labels).backward()
+
+    def train_step_bf16():
+        model.train()
+        model.zero_grad(set_to_none=True)
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            logits = net(points, features, offset, **kb)
+        F.cross_entropy(logits.float(), labels).backward()
+
+    @torch.no_grad()
+    def forward_batch():
+        model.eval()
+        return net(points, features, offset, **kb)
+
+    @torch.no_grad()
+    def forward_single():
+        model.eval()
+        return net(*single[:3], **k1)
+
+    return {"train_b32": train_step, "train_b32_bf16": train_step_bf16, "forward_b32": forward_batch,
+            "infer_1": forward_single}
+
+
+def cuda_graph_single(model, single):
+    """Replay of a manually captured CUDA graph of the sync-free eval forward of one cloud."""
+    p1, f1, o1 = single[:3]
+    counts = model.sample_counts(o1)
+    model.eval()
+    with torch.no_grad():
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                model(p1, f1, o1, num_samples=counts)
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            model(p1, f1, o1, num_samples=counts)
+    return graph.replay
+
+
+class Bench:
+    """Times the cases and collects the rows; a failing stack is reported and skipped."""
+
+    def __init__(self, device, reps, name):
+        self.device, self.reps, self.name = device, reps, name
+        self.rows, self.errors = [], {}
+
+    def time(self, fn, reps, warmup):
+        if self.device.type == "cuda":
+            return median(time_cuda(fn, warmup, reps, flush_l2=False))
+        return median(time_cpu(fn, warmup, reps))
+
+    def record(self, case, stack, fn, points, reps=None, warmup=3):
+        try:
+            t0 = time.perf_counter()
+            fn()  # first call: compilation / capture, timed separately
+            first_s = time.perf_counter() - t0
+            ms = self.time(fn, reps or self.reps, warmup)
+            mem = peak_memory(fn, self.device)
+        except Exception as exc:  # report, don't hide, a stack that fails
+            self.errors[f"{case} / {stack}"] = f"{type(exc).__name__}: {str(exc)[:400]}"
+            print(f"  {case:15s} {stack:22s} FAILED: {self.errors[f'{case} / {stack}']}", flush=True)
+            return
+        self.rows.append(dict(case=case, stack=stack, ms=ms, peak_mb=mem / 2**20, first_call_s=first_s,
+                              points=points, device=self.name))
+        print(f"  {case:15s} {stack:22s} {ms:10.3f} ms   peak {mem / 2**20:8.1f} MiB   first call {first_s:6.1f} s",
+              flush=True)
+
+
+def summary(rows) -> list[dict]:
+    """One row per case: each stack's ms and the anchor's time over grt's."""
+    out = []
+    for case in dict.fromkeys(r["case"] for r in rows):
+        ms = {r["stack"]: r["ms"] for r in rows if r["case"] == case}
+        row = dict(case=case, **{s: ms[s] for s in STACKS if s in ms})
+        fastest = min((ms[s] for s in STACKS[:4] if s in ms), default=None)
+        if "anchor" in ms and fastest:
+            row["anchor / grt eager"] = ms["anchor"] / ms["grt eager"] if "grt eager" in ms else ""
+            row["anchor / fastest grt"] = ms["anchor"] / fastest
+        out.append(row)
+    return out
+
+
+def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--config", default="E", choices=sorted(TABLE_II))
@@ -55,147 +203,89 @@ def main(argv=None):
     ap.add_argument("--max-points", type=int, default=900)
     ap.add_argument("--single-points", type=int, default=600)
     ap.add_argument("--reps", type=int, default=None, help="timed repetitions (default: 30 CUDA, 3 CPU)")
-    ap.add_argument("--ref-reps", type=int, default=None, help="repetitions on reference ops (default: 5 CUDA, 1 CPU)")
-    ap.add_argument("--no-compile", action="store_true", help="skip torch.compile(mode='reduce-overhead')")
-    ap.add_argument("--no-reference", action="store_true", help="skip the reference-op rows")
+    ap.add_argument("--compile-mode", default="default", help="torch.compile mode of the 'grt compiled' rows")
+    ap.add_argument("--no-compile", action="store_true", help="skip every torch.compile row of grt")
+    ap.add_argument("--no-anchor", action="store_true", help="skip the anchor stack")
+    ap.add_argument("--reference", action="store_true", help="also time grt's pure-PyTorch reference ops")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
+    ap.add_argument("--quick", action="store_true", help="10 repetitions; no compiled bf16 step")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
-    ap.add_argument("--quick", action="store_true", help="10 repetitions, no reference rows")
     args = ap.parse_args(argv)
     if args.quick:
-        args.reps, args.no_reference = 10, True
+        args.reps = args.reps or 10
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-
     device = torch.device(args.device)
     cuda = device.type == "cuda"
     reps = args.reps or (30 if cuda else 3)
-    ref_reps = args.ref_reps or (5 if cuda else 1)
     name = device_name(device)
-    print(f"device: {name}   torch {torch.__version__}   grt {grt.__version__}   config {args.config}")
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+    print(f"device: {name}   torch {torch.__version__}   grt {grt.__version__}   config {args.config}", flush=True)
 
     torch.manual_seed(0)
     model = GaussianRadarTransformer(**TABLE_II[args.config]).to(device)
-    n_params = sum(p.numel() for p in model.parameters())
-    points, features, offset, labels = radar_batch(args.batch, args.min_points, args.max_points, device)
-    p1, f1, o1, _ = radar_batch(1, args.single_points, args.single_points, device, seed=1)
-    n_points = points.shape[0]
-    print(f"parameters: {n_params:,}   batch: {args.batch} clouds, {n_points} points   single: {p1.shape[0]} points")
+    batch = radar_batch(args.batch, args.min_points, args.max_points, device)
+    single = radar_batch(1, args.single_points, args.single_points, device, seed=1)
+    n_points, n_single = int(batch[0].shape[0]), int(single[0].shape[0])
+    print(f"parameters: {sum(p.numel() for p in model.parameters()):,}   batch: {args.batch} clouds, {n_points} "
+          f"points   single: {n_single} points", flush=True)
+    cases = ["train_b32"] + (["train_b32_bf16"] if cuda else []) + ["forward_b32", "infer_1"]
+    size = {"infer_1": n_single}
+    bench = Bench(device, reps, name)
 
-    rows = []
-
-    def record(case, impl, fn, n_reps, warmup, points_in):
-        ms = timer(device, warmup, n_reps)(fn)
-        mem = peak_memory(fn, device) if cuda else 0
-        row = dict(case=case, impl=impl, ms=ms, peak_mb=mem / 2**20, points=points_in, device=name)
-        rows.append(row)
-        print(f"  {case:12s} {impl:24s} {ms:10.3f} ms   peak {mem / 2**20:8.1f} MiB", flush=True)
-        return ms
-
-    def train_step():
-        model.zero_grad(set_to_none=True)
-        loss = F.cross_entropy(model(points, features, offset), labels)
-        loss.backward()
-
-    def train_step_bf16():
-        model.zero_grad(set_to_none=True)
-        with torch.autocast("cuda", dtype=torch.bfloat16):
-            logits = model(points, features, offset)
-        F.cross_entropy(logits.float(), labels).backward()
-
-    @torch.no_grad()
-    def forward_batch():
-        return model(points, features, offset)
-
-    @torch.no_grad()
-    def forward_single():
-        return model(p1, f1, o1)
-
-    def on_reference(fn):
-        def run():
-            with ops.use_reference():
-                return fn()
-        return run
-
-    # --- training step (forward + backward), batch of 32
-    model.train()
-    t_train = record("train_b32", "fused", train_step, reps, 3, n_points)
-    t_train_ref = None
-    if not args.no_reference:
-        t_train_ref = record("train_b32", "reference", on_reference(train_step), ref_reps, 1, n_points)
+    eager = case_fns(model, model, batch, single, given=False)
+    for case in cases:
+        bench.record(case, "grt eager", eager[case], size.get(case, n_points))
+    if not args.no_compile and cuda:
+        compiled = case_fns(model, torch.compile(model, mode=args.compile_mode), batch, single, given=True)
+        for case in cases:
+            if not (args.quick and case == "train_b32_bf16"):
+                bench.record(case, "grt compiled", compiled[case], size.get(case, n_points))
+        overhead = case_fns(model, torch.compile(model, mode="reduce-overhead"), batch, single, given=True)
+        bench.record("infer_1", "grt reduce-overhead", overhead["infer_1"], n_single)
     if cuda:
-        record("train_b32", "fused bf16 autocast", train_step_bf16, reps, 3, n_points)
+        bench.record("infer_1", "grt CUDA graph", cuda_graph_single(model, single), n_single)
 
-    # --- inference, batch of 32 and a single cloud
-    model.eval()
-    t_fwd = record("forward_b32", "fused", forward_batch, reps, 3, n_points)
-    t_fwd_ref = None
-    if not args.no_reference:
-        t_fwd_ref = record("forward_b32", "reference", on_reference(forward_batch), ref_reps, 1, n_points)
-    t_one = record("infer_1", "fused", forward_single, reps * 2, 5, p1.shape[0])
-    t_one_ref = None
-    if not args.no_reference:
-        t_one_ref = record("infer_1", "reference", on_reference(forward_single), ref_reps, 1, p1.shape[0])
-
-    meta = dict(device=name, config=args.config, parameters=n_params, batch=args.batch, batch_points=n_points,
-                single_points=int(p1.shape[0]), model_config={k: (list(v) if isinstance(v, tuple) else v)
-                                                             for k, v in model.config().items()})
-    if cuda:
-        # --- CUDA graph: capture one sync-free forward (sample totals given), replay
-        counts = model.sample_counts(o1)
-        with torch.no_grad():
-            eager_out = model(p1, f1, o1, num_samples=counts)
-            side = torch.cuda.Stream()
-            side.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(side):
-                for _ in range(3):
-                    model(p1, f1, o1, num_samples=counts)
-            torch.cuda.current_stream().wait_stream(side)
-            try:
-                graph = torch.cuda.CUDAGraph()
-                with torch.cuda.graph(graph):
-                    static_out = model(p1, f1, o1, num_samples=counts)
-                graph.replay()
-                torch.cuda.synchronize()
-                meta["cuda_graph_max_abs_diff"] = float((static_out - eager_out).abs().max())
-                record("infer_1", "fused CUDA graph", graph.replay, reps * 2, 5, p1.shape[0])
-            except Exception as exc:  # report, don't hide, a capture failure
-                meta["cuda_graph_error"] = f"{type(exc).__name__}: {exc}"
-                print(f"  CUDA graph capture failed: {meta['cuda_graph_error']}")
-        if not args.no_compile:
-            try:
-                compiled = torch.compile(model, mode="reduce-overhead")
-                t0 = time.perf_counter()
+    anchor_state = "skipped (--no-anchor)"
+    if not args.no_anchor:
+        tc = load_torch_cluster(device)
+        anchor_state = "torch_cluster not available (set GRT_TORCH_CLUSTER_SRC)" if tc is None else "ok"
+        if tc is not None:
+            with anchor_ops(tc, model.ratio):
+                for case in cases:
+                    bench.record(case, "anchor", eager[case], size.get(case, n_points))
                 with torch.no_grad():
-                    for _ in range(3):
-                        out = compiled(p1, f1, o1, num_samples=counts)
-                torch.cuda.synchronize()
-                meta["compile_seconds"] = time.perf_counter() - t0
-                meta["compile_max_abs_diff"] = float((out - eager_out).abs().max())
+                    anchor_logits = eager["forward_b32"]()
+            anchor_diff = float((anchor_logits - eager["forward_b32"]()).abs().max())
+            print(f"  anchor vs grt logits, forward_b32: max |diff| {anchor_diff:.3g}")
+    print(f"  anchor stack: {anchor_state}")
+    if args.reference:
+        with ops.use_reference():
+            for case in cases:
+                bench.record(case, "reference", eager[case], size.get(case, n_points), reps=max(1, reps // 6), warmup=1)
 
-                @torch.no_grad()
-                def compiled_single():
-                    return compiled(p1, f1, o1, num_samples=counts)
-
-                record("infer_1", "compile reduce-overhead", compiled_single, reps * 2, 5, p1.shape[0])
-            except Exception as exc:
-                meta["compile_error"] = f"{type(exc).__name__}: {str(exc)[:500]}"
-                print(f"  torch.compile(mode='reduce-overhead') failed: {meta['compile_error']}")
-
-    speed = {}
-    if t_train_ref:
-        speed["train_b32"] = t_train_ref / t_train
-    if t_fwd_ref:
-        speed["forward_b32"] = t_fwd_ref / t_fwd
-    if t_one_ref:
-        speed["infer_1"] = t_one_ref / t_one
-    meta["speedup_fused_over_reference"] = speed
+    table = summary(bench.rows)
     print()
-    print_table(rows, ["case", "impl", "ms", "peak_mb", "points"])
-    print(f"speedup fused / reference: " + ", ".join(f"{k} {v:.1f}x" for k, v in speed.items()))
+    print_table(bench.rows, ["case", "stack", "ms", "peak_mb", "first_call_s", "points"])
+    print()
+    print_table(table, ["case", *[s for s in STACKS if any(s in r for r in table)], "anchor / grt eager",
+                        "anchor / fastest grt"])
+    for key, err in bench.errors.items():
+        print(f"failed: {key}: {err}")
     print(f"device: {name}")
     if args.json:
-        write_json(args.json, rows, meta)
+        meta = dict(device=name, config=args.config, batch=args.batch, batch_points=n_points,
+                    single_points=n_single, compile_mode=args.compile_mode, anchor=anchor_state,
+                    errors=bench.errors, summary=table,
+                    model_config={k: (list(v) if isinstance(v, tuple) else v) for k, v in model.config().items()})
+        if anchor_state == "ok":
+            meta["anchor_max_abs_logit_diff"] = anchor_diff
+        write_json(args.json, bench.rows, meta)
         print(f"wrote {args.json}")
 
 

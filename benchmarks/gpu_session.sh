@@ -16,11 +16,13 @@
 #   model        benchmarks/bench_model.py              sampling   benchmarks/bench_sampling.py
 # "stage:ARGS" passes extra arguments to a benchmark stage (one shell word, split on spaces).
 #
-# Environment: OUT (results folder, default ./gpu_out), SITE (default /tmp/grt_site),
-# QUICK=1 (adds --quick to every benchmark), STAGE_TIMEOUT (seconds per stage, default 420),
-# GRT_TORCH_CLUSTER_SRC (unpacked torch_cluster sdist; default: .devcarry/torch_cluster-*.tar.gz
-# unpacked into /tmp).  Everything comes back in two files: $OUT/session.log (every stage's
-# output, a summary at the end) and $OUT/results.json (each benchmark's JSON, keyed by stage).
+# Environment: OUT (results folder, default ./gpu_out); SITE (default /tmp/grt_site, outside the
+# checkout; a later call on the same warm machine may leave out "build");
+# QUICK=1 (adds --quick to every benchmark); STAGE_TIMEOUT (seconds per stage, default 420);
+# GRT_TORCH_CLUSTER_SRC (an unpacked torch_cluster sdist; default: .devcarry/torch_cluster-*.tar.gz
+# unpacked into /tmp/grt_tc, where its JIT build is kept too).
+# Everything comes back in two files: $OUT/session.log (every stage's output and a summary at
+# the end) and $OUT/results.json (each benchmark's JSON, keyed by stage).
 set -uo pipefail
 
 REPO=$(pwd)
@@ -56,7 +58,7 @@ torch_cluster_src() {
     tarball=$(ls "$REPO"/.devcarry/torch_cluster-*.tar.gz 2>/dev/null | head -n 1)
     [ -z "$tarball" ] && return
     local dest=/tmp/grt_tc
-    mkdir -p "$dest" && tar -xzf "$tarball" -C "$dest" 2>> "$LOG"
+    [ -d "$dest" ] || { mkdir -p "$dest" && tar -xzf "$tarball" -C "$dest" 2>> "$LOG"; }
     ls -d "$dest"/torch_cluster-* 2>/dev/null | head -n 1
 }
 
