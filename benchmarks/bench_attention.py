@@ -204,7 +204,7 @@ def triton_kernel():
 
 
 def triton_forward(q, k, v, pe, idx, device):
-    """(forward callable, its block shape): the fastest of a few (BLOCK_N, BLOCK_C, warps)."""
+    """(forward callable, its block shape): the fastest of a few (BLOCK_N, BLOCK_C), 4 warps."""
     launch = triton_kernel()
     if launch is None:
         return None, "triton not importable"
@@ -213,11 +213,10 @@ def triton_forward(q, k, v, pe, idx, device):
     best = None
     for block_n in (16, 32, 64):
         for block_c in block_cs:
-            for warps in (2, 4):
-                fn = lambda bn=block_n, bc=block_c, w=warps: launch(q, k, v, pe, idx, bn, bc, w)  # noqa: E731
-                ms = time_fn(fn, device, warmup=2, reps=5)
-                if best is None or ms < best[0]:
-                    best = (ms, fn, f"BLOCK_N={block_n} BLOCK_C={block_c} warps={warps}")
+            fn = lambda bn=block_n, bc=block_c: launch(q, k, v, pe, idx, bn, bc, 4)  # noqa: E731
+            ms = time_fn(fn, device, warmup=2, reps=5)
+            if best is None or ms < best[0]:
+                best = (ms, fn, f"BLOCK_N={block_n} BLOCK_C={block_c} warps=4")
     return best[1], best[2]
 
 
