@@ -210,8 +210,10 @@ void launch_warps(int warps, const at::Tensor& p, const at::Tensor& off, const a
   }
 }
 
-// Warps per cloud for clouds of `mean_rows` rows on average (0: not this kernel):
-// about 12 register rows per thread, so a cloud up to ~1.3x the mean still fits.
+// Warps per cloud for clouds of `mean_rows` rows on average (0: not this kernel).
+// One warp needs no barrier, so it serves clouds up to ~12 rows per thread; past
+// that the barrier is paid anyway and 4 or 8 warps cut the per-thread work.  Every
+// choice keeps a cloud of >= 1.3x the mean in registers (capacity 512 * warps).
 inline int warps_for(int64_t mean_rows) {
   const char* forced = std::getenv("GRT_FPS_SMALL_WARPS");
   if (forced && forced[0] != '\0') {
@@ -219,7 +221,7 @@ inline int warps_for(int64_t mean_rows) {
     return (w == 1 || w == 2 || w == 4 || w == 8) ? w : 0;
   }
   if (mean_rows > kMaxMeanRows) return 0;
-  return mean_rows <= 384 ? 1 : mean_rows <= 768 ? 2 : mean_rows <= 1536 ? 4 : 8;
+  return mean_rows <= 384 ? 1 : mean_rows <= 1024 ? 4 : 8;
 }
 
 }  // namespace fps_small
