@@ -10,12 +10,12 @@ Run::
 
 ``torch_cluster`` is not a dependency.  If it is not installed, the script
 JIT-compiles only its fps and knn sources from an unpacked source
-distribution named by ``GRT_TORCH_CLUSTER_SRC`` (``pip download --no-deps
---no-binary :all: --no-build-isolation torch-cluster``), with ninja.
+distribution named by ``GRT_TORCH_CLUSTER_SRC`` (see ``_common.load_torch_cluster``).
 
 ``cdist+topk`` loops over the clouds (one ``cdist`` and one ``topk`` each);
 ``cdist+topk batched`` (equal-size clouds only) does all clouds in one call.
-FPS samples ``ratio`` of every cloud; kNN takes the FPS samples as queries and
+FPS samples ``ratio`` of every cloud (on CUDA also with each ``--fps-warps``
+setting of the small-cloud kernel, ``GRT_FPS_SMALL_WARPS``); kNN takes the FPS samples as queries and
 all points of the same cloud as refs.  Prints the device, the median time of
 every method and its ratio to grt (``x`` = how many times slower than grt).
 """
@@ -23,6 +23,7 @@ every method and its ratio to grt (``x`` = how many times slower than grt).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -30,7 +31,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import copy_bandwidth, device_name, median, print_table, time_cpu, time_cuda, write_json  # noqa: E402
+from _common import copy_bandwidth, device_name, load_torch_cluster, median, print_table, time_cpu, time_cuda, write_json  # noqa: E402
 
 grt = reference = None  # imported in run(), so --build-torch-cluster-only works before grt is built
 
@@ -45,52 +46,6 @@ SIZES = {
     "8x16384": (8, 16384, 0.25),
     "1x100000": (1, 100_000, 0.25),
 }
-
-
-# ----------------------------------------------------------------- torch_cluster
-
-
-def load_torch_cluster(device: torch.device):
-    """(fps, knn) callables in grt's conventions, or None."""
-    try:
-        import torch_cluster  # noqa: F401
-
-        ns = torch.ops.torch_cluster
-    except Exception:
-        src = os.environ.get("GRT_TORCH_CLUSTER_SRC")
-        if not src:
-            return None
-        from torch.utils.cpp_extension import load
-
-        csrc = os.path.join(os.path.abspath(src), "csrc")
-        sources = [os.path.join(csrc, f) for f in ("fps.cpp", "knn.cpp", "cpu/fps_cpu.cpp", "cpu/knn_cpu.cpp")]
-        cflags = ["-O2", "-fopenmp", "-DAT_PARALLEL_OPENMP", "-Wno-sign-compare"]
-        cuda = device.type == "cuda"
-        if cuda:
-            sources += [os.path.join(csrc, f) for f in ("cuda/fps_cuda.cu", "cuda/knn_cuda.cu")]
-            cflags.append("-DWITH_CUDA")
-        build = os.path.join(os.path.abspath(src), "build-" + ("cuda" if cuda else "cpu"))
-        os.makedirs(build, exist_ok=True)
-        load(
-            name="tc_fps_knn_" + ("cuda" if cuda else "cpu"),
-            sources=sources,
-            extra_include_paths=[csrc],
-            extra_cflags=cflags,
-            extra_cuda_cflags=["-O3", "-DWITH_CUDA", "--expt-relaxed-constexpr"],
-            extra_ldflags=["-fopenmp"],
-            build_directory=build,
-            is_python_module=False,
-            verbose=False,
-        )
-        ns = torch.ops.torch_cluster
-
-    def tc_fps(points, ptr, ratio):
-        return ns.fps(points, ptr, torch.tensor([ratio], dtype=points.dtype, device=points.device), False)
-
-    def tc_knn(query, qptr, points, ptr, k):
-        return ns.knn(points, query, ptr, qptr, k, False, torch.get_num_threads())
-
-    return tc_fps, tc_knn
 
 
 # ----------------------------------------------------------------- baselines
@@ -121,6 +76,37 @@ def cdist_topk_batched(query, points, clouds, k):
     val, j = torch.topk(torch.cdist(q, p), k, dim=2, largest=False)
     base = torch.arange(clouds, device=points.device).view(-1, 1, 1) * p.shape[1]
     return (j + base).view(-1, k), (val * val).view(-1, k)
+
+
+# ----------------------------------------------------------------- FPS kernel variants
+
+
+@contextlib.contextmanager
+def env_var(name: str, value: str):
+    old = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ[name]
+        else:
+            os.environ[name] = old
+
+
+def fps_kernel_variants(points, off, new, m, warps, timer):
+    """ms of grt's CUDA FPS with ``GRT_FPS_SMALL_WARPS`` set to each of ``warps``
+    (0: the multi-block kernel; 1-8 warps per cloud in the small-cloud kernel),
+    each checked to pick the default's indices."""
+    expect = grt.ops.fps(points, off, new, num_samples=m)
+    res = {}
+    for w in warps:
+        with env_var("GRT_FPS_SMALL_WARPS", str(w)):
+            fn = lambda: grt.ops.fps(points, off, new, num_samples=m)  # noqa: E731
+            if not torch.equal(fn(), expect):
+                raise AssertionError(f"fps with GRT_FPS_SMALL_WARPS={w} picks other rows than the default")
+            res["grt multi-block" if w == 0 else f"grt {w} warps/cloud"] = timer(fn)
+    return res
 
 
 # ----------------------------------------------------------------- main
@@ -185,6 +171,8 @@ def run(args):
         if tc is not None:
             fns["torch_cluster"] = lambda: tc[0](points, ptr, ratio)
         res = measure(fns, reps)
+        if device.type == "cuda" and not big:
+            res.update(fps_kernel_variants(points, off, new, m, args.fps_warps, lambda fn: timer(fn, reps)))
         if (not big or args.slow) and not args.skip_reference:
             res["reference"] = timer(lambda: reference.fps(points, off, new, m), 1 if big else 3)
         b2b = {}
@@ -250,6 +238,8 @@ def main(argv=None):
     p.add_argument("--no-torch-cluster", action="store_true")
     p.add_argument("--skip-reference", action="store_true", help="do not time the pure-PyTorch reference")
     p.add_argument("--json", default=None, help="write the rows to this JSON file")
+    p.add_argument("--fps-warps", nargs="*", type=int, default=[0, 1, 2, 4, 8],
+                   help="CUDA, small sizes: also time grt's FPS forced to these warps per cloud (0: multi-block)")
     p.add_argument("--quick", action="store_true", help="radar sizes only, 10 repetitions, no reference")
     p.add_argument("--build-torch-cluster-only", action="store_true", help="only JIT-build torch_cluster's fps/knn")
     args = p.parse_args(argv)
