@@ -8,7 +8,10 @@
   network and weights with ``torch_cluster``'s fps and knn and ``torch.compile``
   of the plain attention formula (``bench_attention.plain``), swapped in for
   ``grt.ops.fps`` / ``knn`` / ``gaussian_vector_attention`` by :func:`anchor_ops`
-  without touching grt's sources.  torch_cluster is loaded as in
+  without touching grt's sources (the plain formula has no ``-1`` masking, so
+  the anchor computes grt's network exactly only while every cloud keeps >= 16
+  points at every level: true for 300-900-point clouds, whose deepest level has
+  >= 19; the run prints the logit difference).  torch_cluster is loaded as in
   ``bench_sampling.py`` (``GRT_TORCH_CLUSTER_SRC``); without it the anchor rows
   are skipped and the reason printed;
 * ``reference`` (``--reference``): grt's pure-PyTorch reference ops.
