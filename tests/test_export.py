@@ -19,22 +19,17 @@ from grt.data import CLASS_NAMES, FEATURE_NAMES, FeatureNormalizer
 from grt.export import add_export_arguments, export_model, run_export
 from grt.nn import GaussianRadarTransformer
 
-# nn/model.py casts num_samples with int(), which torch.export cannot do on the
-# in-graph (data-dependent) sample counts; passing num_samples[l] on unchanged
-# makes these pass.  strict: the marker must go once that change is merged.
-NEEDS_SYMBOLIC_COUNTS = pytest.mark.xfail(
-    strict=True, reason="needs GaussianRadarTransformer.forward to pass num_samples[l] on without int()")
-
-
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     model = GaussianRadarTransformer(widths=(8, 16, 16), num_neighbors=4, sampling_neighbors=3).eval()
     norm = FeatureNormalizer([1.0, -2.0, 0.5, -10.0], [20.0, 15.0, 2.0, 8.0], FEATURE_NAMES)
     path = tmp_path_factory.mktemp("export") / "best.pt"
-    save_checkpoint(path, {"model": model.state_dict(), "model_config": model.config(), "epoch": 1,
-                           "class_names": list(CLASS_NAMES), "features": list(FEATURE_NAMES),
-                           "normalizer": norm.state_dict()})
+    # the checkpoint's network normalises raw features itself; `model` keeps the
+    # identity normaliser, so `model(points, norm(features), offset)` is the reference
+    weights = {**model.state_dict(), "input_norm.mean": norm.mean.clone(), "input_norm.std": norm.std.clone()}
+    save_checkpoint(path, {"model": weights, "model_config": model.config(), "epoch": 1,
+                           "class_names": list(CLASS_NAMES), "features": list(FEATURE_NAMES)})
     return path, model, norm
 
 
@@ -44,7 +39,6 @@ def _batch(sizes, seed):
     return torch.rand(n, 2, generator=g) * 80 - 40, torch.randn(n, 4, generator=g) * 5, make_offset(sizes)
 
 
-@NEEDS_SYMBOLIC_COUNTS
 def test_export_round_trip_matches_eager(checkpoint, tmp_path):
     path, model, norm = checkpoint
     out = export_model(path, tmp_path / "sub" / "model.pt2")
@@ -79,7 +73,6 @@ def test_export_round_trip_matches_eager(checkpoint, tmp_path):
 
 
 @pytest.mark.skipif(not os.environ.get("GRT_SLOW_TESTS"), reason="AOTInductor compiles for minutes; set GRT_SLOW_TESTS=1")
-@NEEDS_SYMBOLIC_COUNTS
 def test_aoti_package_matches_eager(checkpoint, tmp_path):
     path, model, norm = checkpoint
     out = export_model(path, tmp_path / "model_aoti.pt2", aoti=True)

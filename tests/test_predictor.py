@@ -137,10 +137,15 @@ def test_bad_input_names_the_argument():
         Predictor(nan_model, device="cpu")
 
 
-def _checkpoint(path, net, norm, **over):
-    state = {"model": net.state_dict(), "model_config": net.config(), "epoch": 1,
+def _checkpoint(path, net, norm, *, normalizer=None, **over):
+    """A checkpoint of ``net`` whose in-model normaliser holds ``normalizer`` (default: ``norm``'s state)."""
+    stats = normalizer or norm.state_dict()
+    weights = over.pop("model", None) or net.state_dict()
+    weights = {**weights, "input_norm.mean": torch.as_tensor(stats["mean"], dtype=torch.float32),
+               "input_norm.std": torch.as_tensor(stats["std"], dtype=torch.float32)}
+    state = {"model": weights, "model_config": net.config(), "epoch": 1,
              "class_names": list(CLASS_NAMES), "features": list(FEATURE_NAMES),
-             "normalizer": norm.state_dict(), "train_config": {"features": list(FEATURE_NAMES)}}
+             "train_config": {"features": list(FEATURE_NAMES)}}
     state.update(over)
     return save_checkpoint(path, state)
 

@@ -1,5 +1,8 @@
 // Farthest point sampling, CUDA kernel (grt::fps).
 //
+// Radar-sized batches (mean cloud <= 2048 rows, D <= 3) go to the one-block-
+// per-cloud kernel of fps_small.cuh first; the kernel below serves the rest.
+//
 // Work split.  Each cloud is served by G blocks (G = 1 for radar-sized
 // clouds: one block per cloud, no inter-block traffic).  Block g of a cloud
 // owns the local rows [g*chunk, (g+1)*chunk); each thread keeps the first
@@ -35,6 +38,7 @@
 
 #include "checks.h"
 #include "cuda/sampling_common.cuh"
+#include "cuda/fps_small.cuh"
 
 namespace grt {
 namespace cuda {
@@ -296,6 +300,7 @@ at::Tensor fps_cuda(const at::Tensor& points, const at::Tensor& offset, const at
   }
   const at::Tensor p = points.contiguous();
   const at::Tensor o = offset.to(at::kLong).contiguous(), no = new_offset.to(at::kLong).contiguous();
+  if (launch_fps_small(p, o, no, num_samples, out)) return out;  // many small clouds: fps_small.cuh
   const int64_t D = p.size(1);
   AT_DISPATCH_FLOATING_TYPES(p.scalar_type(), "grt_fps_cuda", [&] {
     if (D == 2) {

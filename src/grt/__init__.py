@@ -11,3 +11,5 @@ describe them.
 __version__ = "0.1.0"
 
 from . import ops  # noqa: E402,F401  (registers torch.ops.grt.*)
+from . import packed  # noqa: E402,F401
+from .predictor import Predictor  # noqa: E402,F401

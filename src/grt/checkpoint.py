@@ -201,7 +201,7 @@ def load_model(path, device="cpu"):
         ) from None
     bad = nonfinite_entry(state["model"])
     if bad is not None:
-        raise CheckpointError(f"checkpoint {str(path)!r} holds non-finite weights ({bad} has NaN or inf); "
+        raise CheckpointError(f"checkpoint {str(path)!r} holds non-finite weights ({bad} holds NaN or inf); "
                               f"its predictions would be meaningless")
     if not bool((model.input_norm.std > 0).all()):
         raise CheckpointError(f"checkpoint {str(path)!r}: its input normaliser has a std <= 0 "

@@ -228,6 +228,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of data generation and training (default: %(default)s)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm progress bars")
 
+    p = sub.add_parser("export", help="export a checkpoint as a .pt2 program (torch.export / AOTInductor)",
+                       allow_abbrev=False, description="Export the network of a checkpoint for deployment.")
+    from .export import add_export_arguments
+
+    add_export_arguments(p)
+
     p = sub.add_parser("synth", help="write a synthetic RadarScenes-format data set", allow_abbrev=False,
                        description="Generate synthetic sequences in the RadarScenes file layout.")
     try:
@@ -442,7 +448,13 @@ def cmd_demo(args) -> int:
     return 0
 
 
-_COMMANDS = {"train": cmd_train, "eval": cmd_eval, "predict": cmd_predict, "demo": cmd_demo, "synth": cmd_synth}
+def cmd_export(args) -> int:
+    from .export import run_export
+
+    return run_export(args)
+
+
+_COMMANDS = {"export": cmd_export, "train": cmd_train, "eval": cmd_eval, "predict": cmd_predict, "demo": cmd_demo, "synth": cmd_synth}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -99,39 +99,18 @@ def read_viewer_predictions(path):
 
 
 def load_model(checkpoint, device):
-    """Rebuild the model of a checkpoint -> ``(model in eval mode, normalizer,
-    state dict)``.  Raises ``grt.checkpoint.CheckpointError`` on a bad file,
-    including NaN/inf weights and a normaliser with a non-finite mean or a
-    std that is not positive (its predictions would be garbage)."""
-    from .checkpoint import CheckpointError, load_checkpoint
-    from .data import FeatureNormalizer
-    from .predictor import first_non_finite
-    from .train import build_model
+    """Rebuild the model of a checkpoint -> ``(model in eval mode, None, state dict)``.
 
-    state = load_checkpoint(checkpoint, map_location="cpu")
-    bad = first_non_finite(state["model"].items())
-    if bad is not None:
-        raise CheckpointError(f"checkpoint {str(checkpoint)!r}: weight {bad} holds NaN or inf values "
-                              "(the run diverged); it cannot be evaluated")
-    try:
-        model = build_model(state["model_config"])
-    except TypeError as exc:
-        raise CheckpointError(f"checkpoint {str(checkpoint)!r} has a model config this grt cannot build: {exc}") from None
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        raise CheckpointError(
-            f"checkpoint {str(checkpoint)!r}: weights do not fit its model config ({str(exc).splitlines()[0]})"
-        ) from None
-    model.to(device).eval()
-    normalizer = None
-    if state.get("normalizer") is not None:
-        normalizer = FeatureNormalizer.from_state_dict(state["normalizer"])
-        if not (torch.isfinite(normalizer.mean).all() and torch.isfinite(normalizer.std).all()
-                and (normalizer.std > 0).all()):
-            raise CheckpointError(f"checkpoint {str(checkpoint)!r}: feature normaliser has a non-finite mean/std "
-                                  f"or a std <= 0 (std {normalizer.std.tolist()}); it cannot be evaluated")
-    return model, normalizer, state
+    The feature normaliser lives inside the model (``model.input_norm``), so the
+    second item is always ``None``; it stays so that a :class:`grt.Predictor`
+    can still be built from a model plus an external ``FeatureNormalizer``.
+    Raises ``grt.checkpoint.CheckpointError`` on a bad file, including NaN/inf
+    weights and a normaliser whose std is not positive (see
+    :func:`grt.checkpoint.load_model`, which does the work)."""
+    from .checkpoint import load_model as _load
+
+    model, state = _load(checkpoint, device)
+    return model, None, state
 
 
 def _as_predictor(model, normalizer, device, class_names):

@@ -48,7 +48,7 @@ Choices where the paper leaves room (``docs/model.md`` is followed otherwise):
 """
 
 from .attention import GaussianTransformerBlock, GaussianTransformerLayer
-from .model import TABLE_II, GaussianRadarTransformer
+from .model import TABLE_II, GaussianRadarTransformer, InputNormalizer, ModelConfig
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
 from .segment import segment_softmax, segment_sum
 
@@ -59,6 +59,8 @@ __all__ = [
     "AttentiveUpsampling",
     "GaussianRadarTransformer",
     "TABLE_II",
+    "ModelConfig",
+    "InputNormalizer",
     "segment_softmax",
     "segment_sum",
 ]

@@ -13,7 +13,8 @@ from torch import nn
 
 from .. import ops
 from ..ops.knn import MAX_K
-from .attention import GaussianTransformerBlock, check_packed
+from ..packed import check_packed
+from .attention import GaussianTransformerBlock
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
 
 __all__ = ["GaussianRadarTransformer", "ModelConfig", "InputNormalizer", "TABLE_II"]
@@ -232,7 +233,7 @@ class GaussianRadarTransformer(nn.Module):
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
                 num_samples: Sequence[int] | None = None) -> torch.Tensor:
-        check_packed("GaussianRadarTransformer", points, features, offset, self.point_dim, self.in_channels)
+        offset = check_packed("GaussianRadarTransformer", points, features, offset, self.point_dim, self.in_channels)
         stages = len(self.widths) - 1
         offsets = self.level_offsets(offset)
         if num_samples is None:
@@ -251,7 +252,7 @@ class GaussianRadarTransformer(nn.Module):
         # encoder: downsampling (FPS + ADS / max pooling) then a GTB per level
         p, o = points, offset
         for l in range(stages):
-            p, x, o = self.down[l](p, x, o, new_offset=offsets[l + 1], num_samples=int(num_samples[l]))
+            p, x, o = self.down[l](p, x, o, new_offset=offsets[l + 1], num_samples=num_samples[l])
             neighbors = self.encoder[l].neighbors(p, o)
             x = self.encoder[l](p, x, o, neighbors, check_neighbors=False)
             levels.append((p, x, o, neighbors))
