@@ -105,7 +105,7 @@ def test_nan_points(warps, dtype):
     points[[3, 17, 599], 0] = float("nan")
     points[600, 1] = float("nan")  # first row of cloud 1
     points[900:905] = float("nan")  # all of cloud 2
-    points[1000, :] = float("inf")
+    points[1000, :] = 1e18  # far but finite (inf coordinates are refused, docs/ops.md)
     for ratio in (0.5, 1.0):
         cpu, gpu = cpu_and_cuda(points, offset, ratio)
         assert torch.equal(gpu, cpu)

@@ -1,0 +1,99 @@
+"""Every grt kernel once on small ragged batches, for ``compute-sanitizer``.
+
+Runs fps (the small-cloud kernel at each warp count and the multi-block
+kernel), knn and the fused attention forward+backward (both modes, with and
+without ``pe_in_value``, float32/float16/bfloat16/float64, atomics and the
+deterministic path) on ragged batches with empty, 1-point and fewer-than-k
+clouds, and checks each against the CPU kernel.  Meant to be run as::
+
+    compute-sanitizer --tool memcheck  python benchmarks/sanitize_ops.py
+    compute-sanitizer --tool racecheck python benchmarks/sanitize_ops.py --fast
+
+and prints ``sanitize_ops: N checks ok`` at the end (any mismatch raises).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import torch
+
+import grt
+from grt.ops import fps, gaussian_vector_attention, knn, sample_offsets
+
+SIZES = (0, 1, 3, 17, 300, 0, 64, 700)
+
+
+def ragged(sizes, dim, dtype, seed):
+    g = torch.Generator().manual_seed(seed)
+    n = sum(sizes)
+    points = (torch.rand(n, dim, generator=g, dtype=torch.float64) * 200 - 100).to(dtype)
+    return points, torch.tensor(sizes).cumsum(0)
+
+
+def check_fps(checks: list, warps) -> None:
+    os.environ["GRT_FPS_SMALL_WARPS"] = str(warps)
+    for dim, dtype in ((2, torch.float32), (3, torch.float64)):
+        points, offset = ragged(SIZES, dim, dtype, seed=dim)
+        new = sample_offsets(offset, 0.5)
+        cpu = fps(points, offset, new)
+        gpu = fps(points.cuda(), offset.cuda(), new.cuda(), num_samples=int(new[-1])).cpu()
+        assert torch.equal(cpu, gpu), f"fps mismatch (warps {warps}, D {dim}, {dtype})"
+        checks.append(f"fps warps={warps} D={dim} {dtype}")
+    os.environ.pop("GRT_FPS_SMALL_WARPS")
+
+
+def check_knn(checks: list) -> None:
+    points, offset = ragged(SIZES, 2, torch.float32, seed=5)
+    for k in (1, 16, 40):
+        i_c, d_c = knn(points, offset, points, offset, k)
+        i_g, d_g = knn(points.cuda(), offset.cuda(), points.cuda(), offset.cuda(), k)
+        assert torch.allclose(d_c, d_g.cpu(), rtol=1e-5, atol=1e-4, equal_nan=True), f"knn dist k={k}"
+        checks.append(f"knn k={k}")
+
+
+def check_attention(checks: list, fast: bool) -> None:
+    points, offset = ragged(SIZES, 2, torch.float32, seed=7)
+    idx, _ = knn(points, offset, points, offset, 16)
+    n, c = points.shape[0], 24
+    g = torch.Generator().manual_seed(9)
+    base = [torch.randn(n, c, generator=g, dtype=torch.float64) * 0.5 for _ in range(3)]
+    pe0 = torch.randn(n, 16, c, generator=g, dtype=torch.float64) * 0.5
+    dtypes = (torch.float32,) if fast else (torch.float32, torch.float16, torch.bfloat16, torch.float64)
+    for dtype in dtypes:
+        for mode in ("gaussian", "softmax"):
+            for pe_in_value in (True, False):
+                for det in ((False,) if fast else (False, True)):
+                    torch.use_deterministic_algorithms(det)
+                    outs = []
+                    for dev in ("cpu", "cuda"):
+                        dt = dtype if dev == "cuda" else torch.float64
+                        q, k, v = (t.to(dev, dt).requires_grad_() for t in base)
+                        pe = pe0.to(dev, dt).requires_grad_()
+                        out = gaussian_vector_attention(q, k, v, pe, idx.to(dev), mode, pe_in_value)
+                        out.float().square().sum().backward()
+                        outs.append([out.detach().double().cpu()] + [t.grad.double().cpu() for t in (q, k, v, pe)])
+                    tol = 1e-4 if dtype in (torch.float32, torch.float64) else 5e-2
+                    for name, a, b in zip(("out", "q", "k", "v", "pe"), *outs):
+                        err = (a - b).norm() / b.norm().clamp_min(1e-12)
+                        assert err < tol, f"attention {name} {dtype} {mode} pe_in_value={pe_in_value} det={det}: {err}"
+                    checks.append(f"attention {dtype} {mode} pe_in_value={pe_in_value} deterministic={det}")
+    torch.use_deterministic_algorithms(False)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fast", action="store_true", help="float32 only, one FPS warp count (racecheck is slow)")
+    args = ap.parse_args()
+    checks: list = []
+    for warps in ((0, 4) if args.fast else (0, 1, 2, 4, 8)):
+        check_fps(checks, warps)
+    check_knn(checks)
+    check_attention(checks, args.fast)
+    torch.cuda.synchronize()
+    print(f"sanitize_ops: {len(checks)} checks ok on {torch.cuda.get_device_name()} (grt {grt.__version__})")
+
+
+if __name__ == "__main__":
+    main()
