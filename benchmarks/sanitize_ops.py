@@ -69,8 +69,8 @@ def check_attention(checks: list, fast: bool) -> None:
                     outs = []
                     for dev in ("cpu", "cuda"):
                         dt = dtype if dev == "cuda" else torch.float64
-                        q, k, v = (t.to(dev, dt).requires_grad_() for t in base)
-                        pe = pe0.to(dev, dt).requires_grad_()
+                        q, k, v = (t.detach().to(dev, dt).requires_grad_() for t in base)
+                        pe = pe0.detach().to(dev, dt).requires_grad_()
                         out = gaussian_vector_attention(q, k, v, pe, idx.to(dev), mode, pe_in_value)
                         out.float().square().sum().backward()
                         outs.append([out.detach().double().cpu()] + [t.grad.double().cpu() for t in (q, k, v, pe)])
