@@ -151,7 +151,7 @@ def main(argv=None):
     import grt  # noqa: F401
     from grt.data import CLASS_NAMES, IGNORE_INDEX, FeatureNormalizer, synthetic
     from grt.evaluate import majority_baseline
-    from grt.nn import TABLE_II
+    from grt.nn import TABLE_II, ModelConfig
     from grt.train import TrainConfig, open_split, resolve_device, train
 
     device = resolve_device(args.device)
@@ -209,8 +209,8 @@ def main(argv=None):
         t = time.perf_counter()
         cfg = TrainConfig(data=str(root), out=str(work / f"run_{c}"), epochs=epochs, batch_size=args.batch_size,
                           lr=args.lr, device=str(device.type), amp=amp_dtype is not None, workers=args.workers,
-                          seed=args.seed, widths=widths, ads=TABLE_II[c]["ads"], aus=TABLE_II[c]["aus"],
-                          attention=TABLE_II[c]["attention"], overwrite=True, progress=False)
+                          seed=args.seed, model=ModelConfig(widths=widths, **TABLE_II[c]), overwrite=True,
+                          progress=False)
         res = train(cfg, train_set=train_set, val_set=val_set)
         wall = time.perf_counter() - t
         hist = res.history

@@ -21,6 +21,8 @@ from typing import Optional
 import numpy as np
 import torch
 
+from .data.transforms import spread_indices
+
 __all__ = ["DataError", "resolve_device", "check_data_root", "open_split", "make_loader", "build_model",
            "Limited", "TrainItems", "EpochSampler"]
 
@@ -111,18 +113,12 @@ def build_model(model_config) -> torch.nn.Module:
     return GaussianRadarTransformer(cfg)
 
 
-def _spread(n: int, m: int) -> np.ndarray:
-    """``min(n, m)`` distinct indices spread evenly over ``range(n)``."""
-    m = min(int(m), n)
-    return np.unique(np.linspace(0, n - 1, m).round().astype(np.int64)) if m > 0 else np.arange(0)
-
-
 class Limited(torch.utils.data.Dataset):
     """``n`` items of ``dataset``, evenly spread over it."""
 
     def __init__(self, dataset, n: int):
         self.dataset = dataset
-        self.index = _spread(len(dataset), n)
+        self.index = spread_indices(len(dataset), int(n))
 
     @property
     def features(self):

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from ..packed import batch_from_offsets as offset2batch, offsets_from_batch as batch2offset
+from .transforms import spread_indices
 
 __all__ = ["collate", "FeatureNormalizer", "offset2batch", "batch2offset"]
 
@@ -94,7 +95,7 @@ class FeatureNormalizer:
         if max_items is not None and max_items < n:
             if max_items < 1:
                 raise ValueError(f"max_items must be >= 1, got {max_items}")
-            ids = np.unique(np.linspace(0, n - 1, max_items).round().astype(np.int64))
+            ids = spread_indices(n, max_items)
         else:
             ids = np.arange(n)
         get = getattr(dataset, "load", None) or dataset.__getitem__
