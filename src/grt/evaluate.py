@@ -318,8 +318,13 @@ def evaluate_model(
         from tqdm import tqdm
 
         it = tqdm(loader, desc="eval", leave=False, dynamic_ncols=True)
+    from .checkpoint import unwrap_model
+
+    counts_of = getattr(unwrap_model(model), "sample_counts", None)
     try:
         for batch in it:
+            # per-level sample counts from the loader's CPU offsets: no device->host sync
+            kw = {"num_samples": counts_of(batch["offset"])} if counts_of is not None else {}
             feats = batch["features"]
             if normalizer is not None:  # applied on the host, where the normaliser lives
                 feats = normalizer(feats)
@@ -329,9 +334,9 @@ def evaluate_model(
             labels = batch["labels"].to(device, non_blocking=True)
             if amp_dtype is not None and torch.device(device).type == "cuda":
                 with torch.autocast("cuda", dtype=amp_dtype):
-                    logits = model(points, feats, offset)
+                    logits = model(points, feats, offset, **kw)
             else:
-                logits = model(points, feats, offset)
+                logits = model(points, feats, offset, **kw)
             non_finite += (~torch.isfinite(logits)).any(dim=1).sum()
             pred = logits.argmax(dim=1)
             cmat.update(pred, labels)
