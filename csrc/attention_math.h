@@ -16,14 +16,7 @@
 #include <cstring>
 #include <type_traits>
 
-// __host__ __device__ under nvcc; the same tokens as checks.h's GRT_HD.
-#ifndef GRT_HD
-#if defined(__CUDACC__)
-#define GRT_HD __host__ __device__ __forceinline__
-#else
-#define GRT_HD inline
-#endif
-#endif
+#include "hd.h"
 
 namespace grt {
 

@@ -17,7 +17,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
-#include "attention_checks.h"
+#include "checks.h"
 
 #include <algorithm>
 #include <atomic>

@@ -21,7 +21,7 @@
 #include <torch/autograd.h>
 #include <torch/library.h>
 
-#include "attention_checks.h"
+#include "checks.h"
 
 #include <string>
 #include <tuple>

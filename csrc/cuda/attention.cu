@@ -27,7 +27,7 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
-#include "attention_checks.h"
+#include "checks.h"
 #include "attention_math.h"
 
 #include <cuda_runtime.h>

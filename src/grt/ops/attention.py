@@ -2,7 +2,7 @@
 
 ``grt.ops.gaussian_vector_attention`` calls ``torch.ops.grt.gaussian_vector_attention``
 (returns ``(out, lse)``).  Everything else lives in C++: the input checks
-(``csrc/attention_checks.h``), the kernels, and the one autograd path, an
+(``csrc/checks.h``), the kernels, and the one autograd path, an
 Autograd-key kernel that calls the fused backward op
 ``torch.ops.grt.gaussian_vector_attention_backward`` (``csrc/cpu/attention_autograd.cpp``).
 This module adds what C++ cannot: the switch to the pure-PyTorch twin,
