@@ -44,17 +44,6 @@ namespace grt {
 namespace cuda {
 namespace {
 
-// Order-preserving unsigned code of a float: a < b  <=>  code(a) < code(b)
-// (-inf < -1 < 0 < ... < +inf; running distances are never NaN or -0).
-__device__ __forceinline__ unsigned int order_code(float v) {
-  const unsigned int b = __float_as_uint(v);
-  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
-}
-__device__ __forceinline__ unsigned long long order_code(double v) {
-  const unsigned long long b = static_cast<unsigned long long>(__double_as_longlong(v));
-  return (b & 0x8000000000000000ull) ? ~b : (b | 0x8000000000000000ull);
-}
-
 // A candidate (running distance, local row); the larger wins, ties to the
 // lower row.  float32: one 64-bit word (code << 32 | ~row), so a warp step is
 // one 64-bit shuffle and a cross-block reduction one atomicMax.

@@ -48,17 +48,6 @@ constexpr int kItems = 16;              // register rows per thread
 constexpr int64_t kMaxMeanRows = 2048;  // above this mean cloud size fps.cu's kernels serve the batch
 constexpr int kMaxDim = 3;              // coordinates per point held in registers
 
-// Order-preserving unsigned code of a key: a < b  <=>  code(a) < code(b)
-// (keys are never NaN or -0).  Code 0 is below every key.
-__device__ __forceinline__ unsigned int code_of(float v) {
-  const unsigned int b = __float_as_uint(v);
-  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
-}
-__device__ __forceinline__ unsigned long long code_of(double v) {
-  const unsigned long long b = static_cast<unsigned long long>(__double_as_longlong(v));
-  return (b & 0x8000000000000000ull) ? ~b : (b | 0x8000000000000000ull);
-}
-
 __device__ __forceinline__ unsigned int warp_max(unsigned int v) {
 #if __CUDA_ARCH__ >= 800
   return __reduce_max_sync(0xffffffffu, v);
@@ -107,7 +96,7 @@ __global__ void __launch_bounds__(WARPS * 32)
                      const int64_t* __restrict__ noff, int64_t N, int64_t M, int64_t* __restrict__ out,
                      scalar_t* __restrict__ scratch) {
   constexpr int T = WARPS * 32;
-  using code_t = decltype(code_of(scalar_t(0)));
+  using code_t = decltype(order_code(scalar_t(0)));
   __shared__ code_t slot_code[2][WARPS];
   __shared__ unsigned int slot_row[2][WARPS];
   const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
@@ -163,7 +152,7 @@ __global__ void __launch_bounds__(WARPS * 32)
     }
     code_t wcode;
     unsigned int wrow;
-    warp_best(code_of(best), static_cast<unsigned int>(best_row), wcode, wrow);
+    warp_best(order_code(best), static_cast<unsigned int>(best_row), wcode, wrow);
     if (WARPS > 1) {
       const int buf = step & 1;
       if (lane == 0) {

@@ -8,6 +8,18 @@
 namespace grt {
 namespace cuda {
 
+// Order-preserving unsigned code of a float: a < b  <=>  code(a) < code(b)
+// (-inf < -1 < 0 < ... < +inf; running distances and FPS keys are never NaN or
+// -0).  Shared by the FPS kernels of fps.cu and fps_small.cuh.
+__device__ __forceinline__ unsigned int order_code(float v) {
+  const unsigned int b = __float_as_uint(v);
+  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
+}
+__device__ __forceinline__ unsigned long long order_code(double v) {
+  const unsigned long long b = static_cast<unsigned long long>(__double_as_longlong(v));
+  return (b & 0x8000000000000000ull) ? ~b : (b | 0x8000000000000000ull);
+}
+
 // Round-to-nearest arithmetic that the compiler may not contract into FMA:
 // the CPU kernels perform exactly these operations in this order, so the
 // squared distances (and hence FPS indices) agree bit for bit.
