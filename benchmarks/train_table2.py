@@ -84,7 +84,7 @@ def time_train_steps(model_cfg, batches, device, amp_dtype, lr, warmup=5, reps=2
     """Median seconds of one optimiser step (forward, loss, backward, SGD) on pre-loaded batches."""
     from grt.data import CLASS_NAMES, IGNORE_INDEX
     from grt.losses import GRTLoss, class_weights
-    from grt.train import build_model
+    from grt.runs import build_model
 
     torch.manual_seed(0)
     model = build_model(model_cfg).to(device).train()
@@ -152,7 +152,8 @@ def main(argv=None):
     from grt.data import CLASS_NAMES, IGNORE_INDEX, FeatureNormalizer, synthetic
     from grt.evaluate import majority_baseline
     from grt.nn import TABLE_II, ModelConfig
-    from grt.train import TrainConfig, open_split, resolve_device, train
+    from grt.runs import open_split, resolve_device
+    from grt.train import TrainConfig, train
 
     device = resolve_device(args.device)
     amp_dtype = torch.bfloat16 if (args.amp and device.type == "cuda") else None

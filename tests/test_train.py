@@ -250,7 +250,7 @@ def _cfg(tmp_path, name, **kw):
 
 def test_few_steps_lower_the_loss():
     from grt.data import collate
-    from grt.train import build_model
+    from grt.runs import build_model
 
     torch.manual_seed(0)
     model = build_model(dict(in_channels=4, num_classes=6, widths=TINY, num_neighbors=8))

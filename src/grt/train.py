@@ -79,8 +79,7 @@ from .evaluate import evaluate_model
 from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
 # run helpers, importable from here until evaluate/predict import them from grt.runs
-from .runs import DataError, EpochSampler, Limited, TrainItems, build_model, check_data_root, make_loader, \
-    open_split, resolve_device  # noqa: F401
+from .runs import DataError, EpochSampler, Limited, TrainItems, make_loader, open_split, resolve_device
 
 __all__ = ["TrainConfig", "TrainResult", "RunState", "Trainer", "NonFiniteError", "train"]
 
