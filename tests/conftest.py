@@ -81,6 +81,17 @@ def make_ragged(
     return points.to(dtype=dtype, device=device), make_offset(sizes, offset_dtype, device)
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One intra-op thread for a module of tiny-model tests (faster than two, far
+    faster on a busy machine); restored afterwards for the other test files.
+    Use with ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture
 def ragged():
     """The :func:`make_ragged` factory."""

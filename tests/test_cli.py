@@ -22,12 +22,8 @@ _TINY = ["--widths", "8,16,16,16,16", "--num-neighbors", "8", "--workers", "0", 
          "--no-progress", "--limit-train", "12", "--limit-val", "8"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# tiny models: one intra-op thread is faster (conftest.one_thread)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -22,12 +22,8 @@ from grt.predictor import Predictor, bucket_size
 TINY = dict(widths=(8, 16, 16, 16, 16), num_neighbors=4, sampling_neighbors=3)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# tiny models: one intra-op thread is faster (conftest.one_thread)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _model(seed=0):

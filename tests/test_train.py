@@ -22,14 +22,8 @@ from grt.losses import GRTLoss, class_weights, lovasz_grad, lovasz_softmax
 IGN = -100
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The models here are tiny: one intra-op thread is faster than two (and
-    far faster on a busy machine); restored afterwards for the other test files."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# tiny models: one intra-op thread is faster (conftest.one_thread)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # --------------------------------------------------------------------------- Lovász vs brute force
