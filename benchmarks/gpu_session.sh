@@ -20,7 +20,8 @@
 #                (grid.json with every run, grid.md, grid.png) in $OUT/grid, rewritten after each
 #                finished run -- a call may bring back at most 8 files, and a killed call keeps the
 #                report.  Give it its own call: build (~70 s) + grid must fit the 600 s call limit,
-#                e.g. STAGE_TIMEOUT=520 ... build "grid:--time-limit-s 480".
+#                e.g. STAGE_TIMEOUT=520 ... build "grid:--time-limit-s 480"; a later call on a fresh
+#                machine goes on from a brought-back report with "grid:--resume-from PATH/grid.json".
 # "stage:ARGS" passes extra arguments to a benchmark stage (one shell word, split on spaces).
 #
 # Environment: OUT (results folder, default ./gpu_out); SITE (default /tmp/grt_site, outside the

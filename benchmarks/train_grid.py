@@ -296,6 +296,31 @@ def read_run(path: Path, settings: dict):
     return rec
 
 
+def seed_runs(grid_json: Path, out: Path, plan, settings: dict) -> int:
+    """Copy the finished runs of ``plan`` recorded in an earlier ``grid_json`` into ``out/runs``.
+
+    A run file already in ``out`` is kept; a record trained with other settings is refused
+    (the same check as for run files).  Returns how many runs were copied."""
+    from grt._io import atomic_write_text
+
+    try:
+        records = json.loads(grid_json.read_text())["runs"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SystemExit(f"--resume-from: {grid_json} is not a readable grid.json ({exc})") from None
+    wanted, copied = set(plan), 0
+    for rec in records:
+        key = (rec.get("row"), rec.get("seed"))
+        if key not in wanted or rec.get("status") not in FINISHED or run_path(out, *key).exists():
+            continue
+        diff = [_setting_name(k) for k in RUN_DEFINING if rec.get("settings", {}).get(k) != settings[k]]
+        if diff:
+            raise SystemExit(f"--resume-from: run {key[0]}_s{key[1]} of {grid_json} was trained with other "
+                             f"settings ({', '.join(diff)})")
+        atomic_write_text(run_path(out, *key), json.dumps(rec, indent=1) + "\n")
+        copied += 1
+    return copied
+
+
 #: Failed runs, with none finished, after which no further run is started (a broken setup).
 MAX_FAILURES = 3
 
@@ -579,6 +604,9 @@ def parse_args(argv):
     ap.add_argument("--report", default=None,
                     help="folder of grid.json/grid.md/grid.png, rewritten after every finished run so a killed "
                          "call keeps them (default: --out)")
+    ap.add_argument("--resume-from", default=None, metavar="GRID_JSON",
+                    help="a grid.json of an earlier call (e.g. brought back from a GPU machine that is gone): "
+                         "its finished runs of the same settings are copied into --out and not trained again")
     ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "grt_grid"),
                     help="data and checkpoints of running runs (default: %(default)s)")
     ap.add_argument("--rows", type=_rows, default=list(ALL_ROWS),
@@ -628,6 +656,9 @@ def main(argv=None) -> int:
     out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     plan = plan_runs(args.rows, range(args.seeds))
+    if args.resume_from:
+        print(f"[grid] {seed_runs(Path(args.resume_from), out, plan, settings)} finished runs taken from "
+              f"{args.resume_from}", flush=True)
     todo = [(r, s) for r, s in plan if (read_run(run_path(out, r, s), settings) or {}).get("status") not in FINISHED]
     print(f"[grid] {len(plan)} runs, {len(plan) - len(todo)} already finished in {out}; {len(todo)} to train, "
           f"{args.parallel} at once", flush=True)

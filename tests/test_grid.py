@@ -195,3 +195,19 @@ def test_tiny_grid_two_processes_resume_and_time_limit(work, tmp_path, capsys):
     assert not (out / "runs" / "B_s0.json").exists()
     report = json.loads((out / "grid.json").read_text())
     assert report["meta"]["not_finished"] == ["B_s0"] and set(report["rows"]) == {"A", "xy"}
+
+    # --resume-from: a grid.json brought back from another machine seeds a fresh --out
+    fresh = tmp_path / "fresh"
+    capsys.readouterr()
+    assert grid.main(["--out", str(fresh), "--work", str(work), "--rows", "A,xy", *TINY,
+                      "--resume-from", str(rep / "grid.json")]) == 0
+    printed = capsys.readouterr().out
+    assert "2 finished runs taken from" in printed and "2 already finished" in printed
+    assert json.loads((fresh / "runs" / "A_s0.json").read_text()) == runs["A_s0"]
+    with pytest.raises(SystemExit, match=r"--resume-from: run A_s0 .*--max-epochs"):
+        grid.main(["--out", str(tmp_path / "other"), "--work", str(work), "--rows", "A", *TINY, "--max-epochs", "2",
+                   "--resume-from", str(rep / "grid.json")])
+    (tmp_path / "broken.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="--resume-from: .*broken.json"):
+        grid.main(["--out", str(tmp_path / "other2"), "--work", str(work), *TINY,
+                   "--resume-from", str(tmp_path / "broken.json")])
