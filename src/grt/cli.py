@@ -326,10 +326,10 @@ def cmd_eval(args) -> int:
     from .checkpoint import load_model
     from .data import IGNORE_INDEX
     from .evaluate import evaluate_model, format_table, majority_baseline, plot_confusion_matrix, write_metrics
-    from .runs import check_data_root, make_loader, resolve_device
+    from .runs import check_data_root, make_loader, run_device
 
     check_data_root(args.data)
-    device = resolve_device(args.device)
+    device = run_device(args.device)
     info = gdist.setup(device.type)
     try:
         if device.type == "cuda" and info.distributed:
@@ -369,10 +369,10 @@ def cmd_predict(args) -> int:
     from .data import IGNORE_INDEX
     from .evaluate import format_table
     from .predict import predict_split, write_viewer_predictions
-    from .runs import check_data_root, make_loader, resolve_device
+    from .runs import check_data_root, make_loader, run_device
 
     check_data_root(args.data)
-    device = resolve_device(args.device)
+    device = run_device(args.device)
     model, state = load_model(args.checkpoint, device)
     names = list(state["class_names"])
     ds = _open_eval_data(args, state["features"])
@@ -408,7 +408,7 @@ def cmd_demo(args) -> int:
     from .evaluate import format_table, majority_baseline, plot_confusion_matrix, write_metrics
     from .nn.model import ModelConfig
     from .predict import predict_split, write_viewer_predictions
-    from .runs import make_loader, open_split, resolve_device
+    from .runs import make_loader, open_split, run_device
     from .train import train
 
     t_start = time.perf_counter()
@@ -435,7 +435,7 @@ def cmd_demo(args) -> int:
     t_train = time.perf_counter() - t_start - t_data
 
     print("[demo] 3/4 evaluating the best checkpoint on the validation split ...", flush=True)
-    device = resolve_device(args.device)
+    device = run_device(args.device)
     model, _ = load_model(out / "run" / "best.pt", device)
     val = open_split(str(data_root), "val", cfg.features, None, args.limit_val)
     loader = make_loader(val, args.batch_size, workers=args.workers)

@@ -30,7 +30,7 @@ import torch
 
 from .data.transforms import spread_indices
 
-__all__ = ["DataError", "resolve_device", "check_data_root", "open_split", "make_loader", "build_model",
+__all__ = ["DataError", "resolve_device", "run_device", "check_data_root", "open_split", "make_loader", "build_model",
            "auto_workers", "cache_fits", "Limited", "TrainItems", "TrainingFields", "InMemory", "TRAIN_FIELDS",
            "training_fields", "EpochSampler"]
 
@@ -49,6 +49,18 @@ def resolve_device(name: str) -> torch.device:
                          f"{torch.__version__}, cuda={torch.version.cuda})")
     if dev.type not in ("cpu", "cuda"):
         raise ValueError(f"--device must be auto, cpu or cuda, got {name!r}")
+    return dev
+
+
+def run_device(name: str) -> torch.device:
+    """:func:`resolve_device` for a command that runs the network: on the CPU it also keeps freed
+    host memory in the process (:func:`grt.host_memory.tune_cpu_allocator`), which halves the
+    time of a CPU training step on radar batches."""
+    dev = resolve_device(name)
+    if dev.type == "cpu":
+        from .host_memory import tune_cpu_allocator
+
+        tune_cpu_allocator()
     return dev
 
 

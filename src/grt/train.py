@@ -91,6 +91,7 @@ from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
 from .evaluate import evaluate_model
 from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
+from .host_memory import tune_cpu_allocator
 from .runs import DataError, EpochSampler, InMemory, Limited, TrainingFields, TrainItems, auto_workers, cache_fits, \
     make_loader, open_split, resolve_device
 
@@ -234,6 +235,8 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, info: gdist.DistInfo, device: torch.device, train_set=None, val_set=None):
         self.cfg, self.info, self.device = cfg, info, device
+        if device.type == "cpu":  # keep freed host memory: CPU steps otherwise page-fault ~1 GB/s
+            tune_cpu_allocator()
         self.rank, self.world = info.rank, info.world_size
         if cfg.batch_size % self.world != 0:
             raise ValueError(f"--batch-size {cfg.batch_size} must be divisible by the number of processes "
