@@ -76,7 +76,9 @@ def step_alone(tr: Trainer, steps: int) -> float:
             break
     tr.ddp.train()
     meter = _EpochMeter(tr.device, 0)
-    for b in batches[:2]:  # warm-up (and compilation)
+    # warm-up (and compilation) on every batch: each size is seen once (the CPU allocator's heap
+    # then holds them), and the loader's workers finish their prefetch before the timing starts
+    for b in batches:
         tr.train_step(b, meter)
     meter.flush()
     sync(tr.device)

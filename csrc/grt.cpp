@@ -17,9 +17,19 @@
 #include <cstdlib>
 #include <cstring>
 
+#include <string>
+
 #include "checks.h"
 
+namespace grt {
+std::string cpu_attention_isa();  // csrc/cpu/attention.cpp
+}  // namespace grt
+
 TORCH_LIBRARY(grt, m) {
+  // The x86-64 instruction set of the CPU attention kernels now in use: "avx512", "avx2" or "default"
+  // (the widest the CPU has, lowered by the environment variable GRT_CPU_ISA).
+  m.def("cpu_isa() -> str", &grt::cpu_attention_isa);
+
   // Farthest point sampling.
   //   points (N, D) float, offset (B,), new_offset (B,) same dtype as offset,
   //   num_samples = new_offset[-1] (an argument so no kernel reads it back).

@@ -265,6 +265,50 @@ def test_deterministic_backward_bit_identical_cpu(cpu_backward_path):
     assert max(errs.values()) < 1e-5, errs
 
 
+def _cpu_isas() -> list:
+    """The instruction-set copies of the CPU attention kernels this CPU runs, baseline first."""
+    order = ["default", "avx2", "avx512"]
+    return order[: order.index(torch.ops.grt.cpu_isa()) + 1]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("mode,pe_in_value", [("gaussian", True), ("gaussian", False), ("softmax", True),
+                                              ("softmax", False)])
+def test_cpu_instruction_set_copies_are_bit_identical(dtype, mode, pe_in_value, cpu_backward_path, monkeypatch):
+    # the SSE2 / AVX2 / AVX-512 copies of the kernels: same scalar sequence per element, so the
+    # same bits; C = 37 leaves a vector tail, empty rows and -1 padding take the masked paths
+    inp = make_inputs(70, 50, 16, 37, dtype=dtype, p_missing=0.15, empty_rows=2, seed=21, scale=1.5)
+    g = randn(70, 37, seed=22, dtype=dtype)
+    fn = lambda *a: gva(*a, mode=mode, pe_in_value=pe_in_value)  # noqa: E731
+    results = {}
+    for isa in _cpu_isas():
+        monkeypatch.setenv("GRT_CPU_ISA", isa)
+        assert torch.ops.grt.cpu_isa() == isa
+        results[isa] = grads_of(fn, inp, g)
+    out0, grads0 = results["default"]
+    assert torch.isfinite(out0).all() and out0.abs().max() > 0
+    for isa, (out, grads) in results.items():
+        assert torch.equal(out, out0), isa
+        for a, b in zip(grads, grads0):
+            assert torch.equal(a, b), isa
+
+
+def test_cpu_instruction_set_override(monkeypatch):
+    best = torch.ops.grt.cpu_isa()
+    if platform.machine() in ("x86_64", "AMD64") and platform.system() == "Linux":
+        assert best in ("avx2", "avx512") or "avx2" not in Path("/proc/cpuinfo").read_text()
+    monkeypatch.setenv("GRT_CPU_ISA", "avx512")  # never above what the CPU has
+    assert torch.ops.grt.cpu_isa() == best
+    monkeypatch.setenv("GRT_CPU_ISA", "default")
+    assert torch.ops.grt.cpu_isa() == "default"
+    monkeypatch.setenv("GRT_CPU_ISA", "sse9")
+    with pytest.raises(RuntimeError, match="GRT_CPU_ISA must be default, avx2 or avx512, got 'sse9'"):
+        torch.ops.grt.cpu_isa()
+    inp = make_inputs(5, 5, 4, 3, dtype=torch.float32, seed=1)
+    with pytest.raises(RuntimeError, match="GRT_CPU_ISA"):
+        gva(*inp)
+
+
 def test_non_contiguous_inputs():
     n, m, kk, c = 25, 25, 8, 6
     qkv = randn(n, 3 * c, seed=18)
