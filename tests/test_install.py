@@ -187,3 +187,20 @@ def test_isolated_hook_builds_against_the_target_torch(tmp_path):
     assert out.returncode == 0, out.stderr
     reqs, version = json.loads(out.stdout.strip().splitlines()[-1])
     assert reqs == [] and version == torch.__version__
+
+
+def test_sdist_carries_every_kernel_source_and_header(tmp_path):
+    """An sdist (what ``pip download --no-binary`` or a source mirror gives a user) holds every
+    file of csrc/: setuptools alone packs only the .cpp/.cu named in setup.py, not the headers
+    and included kernels (MANIFEST.in adds them)."""
+    import tarfile
+
+    out = subprocess.run([sys.executable, "setup.py", "-q", "sdist", "-d", str(tmp_path)], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+    (archive,) = tmp_path.glob("grt-*.tar.gz")
+    with tarfile.open(archive) as tar:
+        names = {n.split("/", 1)[1] for n in tar.getnames() if "/" in n}
+    wanted = {p.relative_to(ROOT).as_posix() for p in (ROOT / "csrc").rglob("*") if p.is_file()}
+    assert wanted and wanted <= names, sorted(wanted - names)
+    assert {"setup.py", "build_backend.py", "pyproject.toml", "src/grt/__init__.py"} <= names
