@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -67,7 +68,12 @@ def loader_alone(tr: Trainer) -> float:
     return clouds / (time.perf_counter() - t)
 
 
-def step_alone(tr: Trainer, steps: int) -> float:
+def step_alone(tr: Trainer, steps: int) -> tuple[float, float]:
+    """(clouds/s over ``steps`` steps, median ms of one step) on batches already loaded.
+
+    On the GPU the per-step time is the total over the steps divided by their number (steps are
+    queued without a sync); on the CPU each step is timed on its own and the median is the
+    figure to read on a shared machine."""
     tr.sampler.set_epoch(2)
     batches = []
     for packed in tr.train_loader:
@@ -82,16 +88,20 @@ def step_alone(tr: Trainer, steps: int) -> float:
         tr.train_step(b, meter)
     meter.flush()
     sync(tr.device)
-    t, clouds = time.perf_counter(), 0
+    t, clouds, each = time.perf_counter(), 0, []
     for k in range(steps):
         b = batches[k % len(batches)]
+        t_step = time.perf_counter()
         tr.train_step(b, meter)
         clouds += int(b.unpack()["offset"].numel())
         if len(meter.pending) >= tr.cfg.log_every:
             meter.flush()
+        if tr.device.type != "cuda":
+            each.append(time.perf_counter() - t_step)
     meter.flush()
     sync(tr.device)
-    return clouds / (time.perf_counter() - t)
+    total = time.perf_counter() - t
+    return clouds / total, 1e3 * (statistics.median(each) if each else total / steps)
 
 
 def real_epoch(tr: Trainer) -> float:
@@ -179,10 +189,11 @@ def main(argv=None) -> int:
     row = {"device": device_name(dev), "batch_size": args.batch_size, "workers": tr.workers, "cache": args.cache,
            "compile": args.compile, "tf32": args.tf32, "amp": args.amp, "num_train": len(tr.train_set)}
     try:
-        rate = step_alone(tr, steps)
-        row["step_clouds_per_s"] = rate
+        rate, step_ms = step_alone(tr, steps)
+        row["step_clouds_per_s"], row["step_ms_median"] = rate, step_ms
+        median = f", median step {step_ms:.1f} ms" if dev.type != "cuda" else ""
         print(f"step alone: {rate:,.0f} clouds/s ({1e3 * args.batch_size / rate:.1f} ms per step of "
-              f"{args.batch_size} clouds, {steps} steps)")
+              f"{args.batch_size} clouds, {steps} steps{median})")
         if not args.step_only:
             row["loader_clouds_per_s"] = loader_alone(tr)
             print(f"loader alone: {row['loader_clouds_per_s']:,.0f} clouds/s")
