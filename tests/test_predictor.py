@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import make_offset, requires_cuda
+from conftest import make_offset, requires_cuda, slow_test
 from grt.checkpoint import CheckpointError, save_checkpoint
 from grt.data import CLASS_NAMES, FEATURE_NAMES, FeatureNormalizer, RadarScenes
 from grt.nn import GaussianRadarTransformer
@@ -327,6 +327,25 @@ def test_compiled_forward_matches_eager(monkeypatch):
             np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-6)
             np.testing.assert_array_equal(l1, l0)
     assert compiled.compiled
+
+
+@slow_test("inductor compiles the network's forward for several shapes (minutes on 2 cores)")
+def test_inductor_compiled_padded_forward_matches_eager_on_cpu():
+    """The CUDA path's shape handling (padding cloud, buckets, sample-count patterns) through
+    inductor's CPU code: same probabilities as the eager CPU predictor.  (On an H200 the CUDA
+    compiled forward disagreed, see test_cuda_graph_predictor_agrees_with_cpu; this pins the
+    disagreement to the CUDA side.)"""
+    model, norm = _model(5), _normalizer()
+    eager = Predictor(model, norm, device="cpu")
+    torch._dynamo.reset()
+    compiled = Predictor(_model(5), norm, device="cpu", static_shapes=True, compile=True)
+    for n in (600, 601, 640, 599, 33):
+        points, features = _cloud(n, seed=n)
+        l0, p0 = eager.predict(points, features, return_probs=True)
+        l1, p1 = compiled.predict(points, features, return_probs=True)
+        np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-5)
+        np.testing.assert_array_equal(l1, l0)
+    assert compiled.compiled  # no fallback to eager
 
 
 def test_failed_compile_warns_and_falls_back_to_eager(monkeypatch):
