@@ -27,7 +27,9 @@ How it runs
   eager + graph, and its probabilities differed from the CPU's by up to
   5.7e-3 (0.7% of the labels of a random-weight model flipped, against none
   for the eager graph), more than reassociation explains; the cause is open
-  (``benchmarks/RESULTS.md``).  Inductor fuses the LayerNorm / GELU / residual / positional-encoding tails,
+  (``benchmarks/RESULTS.md``).  It is on the CUDA side: the same padded,
+  bucketed forward compiled by inductor for the CPU matches the eager CPU
+  forward to about 1.5e-7 (a slow test in ``tests/test_predictor.py``).  Inductor fuses the LayerNorm / GELU / residual / positional-encoding tails,
   so the graph of a 600-point cloud holds far fewer kernels than the eager
   forward.  The first bucket compiles for its exact shapes; the next ones
   recompile a few times with symbolic sizes, sample counts and cloud counts
