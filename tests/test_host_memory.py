@@ -13,8 +13,8 @@ import pytest
 glibc = pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
                            reason="mallopt tuning is glibc-only")
 
-# Allocate, touch and free a 64 MiB tensor ten times; print (tune result, minor page faults of the
-# last nine rounds).  Untuned, glibc maps every such block afresh (16k faults a round).
+# Allocate, touch and free a 64 MiB tensor 31 times; print (tune result, minor page faults of the
+# last 30 rounds).  Untuned, glibc maps every such block afresh (16k faults a round).
 _PROBE = textwrap.dedent("""
     import resource, sys, torch
     import grt.host_memory as hm
@@ -26,7 +26,7 @@ _PROBE = textwrap.dedent("""
         return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     x = torch.ones(16 << 20); del x
     f0 = faults()
-    for _ in range(9):
+    for _ in range(30):
         x = torch.ones(16 << 20); del x
     print(tuned, faults() - f0)
 """)
@@ -43,8 +43,10 @@ def test_tuned_allocator_reuses_large_blocks():
     tuned, faults = _probe(True)
     plain, plain_faults = _probe(False)
     assert tuned == "True" and plain == "False"
-    assert plain_faults > 8 * 16000  # each round maps (and faults in) its 16k pages afresh
-    assert faults < 2 * 16384  # the heap grows at most once more; then the freed block is reused
+    assert plain_faults > 28 * 16000  # each round maps (and faults in) its 16k pages afresh
+    # tuned, the freed block is reused; the heap may still grow a few times while small Python
+    # objects settle into the freed space (seen: one or two rounds' worth)
+    assert faults < 5 * 16384
 
 
 @glibc
