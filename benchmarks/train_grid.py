@@ -41,7 +41,10 @@ per-epoch curve), so a killed call keeps what finished and a rerun with the same
 settings skips it (resumable).  ``--time-limit-s`` bounds the whole call: no run
 is launched once less time is left than a finished run took, and a run that
 would overrun stops after its epoch (status ``time-limit``, not counted in the
-table, rerun by the next call).  Outputs: ``<out>/grid.json``, ``<out>/grid.md``
+table, rerun by the next call).  A call on a fresh machine (the GPU machine of
+the last call given back, its ``--out`` lost) goes on from the report brought
+back: ``--resume-from that/grid.json`` copies its finished runs into ``--out``
+after the same settings check.  Outputs: ``<out>/grid.json``, ``<out>/grid.md``
 (card and command in the header) and ``<out>/grid.png`` (bar chart with error
 bars of both tables).  The spread is over training seeds (initialisation, data
 order, augmentation) on one generated data set.
