@@ -8,7 +8,10 @@
 #     QUICK=1 bash benchmarks/gpu_session.sh build tests-fps "profile:--optimizer --amp bf16"
 #
 # Stages (in the order given; a stage's failure is logged and later stages still run):
-#   build        pip install grt (CUDA kernels, TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}) into $SITE
+#   build        pip install grt (CUDA kernels, TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}) into $SITE,
+#                and keep that site as $OUT/site-KEY.tar.gz (KEY: hash of torch, arch, csrc/ and the
+#                build files).  Copied into .devcarry/ and carried, a later call on a fresh machine
+#                reuses it instead of compiling (its Python files are refreshed from the checkout).
 #   tests        pytest -x -k cuda over tests/          tests-all   the whole suite
 #   tests-fps    the CUDA cases of tests/test_fps_small_cuda.py, test_fps.py and test_knn.py
 #   sanitize     compute-sanitizer memcheck over benchmarks/sanitize_ops.py, then racecheck --fast
@@ -70,6 +73,44 @@ torch_cluster_src() {
     ls -d "$dest"/torch_cluster-* 2>/dev/null | head -n 1
 }
 
+# The compiled extension depends only on these inputs; hash them to name a reusable build.
+kernel_key() {
+    local arch=${TORCH_CUDA_ARCH_LIST:-9.0}
+    (cd "$REPO" && { python3 -c "import torch; print(torch.__version__)"; echo "$arch";
+                     cat setup.py build_backend.py pyproject.toml $(find csrc -type f | LC_ALL=C sort); } \
+        | sha256sum | cut -c1-16)
+}
+
+# build: reuse .devcarry/site-KEY.tar.gz when a call carries one of the same key (the compile of
+# the same csrc/, setup and torch: ~70 s saved on a fresh machine), with the checkout's current
+# Python files copied over it; else pip-install, and leave the site as $OUT/site-KEY.tar.gz
+# (brought back if under the 16 MiB a returned file may have; copy it into .devcarry/ for the
+# next call).  A reused site that fails to import grt's ops is rebuilt.
+build_stage() {
+    local key cached
+    key=$(kernel_key)
+    cached="$REPO/.devcarry/site-$key.tar.gz"
+    if [ -f "$cached" ]; then
+        rm -rf "$SITE" && mkdir -p "$SITE" && tar -xzf "$cached" -C "$SITE" \
+            && (cd "$REPO/src" && find grt -name '*.py' ! -name _build_info.py) | while read -r f; do
+                   mkdir -p "$SITE/$(dirname "$f")" && cp "$REPO/src/$f" "$SITE/$f"; done
+        if python3 -c "import grt, torch; torch.ops.grt.fps.default; torch.ops.grt.knn.default" >> "$LOG" 2>&1
+        then
+            log "build: reused $cached (no compile)"
+            SUMMARY+=("$(printf '%-16s %-28s %4d s' build "reused site-$key" 0)")
+            return
+        fi
+        log "build: the reused site does not import; building"
+    fi
+    run_stage build env TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}" MAX_JOBS="${MAX_JOBS:-16}" \
+        python3 -m pip install --no-build-isolation --no-deps --upgrade --target "$SITE" "$REPO"
+    tar -czf "$OUT/site-$key.tar.gz" -C "$SITE" . 2>> "$LOG"
+    if [ "$(stat -c %s "$OUT/site-$key.tar.gz" 2>/dev/null || echo 0)" -gt $((16 << 20)) ]; then
+        log "build: site-$key.tar.gz is over 16 MiB and would not come back; not kept"
+        rm -f "$OUT/site-$key.tar.gz"
+    fi
+}
+
 # bench NAME SCRIPT [ARGS...]: a benchmark script with --json into the bundle (and --quick with QUICK=1).
 bench() {
     local name=$1 script=$2; shift 2
@@ -94,8 +135,7 @@ for spec in "$@"; do
     args=()
     [ "$spec" != "$stage" ] && read -r -a args <<< "${spec#*:}"
     case $stage in
-        build) run_stage build env TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}" MAX_JOBS="${MAX_JOBS:-16}" \
-                   python3 -m pip install --no-build-isolation --no-deps --upgrade --target "$SITE" "$REPO" ;;
+        build) build_stage ;;
         tests) run_stage tests python3 -m pytest -q -x -k cuda "${args[@]}" "$REPO/tests" ;;
         tests-all) run_stage tests-all python3 -m pytest -q -x "${args[@]}" "$REPO/tests" ;;
         tests-fps) run_stage tests-fps python3 -m pytest -q "${args[@]}" "$REPO/tests/test_fps_small_cuda.py" \
