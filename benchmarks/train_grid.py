@@ -283,6 +283,14 @@ def run_path(out: Path, row: str, seed: int) -> Path:
     return out / "runs" / f"{row}_s{seed}.json"
 
 
+def settings_diff(rec: dict, settings: dict) -> list:
+    """The run-defining settings in which run record ``rec`` differs from ``settings``, as
+    ``"--flag old (now new)"`` (empty: the run may be reused)."""
+    trained = rec.get("settings") or {}
+    return [f"{_setting_name(k)} {trained.get(k)!r} (now {settings[k]!r})"
+            for k in RUN_DEFINING if trained.get(k) != settings[k]]
+
+
 def read_run(path: Path, settings: dict):
     """The record of a run file, or None if absent; a record of other settings is refused."""
     if not path.is_file():
@@ -291,8 +299,7 @@ def read_run(path: Path, settings: dict):
         rec = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise SystemExit(f"--out: {path} is unreadable ({exc}); delete it to rerun that run") from None
-    diff = [f"{_setting_name(k)} {rec['settings'].get(k)!r} (now {settings[k]!r})"
-            for k in RUN_DEFINING if rec["settings"].get(k) != settings[k]]
+    diff = settings_diff(rec, settings)
     if diff:
         raise SystemExit(f"--out: {path} was trained with other settings: {'; '.join(diff)}; use another --out "
                          f"or delete {path.parent}")
@@ -315,10 +322,10 @@ def seed_runs(grid_json: Path, out: Path, plan, settings: dict) -> int:
         key = (rec.get("row"), rec.get("seed"))
         if key not in wanted or rec.get("status") not in FINISHED or run_path(out, *key).exists():
             continue
-        diff = [_setting_name(k) for k in RUN_DEFINING if rec.get("settings", {}).get(k) != settings[k]]
+        diff = settings_diff(rec, settings)
         if diff:
             raise SystemExit(f"--resume-from: run {key[0]}_s{key[1]} of {grid_json} was trained with other "
-                             f"settings ({', '.join(diff)})")
+                             f"settings: {'; '.join(diff)}")
         atomic_write_text(run_path(out, *key), json.dumps(rec, indent=1) + "\n")
         copied += 1
     return copied

@@ -83,8 +83,7 @@ import torch
 
 from . import distributed as gdist
 from ._io import atomic_write_text, remove_stale_temporaries
-from .checkpoint import CheckpointError, check_config_matches, load_checkpoint, nonfinite_entry, save_checkpoint, \
-    unwrap_model
+from .checkpoint import CheckpointError, check_config_matches, load_checkpoint, nonfinite_entry, save_checkpoint
 from .config import RUN_DEFINING, TrainConfig
 from .data.collate import PackedBatch, collate_packed
 from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
