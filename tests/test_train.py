@@ -499,6 +499,42 @@ def test_tf32_switch_is_scoped_to_the_run(tmp_path):
     assert torch.get_float32_matmul_precision() == before
 
 
+def test_cpu_bf16_autocast_trains_close_to_float32(tmp_path):
+    """--amp on the CPU runs the forward under bf16 autocast (GEMMs in bf16, the fused attention in
+    float32), keeps float32 master weights, and trains to about the float32 run's weights; fp16 is
+    refused there (float32 training)."""
+    from grt import distributed as gdist
+    from grt.evaluate import amp_context
+    from grt.train import Trainer
+
+    tr, va = _Clouds(8, seed=1), _Clouds(4, seed=2)
+    weights, init = {}, None
+    for amp, dtype in ((False, "bf16"), (True, "bf16"), (True, "fp16")):
+        trainer = Trainer(_cfg(tmp_path, f"amp{amp}{dtype}", amp=amp, amp_dtype=dtype), gdist.DistInfo(),
+                          torch.device("cpu"), tr, va)
+        try:
+            assert trainer.use_amp == (amp and dtype == "bf16")
+            if init is None:
+                init = _weights(trainer.model)
+            assert all(torch.equal(a, b) for a, b in zip(init.values(), _weights(trainer.model).values()))
+            model = trainer.run().model
+        finally:
+            trainer.close()
+        assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
+        weights[amp, dtype] = _weights(model)
+    floats = [k for k in init if init[k].is_floating_point()]
+    w32, w16 = weights[False, "bf16"], weights[True, "bf16"]
+    d32 = torch.cat([(w32[k] - init[k]).flatten() for k in floats])
+    d16 = torch.cat([(w16[k] - init[k]).flatten() for k in floats])
+    cos = float(torch.nn.functional.cosine_similarity(d32, d16, dim=0))
+    assert not torch.equal(d32, d16) and cos > 0.9, cos  # bf16 rounding, the same training
+    assert all(torch.equal(w32[k], weights[True, "fp16"][k]) for k in init)  # fp16 refused: the float32 run
+    with amp_context("cpu", torch.bfloat16):
+        assert model.head[0](torch.ones(2, TINY[0])).dtype == torch.bfloat16
+    with amp_context("cpu", torch.float16):
+        assert model.head[0](torch.ones(2, TINY[0])).dtype == torch.float32
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_training_step_does_not_sync(tmp_path):
     """On the GPU the loop's part of a training step (copy in, forward, backward, fused step with

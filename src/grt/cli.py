@@ -134,7 +134,8 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
                         f"Point Transformer uses 1e-4 (default: {d.weight_decay})")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=S,
                    help=f"auto = CUDA if available, else CPU (default: {d.device})")
-    p.add_argument("--amp", action="store_true", default=S, help="mixed precision on CUDA (autocast; see --amp-dtype)")
+    p.add_argument("--amp", action="store_true", default=S,
+                   help="mixed precision (autocast; see --amp-dtype): CUDA bf16 or fp16, CPU bf16 only")
     p.add_argument("--amp-dtype", choices=("bf16", "fp16"), default=S,
                    help=f"autocast dtype for --amp; fp16 adds a gradient scaler (default: {d.amp_dtype})")
     p.add_argument("--compile", action="store_true", default=S,

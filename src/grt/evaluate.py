@@ -284,6 +284,14 @@ class NonFiniteOutputError(RuntimeError):
     """The model produced NaN/inf logits, so its metrics would be meaningless."""
 
 
+def amp_context(device, amp_dtype: Optional[torch.dtype]):
+    """``torch.autocast`` to ``amp_dtype`` on ``device`` (CUDA: bf16 or fp16; CPU: bf16 only, the one
+    reduced type with fast CPU GEMMs), a no-op context for ``None`` or another CPU dtype."""
+    kind = torch.device(device).type
+    on = amp_dtype is not None and (kind == "cuda" or (kind == "cpu" and amp_dtype == torch.bfloat16))
+    return torch.autocast(kind if kind in ("cuda", "cpu") else "cpu", dtype=amp_dtype, enabled=on)
+
+
 def _forward(model: torch.nn.Module, compile: bool):
     """``forward(model, points, features, offset, kwargs) -> (logits, labels)``: the model as given,
     or (``compile``) its compiled forward, which takes the sample counts from ``kwargs``."""
@@ -355,8 +363,7 @@ def evaluate_model(
             feats = feats.to(device, non_blocking=True)
             offset = batch["offset"].to(device, non_blocking=True)
             labels = batch["labels"].to(device, non_blocking=True)
-            autocast = amp_dtype is not None and torch.device(device).type == "cuda"
-            with torch.autocast("cuda", dtype=amp_dtype, enabled=autocast):
+            with amp_context(device, amp_dtype):
                 logits, pred = forward(model, points, feats, offset, kw)
             non_finite += (~torch.isfinite(logits)).any(dim=1).sum()
             cmat.update(pred, labels)

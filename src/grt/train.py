@@ -87,7 +87,7 @@ from .checkpoint import CheckpointError, check_config_matches, load_checkpoint, 
 from .config import RUN_DEFINING, TrainConfig
 from .data.collate import PackedBatch, collate_packed
 from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
-from .evaluate import evaluate_model
+from .evaluate import amp_context, evaluate_model
 from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
 from .host_memory import tune_cpu_allocator
@@ -378,10 +378,13 @@ class Trainer:
             self.optimizer.state[p]["momentum_buffer"] = torch.zeros_like(p)  # step leaves a new buffer unset)
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=self.total_steps,
                                                                     eta_min=0.0)
-        self.use_amp = bool(cfg.amp) and self.device.type == "cuda"
-        if cfg.amp and not self.use_amp:
-            _log("[grt] --amp ignored on CPU (the fused CPU kernels are float32/float64)", cfg.quiet)
         self.amp_dtype = torch.bfloat16 if cfg.amp_dtype == "bf16" else torch.float16
+        # CPU: bf16 autocast only (oneDNN runs the GEMMs in bf16, AMX where the CPU has it; the fused
+        # CPU attention kernels compute in float32 under it); fp16 has no fast CPU GEMM, so it is refused
+        self.use_amp = bool(cfg.amp) and (self.device.type == "cuda" or self.amp_dtype == torch.bfloat16)
+        if cfg.amp and not self.use_amp:
+            _log("[grt] --amp --amp-dtype fp16 ignored on CPU (fp16 has no fast CPU path; --amp-dtype bf16 has): "
+                 "training in float32", cfg.quiet)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.amp_dtype == torch.float16)
 
     def _restore(self, ck: Dict[str, Any]) -> None:
@@ -547,7 +550,7 @@ class Trainer:
         num_samples = self.model.sample_counts(batch["offset"])  # from the CPU offsets: no device sync
         if self.cfg.compile:
             _mark_dynamic(points, feats, offset)
-        with torch.autocast(dev.type, dtype=self.amp_dtype, enabled=self.use_amp):
+        with amp_context(dev, self.amp_dtype if self.use_amp else None):
             logits = self.run_model(points, feats, offset, num_samples=num_samples)
         loss, parts = self.criterion(logits, labels)
         self.optimizer.zero_grad(set_to_none=True)
