@@ -54,8 +54,8 @@ def resolve_device(name: str) -> torch.device:
 
 def run_device(name: str) -> torch.device:
     """:func:`resolve_device` for a command that runs the network: on the CPU it also keeps freed
-    host memory in the process (:func:`grt.host_memory.tune_cpu_allocator`), which halves the
-    time of a CPU training step on radar batches."""
+    host memory in the process (:func:`grt.host_memory.tune_cpu_allocator`: grt's host cache and
+    glibc's ``mallopt``), so steps on batches of varying size do not fault in fresh pages."""
     dev = resolve_device(name)
     if dev.type == "cpu":
         from .host_memory import tune_cpu_allocator
