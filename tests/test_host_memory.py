@@ -172,7 +172,8 @@ def test_host_cache_survives_forked_loader_workers():
     assert res.returncode == 0 and res.stdout.split()[-1] == "ok", res.stderr[-3000:]
 
 
-def test_host_cache_limit_must_be_a_size():
+@pytest.mark.parametrize("value", ["lots", "-1", "inf", "nan"])
+def test_host_cache_limit_must_be_a_size(value):
     res = subprocess.run([sys.executable, "-c", "import grt.host_memory as hm; hm.tune_cpu_allocator()"],
-                         capture_output=True, text=True, env={**os.environ, "GRT_HOST_CACHE_MB": "lots"})
-    assert res.returncode != 0 and "GRT_HOST_CACHE_MB" in res.stderr and "'lots'" in res.stderr
+                         capture_output=True, text=True, env={**os.environ, "GRT_HOST_CACHE_MB": value})
+    assert res.returncode != 0 and "GRT_HOST_CACHE_MB" in res.stderr and repr(value) in res.stderr

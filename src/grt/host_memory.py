@@ -61,8 +61,8 @@ def _cache_limit() -> int:
             mb = float(text)
         except ValueError:
             mb = -1.0
-        if not mb >= 0:
-            raise ValueError(f"GRT_HOST_CACHE_MB must be a number of MiB >= 0, got {text!r}")
+        if not 0 <= mb < 2.0 ** 40:  # also NaN and inf
+            raise ValueError(f"GRT_HOST_CACHE_MB must be a finite number of MiB >= 0, got {text!r}")
         return int(mb * (1 << 20))
     try:
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 4
@@ -70,12 +70,12 @@ def _cache_limit() -> int:
         return 4 << 30
 
 
-def _install_host_cache() -> bool:
+def _install_host_cache(limit: int) -> bool:
     import torch
 
     from .ops import _extension  # noqa: F401  (loads grt._C: registers torch.ops.grt)
 
-    return bool(torch.ops.grt.host_cache_install(_cache_limit()))
+    return bool(torch.ops.grt.host_cache_install(limit))
 
 
 def host_cache_stats() -> dict:
@@ -99,10 +99,11 @@ def tune_cpu_allocator() -> bool:
     global _applied
     if _applied is not None:
         return _applied
-    _applied = False
     if os.environ.get("GRT_TUNE_CPU_ALLOCATOR", "1").strip() == "0" or _preloaded_allocator():
+        _applied = False
         return False
-    _applied = _install_host_cache()
+    limit = _cache_limit()  # a bad GRT_HOST_CACHE_MB raises here, before anything is decided
+    _applied = _install_host_cache(limit)
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return _applied
     try:
