@@ -5,9 +5,9 @@
 // of slightly different sizes.  glibc then either maps every large block afresh
 // (its default: each step faults its activations in again) or, with mmap off,
 // fragments its heap and keeps growing it for new sizes (faults again, and a
-// heap several times the step's peak).  Page faults are expensive in a VM: on
-// the 2-core development machine a step with new sizes spent about as long in
-// the kernel as in torch.
+// heap that grows well past the step's peak).  Page faults are expensive in a VM: on
+// the 2-core development machine a step with new sizes spent 1-3 s in the
+// kernel, next to 5-7 s of work in torch.
 //
 // This allocator rounds every block of at least kMinBytes up to one of four
 // size classes per power of two (at most 25% more), keeps freed blocks per
