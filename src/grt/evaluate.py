@@ -284,12 +284,18 @@ class NonFiniteOutputError(RuntimeError):
     """The model produced NaN/inf logits, so its metrics would be meaningless."""
 
 
-def amp_context(device, amp_dtype: Optional[torch.dtype]):
-    """``torch.autocast`` to ``amp_dtype`` on ``device`` (CUDA: bf16 or fp16; CPU: bf16 only, the one
-    reduced type with fast CPU GEMMs), a no-op context for ``None`` or another CPU dtype."""
+def amp_enabled(device, amp_dtype: Optional[torch.dtype]) -> bool:
+    """Whether autocast to ``amp_dtype`` runs on ``device``: CUDA bf16 or fp16; CPU bf16 only (the one
+    reduced type with fast CPU GEMMs; the fused CPU attention computes in float32 under it)."""
     kind = torch.device(device).type
-    on = amp_dtype is not None and (kind == "cuda" or (kind == "cpu" and amp_dtype == torch.bfloat16))
-    return torch.autocast(kind if kind in ("cuda", "cpu") else "cpu", dtype=amp_dtype, enabled=on)
+    return amp_dtype is not None and (kind == "cuda" or (kind == "cpu" and amp_dtype == torch.bfloat16))
+
+
+def amp_context(device, amp_dtype: Optional[torch.dtype]):
+    """``torch.autocast`` to ``amp_dtype`` on ``device`` where :func:`amp_enabled`, else a no-op context."""
+    kind = torch.device(device).type
+    return torch.autocast(kind if kind in ("cuda", "cpu") else "cpu", dtype=amp_dtype,
+                          enabled=amp_enabled(device, amp_dtype))
 
 
 def _forward(model: torch.nn.Module, compile: bool):

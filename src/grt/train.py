@@ -87,7 +87,7 @@ from .checkpoint import CheckpointError, check_config_matches, load_checkpoint, 
 from .config import RUN_DEFINING, TrainConfig
 from .data.collate import PackedBatch, collate_packed
 from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
-from .evaluate import amp_context, evaluate_model
+from .evaluate import amp_context, amp_enabled, evaluate_model
 from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
 from .host_memory import tune_cpu_allocator
@@ -379,9 +379,8 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=self.total_steps,
                                                                     eta_min=0.0)
         self.amp_dtype = torch.bfloat16 if cfg.amp_dtype == "bf16" else torch.float16
-        # CPU: bf16 autocast only (oneDNN runs the GEMMs in bf16, AMX where the CPU has it; the fused
-        # CPU attention kernels compute in float32 under it); fp16 has no fast CPU GEMM, so it is refused
-        self.use_amp = bool(cfg.amp) and (self.device.type == "cuda" or self.amp_dtype == torch.bfloat16)
+        # CPU: bf16 autocast only (oneDNN runs the GEMMs in bf16, AMX where the CPU has it); fp16 is refused
+        self.use_amp = bool(cfg.amp) and amp_enabled(self.device, self.amp_dtype)
         if cfg.amp and not self.use_amp:
             _log("[grt] --amp --amp-dtype fp16 ignored on CPU (fp16 has no fast CPU path; --amp-dtype bf16 has): "
                  "training in float32", cfg.quiet)
