@@ -467,6 +467,31 @@ def test_cache_trains_the_same_weights(tmp_path):
         assert torch.equal(v, _weights(cached.model)[k]), k
 
 
+def test_validation_workers_fork_before_training_and_change_nothing(tmp_path):
+    """The validation loader's workers are forked when the Trainer is built (before the steps
+    grow the process, so no copy-on-write of its memory later); the batches their early
+    iterator prefetched are dropped, so every epoch's validation equals a run without workers."""
+    import multiprocessing
+
+    import grt.distributed as gdist
+    from grt.train import Trainer, train
+
+    tr, va = _Clouds(8, seed=4), _Clouds(6, seed=5)
+    before = set(multiprocessing.active_children())
+    trainer = Trainer(_cfg(tmp_path, "w1", workers=1), gdist.DistInfo(0, 1, 0), torch.device("cpu"), tr, va)
+    try:
+        started = set(multiprocessing.active_children()) - before
+        assert len(started) == 1, started  # the validation worker, ahead of any training step
+    finally:
+        trainer.close()
+    with_workers = train(_cfg(tmp_path, "w", workers=1, epochs=3), train_set=tr, val_set=va)
+    without = train(_cfg(tmp_path, "n", workers=0, epochs=3), train_set=tr, val_set=va)
+    got = [r["val_miou"] for r in with_workers.history]
+    assert got == [r["val_miou"] for r in without.history] and len(got) == 3
+    for k, v in _weights(without.model).items():
+        assert torch.equal(v, _weights(with_workers.model)[k]), k
+
+
 def test_packed_batch_roundtrip_through_a_worker():
     from grt.data import collate
     from grt.data.collate import PackedBatch, collate_packed

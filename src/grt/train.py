@@ -229,6 +229,18 @@ def train(cfg: TrainConfig, *, train_set=None, val_set=None) -> TrainResult:
         gdist.cleanup(info)
 
 
+def _start_workers(loader) -> None:
+    """Fork ``loader``'s persistent workers now, while this process is small.
+
+    A worker forked later, at the first validation, shares the gigabytes of host memory that the
+    training steps have grown by then copy-on-write: every page the next steps write is copied
+    once, about 1 million page faults in the next epoch's steps on a CPU run of the paper's network
+    (``benchmarks/RESULTS.md``).  The batches the early iterator prefetches are dropped when the
+    first validation iterates the loader again (a persistent loader resets its iterator)."""
+    if loader is not None and loader.num_workers > 0 and loader.persistent_workers:
+        iter(loader)
+
+
 class Trainer:
     """One training run over a :class:`RunState`: ``Trainer(...)`` sets up, :meth:`run` trains."""
 
@@ -321,6 +333,7 @@ class Trainer:
             self.val_loader = make_loader(TrainingFields(val_set), self.per_rank_batch, workers=self.workers,
                                           pin=pin, sampler=gdist.ShardSampler(len(val_set), self.rank, self.world),
                                           persistent=True)
+            _start_workers(self.val_loader)
 
     def _processes_per_host(self) -> int:
         return int(os.environ.get("LOCAL_WORLD_SIZE", self.world))
