@@ -29,7 +29,7 @@
 #
 # Environment: OUT (results folder, default ./gpu_out); SITE (default /tmp/grt_site, outside the
 # checkout; a later call on the same warm machine may leave out "build");
-# QUICK=1 (adds --quick to every benchmark); STAGE_TIMEOUT (seconds per stage, default 420);
+# QUICK=1 (adds --quick to every benchmark); MPS=1 (the grid's runs share the GPU through MPS); STAGE_TIMEOUT (seconds per stage, default 420);
 # GRT_TORCH_CLUSTER_SRC (an unpacked torch_cluster sdist; default: .devcarry/torch_cluster-*.tar.gz
 # unpacked into /tmp/grt_tc, where its JIT build is kept too).
 # Everything comes back in two files: $OUT/session.log (every stage's output and a summary at
@@ -111,6 +111,30 @@ build_stage() {
     fi
 }
 
+# MPS=1: the grid's runs share the GPU through the CUDA Multi-Process Service, so the kernels of
+# its parallel processes overlap instead of taking turns on the card (time-slicing).  If the
+# daemon does not start or a CUDA client cannot use it, the grid runs without it (logged).
+start_mps() {
+    if ! command -v nvidia-cuda-mps-control > /dev/null; then
+        log "mps: nvidia-cuda-mps-control not found; the runs time-slice the GPU"; return
+    fi
+    export CUDA_MPS_PIPE_DIRECTORY=/tmp/grt_mps/pipe CUDA_MPS_LOG_DIRECTORY=/tmp/grt_mps/log
+    mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+    if nvidia-cuda-mps-control -d >> "$LOG" 2>&1 && timeout 60 python3 -c \
+        "import torch; assert torch.ones(8, device='cuda').sum().item() == 8" >> "$LOG" 2>&1; then
+        MPS_ON=1; log "mps: started (the runs' kernels share the GPU)"
+    else
+        log "mps: did not start; the runs time-slice the GPU"; stop_mps
+        unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
+    fi
+}
+
+stop_mps() {
+    [ -n "${CUDA_MPS_PIPE_DIRECTORY:-}" ] || return 0
+    echo quit | timeout 20 nvidia-cuda-mps-control >> "$LOG" 2>&1
+    unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY MPS_ON
+}
+
 # bench NAME SCRIPT [ARGS...]: a benchmark script with --json into the bundle (and --quick with QUICK=1).
 bench() {
     local name=$1 script=$2; shift 2
@@ -151,8 +175,10 @@ for spec in "$@"; do
         sampling) bench sampling bench_sampling.py "${args[@]}" ;;
         predictor) bench predictor bench_predictor.py "${args[@]}" ;;
         train) bench train bench_train.py "${args[@]}" ;;
-        grid) run_stage grid python3 "$REPO/benchmarks/train_grid.py" --out /tmp/grt_grid_out \
-                  --report "$OUT/grid" "${args[@]}" ;;
+        grid) [ "${MPS:-0}" = 1 ] && start_mps
+              run_stage grid python3 "$REPO/benchmarks/train_grid.py" --out /tmp/grt_grid_out \
+                  --report "$OUT/grid" "${args[@]}"
+              stop_mps ;;
         *) log "unknown stage '$stage' (skipped)"; SUMMARY+=("$(printf '%-16s %s' "$stage" 'UNKNOWN')") ;;
     esac
 done
