@@ -19,6 +19,7 @@ The device name is printed.  Examples::
     python benchmarks/bench_train.py --quick --compile --tf32 --cache
     python benchmarks/bench_train.py --device cpu --quick --widths 16,32,48,64,96 --batch-size 8
     python benchmarks/bench_train.py --device cpu --step-only --steps 3 --profile   # the CPU step, batch 32
+    python benchmarks/bench_train.py --device cpu --data SYN --limit 320 --run-epochs 3   # steps inside real epochs
 """
 
 from __future__ import annotations
@@ -50,14 +51,57 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def make_trainer(args, out: Path) -> Trainer:
-    cfg = TrainConfig(data="", out=str(out), epochs=1000, batch_size=args.batch_size, device=args.device,
+def make_trainer(args, out: Path, epochs: int = 1000, val_limit: int | None = None) -> Trainer:
+    cfg = TrainConfig(data="", out=str(out), epochs=epochs, batch_size=args.batch_size, device=args.device,
                       workers=args.workers, cache=args.cache, compile=args.compile, tf32=args.tf32,
                       amp=args.amp, overwrite=True, progress=False, quiet=True, log_every=args.log_every,
                       model=ModelConfig(widths=args.widths))
     device = resolve_device(cfg.device)
     train_set = open_split(args.data, "train", cfg.features, limit=args.limit)
-    return Trainer(cfg, gdist.DistInfo(), device, train_set, None)
+    val_set = open_split(args.data, "val", cfg.features, limit=val_limit) if val_limit else None
+    return Trainer(cfg, gdist.DistInfo(), device, train_set, val_set)
+
+
+def run_epochs(args, out: Path) -> list[dict]:
+    """``--run-epochs E``: ``Trainer.run`` for E epochs with validation after each (what
+    ``grt train`` does), every ``train_step`` timed on its own with its page faults and CPU
+    seconds (``getrusage`` of this process: the loader's workers are not counted).  The figures
+    a replayed step hides: each batch has its own point count, and validation runs between the
+    epochs."""
+    import resource
+
+    tr = make_trainer(args, out, epochs=args.run_epochs, val_limit=args.limit_val)
+    steps = []
+    plain = tr.train_step
+
+    def timed(packed, meter):
+        r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        plain(packed, meter)
+        sync(tr.device)
+        t1, r1 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
+        steps.append((t1 - t0, r1.ru_utime - r0.ru_utime, r1.ru_stime - r0.ru_stime, r1.ru_minflt - r0.ru_minflt))
+
+    tr.train_step = timed
+    print(f"device: {device_name(tr.device)}; CPU {cpu_name()}, {os.cpu_count()} cores; torch {torch.__version__}; "
+          f"threads {torch.get_num_threads()}; load average {load_avg()}")
+    print(f"{args.run_epochs} epochs of {len(tr.train_set)} training clouds ({tr.steps_per_epoch} steps), "
+          f"validation on {len(tr.val_set) if tr.val_set is not None else 0} clouds after each; batch "
+          f"{args.batch_size}, widths {args.widths}, workers {tr.workers}, amp {args.amp}")
+    try:
+        tr.run()
+    finally:
+        tr.close()
+    rows, n = [], tr.steps_per_epoch
+    for e in range(0, len(steps), n):
+        ep = steps[e:e + n]
+        row = {"epoch": e // n + 1, "steps": len(ep), "step_ms_median": 1e3 * statistics.median(s[0] for s in ep),
+               "user_s": sum(s[1] for s in ep), "sys_s": sum(s[2] for s in ep),
+               "faults_per_step": sum(s[3] for s in ep) / len(ep)}
+        rows.append(row)
+        print(f"epoch {row['epoch']}: median step {row['step_ms_median']:.0f} ms; per epoch's steps: user "
+              f"{row['user_s']:.1f} s, kernel {row['sys_s']:.1f} s, {row['faults_per_step']:,.0f} page faults "
+              f"per step")
+    return rows
 
 
 def loader_alone(tr: Trainer) -> float:
@@ -170,6 +214,10 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="steps of the step-alone measurement")
     ap.add_argument("--step-only", action="store_true", help="only the step-alone measurement")
     ap.add_argument("--profile", action="store_true", help="torch.profiler top operators of a few steps")
+    ap.add_argument("--run-epochs", type=int, default=None, metavar="E",
+                    help="only: E real epochs (Trainer.run, validation after each), each step timed with its "
+                         "page faults and kernel time")
+    ap.add_argument("--limit-val", type=int, default=32, help="validation clouds of --run-epochs (default: %(default)s)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
     args.widths = tuple(int(w) for w in args.widths.split(","))
@@ -179,6 +227,11 @@ def main(argv=None) -> int:
     tmp = tempfile.TemporaryDirectory(prefix="grt_bench_train_")
     if args.data is None:
         args.data = str(synthetic_set(Path(tmp.name) / "data", args.sequences))
+    if args.run_epochs:
+        rows = run_epochs(args, Path(tmp.name) / "run")
+        if args.json:
+            write_json(args.json, rows, {"cpu": cpu_name(), "cores": os.cpu_count(), "load_average": load_avg()})
+        return 0
     tr = make_trainer(args, Path(tmp.name) / "run")
     dev = tr.device
     steps = args.steps or (30 if args.quick else 100) if dev.type == "cuda" else (args.steps or 5)
