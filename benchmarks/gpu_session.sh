@@ -29,7 +29,8 @@
 #
 # Environment: OUT (results folder, default ./gpu_out); SITE (default /tmp/grt_site, outside the
 # checkout; a later call on the same warm machine may leave out "build");
-# QUICK=1 (adds --quick to every benchmark); MPS=1 (the grid's runs share the GPU through MPS); STAGE_TIMEOUT (seconds per stage, default 420);
+# QUICK=1 (adds --quick to every benchmark); MPS=1 (the grid's runs share the GPU through MPS);
+# STAGE_TIMEOUT (seconds per stage, default 420);
 # GRT_TORCH_CLUSTER_SRC (an unpacked torch_cluster sdist; default: .devcarry/torch_cluster-*.tar.gz
 # unpacked into /tmp/grt_tc, where its JIT build is kept too).
 # Everything comes back in two files: $OUT/session.log (every stage's output and a summary at
@@ -122,17 +123,16 @@ start_mps() {
     mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
     if nvidia-cuda-mps-control -d >> "$LOG" 2>&1 && timeout 60 python3 -c \
         "import torch; assert torch.ones(8, device='cuda').sum().item() == 8" >> "$LOG" 2>&1; then
-        MPS_ON=1; log "mps: started (the runs' kernels share the GPU)"
+        log "mps: started (the runs' kernels share the GPU)"
     else
         log "mps: did not start; the runs time-slice the GPU"; stop_mps
-        unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
     fi
 }
 
 stop_mps() {
     [ -n "${CUDA_MPS_PIPE_DIRECTORY:-}" ] || return 0
     echo quit | timeout 20 nvidia-cuda-mps-control >> "$LOG" 2>&1
-    unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY MPS_ON
+    unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
 }
 
 # bench NAME SCRIPT [ARGS...]: a benchmark script with --json into the bundle (and --quick with QUICK=1).
