@@ -7,6 +7,7 @@ import itertools
 import json
 import math
 import os
+import platform
 import subprocess
 import sys
 import types
@@ -522,6 +523,29 @@ def test_tf32_switch_is_scoped_to_the_run(tmp_path):
     finally:
         tr.close()
     assert torch.get_float32_matmul_precision() == before
+
+
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"), reason="FTZ/DAZ is x86-64's")
+def test_cpu_run_flushes_subnormals_and_restores_them(tmp_path, monkeypatch):
+    """A CPU run flushes subnormal floats in every thread (its GEMMs read subnormal gradients 2-3x
+    slower otherwise); close() restores the state it found; GRT_FLUSH_DENORMALS=0 keeps them."""
+    from grt import denormals
+    from grt import distributed as gdist
+    from grt.train import Trainer
+
+    denormals.flush_denormals(False)
+    seen = []
+    for env, name in (("1", "on"), ("0", "off")):
+        monkeypatch.setenv("GRT_FLUSH_DENORMALS", env)
+        tr = Trainer(_cfg(tmp_path, name), gdist.DistInfo(), torch.device("cpu"), _Clouds(4, seed=1), None)
+        try:
+            seen.append(denormals.denormals_flushed())
+            tr.train_epoch()
+            seen.append(denormals.denormals_flushed())
+        finally:
+            tr.close()
+        assert not denormals.denormals_flushed()
+    assert seen == [True, True, False, False]
 
 
 def test_cpu_bf16_autocast_trains_close_to_float32(tmp_path):

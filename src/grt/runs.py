@@ -55,12 +55,15 @@ def resolve_device(name: str) -> torch.device:
 def run_device(name: str) -> torch.device:
     """:func:`resolve_device` for a command that runs the network: on the CPU it also keeps freed
     host memory in the process (:func:`grt.host_memory.tune_cpu_allocator`: grt's host cache and
-    glibc's ``mallopt``), so steps on batches of varying size do not fault in fresh pages."""
+    glibc's ``mallopt``), so steps on batches of varying size do not fault in fresh pages, and
+    flushes subnormal floats to zero in every thread (:func:`grt.denormals.auto_flush_denormals`)."""
     dev = resolve_device(name)
     if dev.type == "cpu":
+        from .denormals import auto_flush_denormals
         from .host_memory import tune_cpu_allocator
 
         tune_cpu_allocator()
+        auto_flush_denormals()
     return dev
 
 

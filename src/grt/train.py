@@ -51,7 +51,8 @@ are computed there (``model.sample_counts``) and passed as ``num_samples``;
 ``compile`` wraps the model in ``torch.compile`` with the point dimension
 marked dynamic (one graph for every batch size instead of one per batch;
 padding to buckets would waste compute on every step); ``tf32`` allows TF32
-matmuls for the run.  The loader's workers (``workers="auto"``: a share of the
+matmuls for the run.  On the CPU, subnormal floats are flushed to zero for the
+run (:mod:`grt.denormals`; ``GRT_FLUSH_DENORMALS=0`` keeps them).  The loader's workers (``workers="auto"``: a share of the
 cores) return only the fields a step uses, each batch as one
 :class:`grt.data.collate.PackedBatch` (one shared-memory hand-over, one pinned
 buffer, one host-to-device copy); they persist between epochs and prefetch.
@@ -90,6 +91,7 @@ from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
 from .evaluate import amp_context, amp_enabled, evaluate_model
 from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
+from .denormals import auto_flush_denormals, denormals_flushed, flush_denormals
 from .host_memory import tune_cpu_allocator
 from .runs import DataError, EpochSampler, InMemory, Limited, TrainingFields, TrainItems, auto_workers, cache_fits, \
     make_loader, open_split, resolve_device
@@ -260,6 +262,9 @@ class Trainer:
         self.matmul_precision = torch.get_float32_matmul_precision()  # restored by close()
         if cfg.tf32:
             torch.set_float32_matmul_precision("high")
+        self.denormals_flushed = denormals_flushed()  # restored by close()
+        if device.type == "cpu":  # subnormal gradients slow the CPU GEMMs 2-3x (grt.denormals)
+            auto_flush_denormals()
         self.ddp = self.train_loader = self.val_loader = self.writer = None
         resume = self._read_resume()
         self._setup_data(train_set, val_set)
@@ -715,6 +720,8 @@ class Trainer:
         self.train_loader = self.val_loader = None
         self.ddp = self.run_model = None
         torch.set_float32_matmul_precision(self.matmul_precision)
+        if self.device.type == "cpu":
+            flush_denormals(self.denormals_flushed)
         if self.writer is not None:
             self.writer.close()
 
