@@ -7,6 +7,8 @@
 * ``make_ragged(sizes, dim, ...)``: random packed clouds ``(points, offset)``.
 * ``RAGGED_SIZES``: a batch with empty, 1-point, tiny and radar-sized clouds.
 * ``slow_test(why)``: marks a test ``slow`` and skips it unless ``GRT_SLOW_TESTS=1``.
+* every test starts with subnormal floats kept (an in-process ``grt`` command on the
+  CPU turns flushing on for the process, ``grt.denormals``; it must not reach the next test).
 
 The factories are also fixtures (``ragged``, ``offset_of``) so test modules
 need not import this file.
@@ -43,6 +45,15 @@ def slow_test(why: str):
         return pytest.mark.slow(skip(test))
 
     return mark
+
+
+@pytest.fixture(autouse=True)
+def _subnormals_kept():
+    from grt.denormals import denormals_flushed, flush_denormals
+
+    if denormals_flushed():
+        flush_denormals(False)
+    yield
 
 
 DEVICES = [pytest.param("cpu", id="cpu"), pytest.param("cuda", id="cuda", marks=requires_cuda)]
