@@ -5,6 +5,9 @@ Implementations (``--impls``):
 
 * ``grt``: the fused kernels (``grt_det``: with ``torch.use_deterministic_algorithms(True)``,
   the CSR backward instead of atomics);
+* ``grt_f32``: for float16/bfloat16 inputs, the same kernels on the inputs cast to float32,
+  the output cast back (gradients through the casts): what CPU autocast ran before grt had
+  half-type CPU kernels;
 * ``compile``: ``torch.compile`` of the PLAIN formula
   ``(torch.exp(-0.5 * (q[:, None] - k[idx] + pe) ** 2) * (v[idx] + pe)).sum(1)``;
 * ``compile_masked``: the same with ``-1`` neighbours masked out (what grt computes);
@@ -38,6 +41,8 @@ with the atomic and the deterministic backward, at the largest size.
     python benchmarks/bench_attention.py                       # CUDA, full table
     python benchmarks/bench_attention.py --quick               # 2 sizes, fp32/fp16/bf16, baselines fp32
     python benchmarks/bench_attention.py --device cpu          # CPU, (20000, 32, 16)
+    python benchmarks/bench_attention.py --device cpu --dtypes float32,bfloat16 --impls grt,grt_f32 \
+        --sizes 20921x32x16,10469x64x16,5240x128x16,2628x256x16,1324x512x16 --patterns knn --no-memory
     python benchmarks/bench_attention.py --json out.json
     python benchmarks/bench_attention.py --smoke               # tiny fwd+bwd (compute-sanitizer)
 """
@@ -240,6 +245,9 @@ def inputs(n, c, kk, dtype, device):
 def impl_fn(impl, baselines):
     if impl in ("grt", "grt_det"):
         return lambda *a: gva(*a, check_idx=False)
+    if impl == "grt_f32":
+        return lambda q, k, v, pe, idx: gva(q.float(), k.float(), v.float(), pe.float(), idx,
+                                            check_idx=False).to(q.dtype)
     if impl == "eager":
         return plain
     return baselines[impl]
@@ -396,7 +404,7 @@ def parse_args(argv=None):
     p.add_argument("--sizes", default=None, help="comma list of NxCxK, e.g. 20000x32x16")
     p.add_argument("--patterns", default="knn,random")
     p.add_argument("--impls", default=None,
-                   help="comma list of grt,grt_det,compile,compile_masked,eager,triton "
+                   help="comma list of grt,grt_det,grt_f32,compile,compile_masked,eager,triton "
                         "(default: all but grt_det on CUDA; grt,eager on the CPU)")
     p.add_argument("--baseline-dtypes", default=None,
                    help="dtypes for which compile/compile_masked/eager run (default: every dtype; float32 with --quick)")

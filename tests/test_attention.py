@@ -162,6 +162,48 @@ def test_cpu_float32_close_to_float64_reference(mode):
     assert max(errs.values()) < 1e-5, errs
 
 
+HALF_TOL = 1e-2  # float16 / bfloat16 storage, float32 arithmetic: the rounding of out and grads to storage
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=str)
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("pe_in_value", [True, False])
+@pytest.mark.parametrize("shape", SHAPES, ids=lambda s: "n{}m{}K{}C{}".format(*s[:4]))
+def test_cpu_half_types_match_float64_reference(dtype, mode, pe_in_value, shape, cpu_backward_path):
+    """The CPU kernels for float16 / bfloat16 storage (what CPU autocast runs): computed in float32,
+    rounded to the storage type once.  The reference sees the same rounded inputs, so only the
+    kernels' error is measured."""
+    n, m, kk, c, p, e = shape
+    inp64 = [t.to(dtype).double() if t.is_floating_point() else t
+             for t in make_inputs(n, m, kk, c, p_missing=p, empty_rows=e, seed=n * 7 + kk)]
+    g64 = randn(n, c, seed=n + c).to(dtype).double()
+    inp = [t.to(dtype) if t.is_floating_point() else t for t in inp64]
+    out, grads = grads_of(lambda *a: gva(*a, mode=mode, pe_in_value=pe_in_value), inp, g64.to(dtype))
+    rout, rgrads = grads_of(lambda *a: ref_gva(*a, mode=mode, pe_in_value=pe_in_value), inp64, g64)
+    assert out.dtype == dtype and all(x.dtype == dtype for x in grads)
+    assert rel_err(out, rout) <= HALF_TOL, rel_err(out, rout)
+    errs = grad_errs(grads, rgrads, mode)
+    assert max(errs.values()) <= HALF_TOL, errs
+    if e:
+        empty = (inp[4] < 0).all(dim=1)
+        assert torch.all(out[empty] == 0) and torch.all(grads[0][empty] == 0)
+
+
+def test_cpu_bfloat16_rounds_to_nearest_even_and_keeps_specials():
+    """bfloat16 results are the float32 results rounded to nearest even, as torch rounds them,
+    with NaN and infinities kept."""
+    q, k, v, pe, idx = make_inputs(40, 40, 8, 37, dtype=torch.float32, seed=40, scale=3.0)
+    bq, bk, bv, bpe = (t.bfloat16() for t in (q, k, v, pe))
+    want = gva(bq.float(), bk.float(), bv.float(), bpe.float(), idx, "softmax")
+    assert torch.equal(gva(bq, bk, bv, bpe, idx, "softmax"), want.bfloat16())
+    bv[3, 5], bv[7, 2] = float("nan"), float("inf")
+    got, ref = gva(bq, bk, bv, bpe, idx), gva(bq.float(), bk.float(), bv.float(), bpe.float(), idx)
+    assert torch.equal(got.isnan(), ref.isnan()) and torch.equal(got.isinf(), ref.isinf())
+    assert ref.isnan().any() and ref.isinf().any()
+    fin = ref.isfinite()
+    assert torch.equal(got[fin], ref[fin].bfloat16())
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_empty_inputs(mode):
     # N = 0
@@ -271,7 +313,7 @@ def _cpu_isas() -> list:
     return order[: order.index(torch.ops.grt.cpu_isa()) + 1]
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16], ids=str)
 @pytest.mark.parametrize("mode,pe_in_value", [("gaussian", True), ("gaussian", False), ("softmax", True),
                                               ("softmax", False)])
 def test_cpu_instruction_set_copies_are_bit_identical(dtype, mode, pe_in_value, cpu_backward_path, monkeypatch):
@@ -413,7 +455,7 @@ def test_cpu_autocast_under_compile():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         got = torch.compile(fn, fullgraph=True, backend="aot_eager")(q, k, v, pe)
         want = fn(q, k, v, pe)
-    assert got.dtype == want.dtype == torch.float32
+    assert got.dtype == want.dtype == torch.bfloat16
     torch.testing.assert_close(got, want)
 
 
@@ -440,12 +482,18 @@ def test_use_reference_dispatches_to_twin():
     torch.testing.assert_close(out, ref_gva(q, k, v, pe, idx))
 
 
-def test_cpu_autocast_runs_float32():
+def test_cpu_autocast_runs_the_autocast_dtype():
+    """Under CPU autocast the inputs are cast to the autocast dtype and its kernel runs (float64
+    inputs stay float64), as on CUDA."""
     q, k, v, pe, idx = make_inputs(10, 10, 4, 3, dtype=torch.float32, seed=1)
+    for dtype in (torch.bfloat16, torch.float16):
+        with torch.autocast("cpu", dtype=dtype):
+            out = gva(q.bfloat16(), k, v, pe, idx)
+        assert out.dtype == dtype
+        assert torch.equal(out, gva(q.bfloat16().to(dtype), k.to(dtype), v.to(dtype), pe.to(dtype), idx))
+    q, k, v, pe, idx = make_inputs(10, 10, 4, 3, seed=1)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        out = gva(q.bfloat16(), k, v, pe, idx)
-    assert out.dtype == torch.float32
-    torch.testing.assert_close(out, gva(q.bfloat16().float(), k, v, pe, idx))
+        assert gva(q, k, v, pe, idx).dtype == torch.float64
 
 
 def test_bad_inputs_raise_clear_errors():
@@ -466,8 +514,9 @@ def test_bad_inputs_raise_clear_errors():
         gva(q, k, v, pe, idx.int())
     with pytest.raises(TypeError, match="k has dtype"):
         gva(q, k.float(), v, pe, idx)
+    f8 = torch.float8_e4m3fn
     with pytest.raises(TypeError, match="not supported on cpu"):
-        gva(q.half(), k.half(), v.half(), pe.half(), idx)
+        gva(q.to(f8), k.to(f8), v.to(f8), pe.to(f8), idx)
     with pytest.raises(TypeError, match="pe must be a torch.Tensor"):
         gva(q, k, v, None, idx)
     with pytest.raises(ValueError, match="on meta"):

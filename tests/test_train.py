@@ -549,8 +549,8 @@ def test_cpu_run_flushes_subnormals_and_restores_them(tmp_path, monkeypatch):
 
 
 def test_cpu_bf16_autocast_trains_close_to_float32(tmp_path):
-    """--amp on the CPU runs the forward under bf16 autocast (GEMMs in bf16, the fused attention in
-    float32), keeps float32 master weights, and trains to about the float32 run's weights; fp16 is
+    """--amp on the CPU runs the forward under bf16 autocast (GEMMs and the fused attention's
+    storage in bf16, its arithmetic in float32), keeps float32 master weights, and trains to about the float32 run's weights; fp16 is
     refused there (float32 training)."""
     from grt import distributed as gdist
     from grt.evaluate import amp_context

@@ -24,8 +24,10 @@
 #include <atomic>
 #include <cstdint>
 #include <cstdlib>
+#include <cstring>
 #include <string>
 #include <limits>
+#include <type_traits>
 #include <vector>
 
 // Lets GCC if-convert the float min/max/select in the channel loops (and so
@@ -47,6 +49,46 @@
 
 namespace grt {
 namespace {
+
+// The type values are computed and summed in: float for float16 / bfloat16 storage.
+template <typename T>
+struct Acc {
+  using type = T;
+};
+template <>
+struct Acc<c10::Half> {
+  using type = float;
+};
+template <>
+struct Acc<c10::BFloat16> {
+  using type = float;
+};
+template <typename T>
+using acc_t = typename Acc<T>::type;
+
+// A stored value in the compute type (up) and a computed value rounded to storage (down); for
+// bfloat16 on the raw bits (round to nearest even, NaN kept), which the compiler vectorises.
+template <typename T>
+inline acc_t<T> up(T x) {
+  return static_cast<acc_t<T>>(x);
+}
+inline float up(c10::BFloat16 x) {
+  const uint32_t u = static_cast<uint32_t>(x.x) << 16;
+  float f;
+  std::memcpy(&f, &u, sizeof f);
+  return f;
+}
+template <typename T>
+inline T down(acc_t<T> a) {
+  return static_cast<T>(a);
+}
+template <>
+inline c10::BFloat16 down<c10::BFloat16>(float a) {
+  uint32_t u;
+  std::memcpy(&u, &a, sizeof u);
+  const uint32_t rounded = (u + 0x7FFFu + ((u >> 16) & 1u)) >> 16;
+  return c10::BFloat16(static_cast<uint16_t>(a != a ? 0x7FC0u : rounded), c10::BFloat16::from_bits());
+}
 
 // Elements between consecutive rows of q, k and v (strided rows: docs/ops.md).
 struct RowStrides {
@@ -121,7 +163,7 @@ const char* isa_name(Isa isa) {
 
 template <typename T>
 bool forward_kernel(bool softmax, bool piv, const T* q, const T* k, const T* v, const T* pe, const int64_t* idx,
-                    T* out, T* lse, int64_t N, int64_t M, int64_t K, int64_t C, const RowStrides& ld) {
+                    T* out, acc_t<T>* lse, int64_t N, int64_t M, int64_t K, int64_t C, const RowStrides& ld) {
   switch (current_isa()) {
 #if GRT_CPU_MULTI_ISA
     case Isa::kAvx512:
@@ -136,7 +178,7 @@ bool forward_kernel(bool softmax, bool piv, const T* q, const T* k, const T* v, 
 
 template <typename T>
 void backward_kernel(bool softmax, bool piv, const T* go, const T* q, const T* k, const T* v, const T* pe,
-                     const int64_t* idx, const T* out, const T* lse, T* gq, T* gk, T* gv, T* gpe, int64_t N,
+                     const int64_t* idx, const T* out, const acc_t<T>* lse, T* gq, T* gk, T* gv, T* gpe, int64_t N,
                      int64_t M, int64_t K, int64_t C, const RowStrides& ld) {
   switch (current_isa()) {
 #if GRT_CPU_MULTI_ISA
@@ -155,7 +197,7 @@ void backward_kernel(bool softmax, bool piv, const T* go, const T* q, const T* k
 void check_cpu_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& pe,
                       const at::Tensor& idx, c10::string_view mode) {
   check_attention_inputs(q, k, v, pe, idx, mode);
-  check_attention_dtype(q, {at::kFloat, at::kDouble});
+  check_attention_dtype(q, {at::kFloat, at::kDouble, at::kHalf, at::kBFloat16});
 }
 
 std::tuple<at::Tensor, at::Tensor> gva_forward_cpu(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_,
@@ -168,20 +210,21 @@ std::tuple<at::Tensor, at::Tensor> gva_forward_cpu(const at::Tensor& q_, const a
   const int64_t N = q.size(0), C = q.size(1), M = k.size(0), K = idx.size(1);
   const RowStrides ld = row_strides(q, k, v);
   auto out = at::empty({N, C}, q.options());
-  auto lse = softmax ? at::empty({N, C}, q.options()) : at::empty({0}, q.options());
+  const auto lse_options = q.options().dtype(attention_lse_dtype(q.scalar_type()));
+  auto lse = softmax ? at::empty({N, C}, lse_options) : at::empty({0}, lse_options);
   if (N == 0 || C == 0) {
     check_attention_idx(idx, M);
     return {out, lse};
   }
   bool bad_index = false;
-  AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "gva_forward_cpu", [&] {
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, q.scalar_type(), "gva_forward_cpu", [&] {
     const auto* qp = q.data_ptr<scalar_t>();
     const auto* kp = k.data_ptr<scalar_t>();
     const auto* vp = v.data_ptr<scalar_t>();
     const auto* pp = pe.data_ptr<scalar_t>();
     const auto* ip = idx.data_ptr<int64_t>();
     auto* op = out.data_ptr<scalar_t>();
-    auto* lp = softmax ? lse.data_ptr<scalar_t>() : nullptr;
+    auto* lp = softmax ? lse.data_ptr<acc_t<scalar_t>>() : nullptr;
     bad_index = forward_kernel<scalar_t>(softmax, pe_in_value, qp, kp, vp, pp, ip, op, lp, N, M, K, C, ld);
   });
   if (bad_index) check_attention_idx(idx, M);  // raises, naming the range found
@@ -208,7 +251,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> gva_backward_cpu(
     gpe.zero_();
     return {gq, gk, gv, gpe};
   }
-  AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "gva_backward_cpu", [&] {
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, q.scalar_type(), "gva_backward_cpu", [&] {
     const auto* gop = go.data_ptr<scalar_t>();
     const auto* qp = q.data_ptr<scalar_t>();
     const auto* kp = k.data_ptr<scalar_t>();
@@ -216,7 +259,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> gva_backward_cpu(
     const auto* pp = pe.data_ptr<scalar_t>();
     const auto* ip = idx.data_ptr<int64_t>();
     const scalar_t* op = softmax ? out.data_ptr<scalar_t>() : nullptr;
-    const scalar_t* lp = softmax ? lse.data_ptr<scalar_t>() : nullptr;
+    const acc_t<scalar_t>* lp = softmax ? lse.data_ptr<acc_t<scalar_t>>() : nullptr;
     auto* gqp = gq.data_ptr<scalar_t>();
     auto* gkp = gk.data_ptr<scalar_t>();
     auto* gvp = gv.data_ptr<scalar_t>();

@@ -159,7 +159,7 @@ std::tuple<at::Tensor, at::Tensor> attention_autocast(const at::Tensor& q, const
   } else {
     bool all_double = true;
     for (const at::Tensor* t : {&q, &k, &v, &pe}) all_double &= t->defined() && t->scalar_type() == at::kDouble;
-    dt = all_double ? at::kDouble : at::kFloat;
+    dt = all_double ? at::kDouble : at::autocast::get_autocast_dtype(D);
   }
   const auto cast = [dt](const at::Tensor& t) { return t.defined() && t.is_floating_point() ? t.to(dt) : t; };
   return forward_op().call(cast(q), cast(k), cast(v), cast(pe), idx, mode, pe_in_value);

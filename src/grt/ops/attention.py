@@ -114,15 +114,14 @@ def gaussian_vector_attention(
     ``stride(0) >= C``, e.g. ``to_qkv(x).split(C, 1)``): the kernels read
     them in place, without a copy; other non-contiguous inputs (and any
     non-contiguous ``pe`` or ``idx``) are copied to contiguous tensors
-    first.  Gradients are always contiguous.  Dtypes: CPU float32/float64; CUDA float32,
-    float16, bfloat16 (float32 accumulation inside the kernels) and float64
-    (float64 accumulation, e.g. for ``gradcheck``).
+    first.  Gradients are always contiguous.  Dtypes (CPU and CUDA): float32,
+    float16, bfloat16 (float32 arithmetic inside the kernels, one rounding to the
+    storage type) and float64 (float64 arithmetic, e.g. for ``gradcheck``).
 
     Autocast: under ``torch.autocast("cuda")`` the floating inputs are cast
     to the autocast dtype (float16 or bfloat16) and the fused half kernels run,
-    so ``out`` has the autocast dtype; under ``torch.autocast("cpu")`` inputs
-    are computed in float32 (float64 inputs stay float64), as the CPU kernels
-    have no reduced-precision path.
+    so ``out`` has the autocast dtype; the same under ``torch.autocast("cpu")``
+    (bfloat16 by default; float64 inputs stay float64 there).
     """
     if reference_enabled():
         return _ref_attention.gaussian_vector_attention(q, k, v, pe, idx, mode, pe_in_value)
