@@ -12,6 +12,8 @@
 // (key m -> the (n, j) that reference it, in increasing n*K+j) recomputes
 // the pairs' grads instead.
 // q, k, v rows may be strided (attention_rows in checks.h): read in place.
+// dtypes: float32 and float64, and float16 / bfloat16 storage computed in
+// float32 (acc_t) and rounded once per output element (up / down below).
 // Neither a nor k[idx]/v[idx] is ever stored as an (N, K, C) tensor.
 
 #include <ATen/ATen.h>

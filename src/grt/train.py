@@ -52,10 +52,11 @@ are computed there (``model.sample_counts``) and passed as ``num_samples``;
 marked dynamic (one graph for every batch size instead of one per batch;
 padding to buckets would waste compute on every step); ``tf32`` allows TF32
 matmuls for the run.  On the CPU, subnormal floats are flushed to zero for the
-run (:mod:`grt.denormals`; ``GRT_FLUSH_DENORMALS=0`` keeps them).  The loader's workers (``workers="auto"``: a share of the
-cores) return only the fields a step uses, each batch as one
-:class:`grt.data.collate.PackedBatch` (one shared-memory hand-over, one pinned
-buffer, one host-to-device copy); they persist between epochs and prefetch.
+run (:mod:`grt.denormals`; ``GRT_FLUSH_DENORMALS=0`` keeps them).  The
+loader's workers (``workers="auto"``: a share of the cores) return only the
+fields a step uses, each batch as one :class:`grt.data.collate.PackedBatch`
+(one shared-memory hand-over, one pinned buffer, one host-to-device copy);
+they persist between epochs and prefetch.
 ``cache`` decodes the training clouds once into memory (:class:`grt.runs.InMemory`).
 ``patience`` stops a run whose validation mIoU has not improved for that many
 validations (``stop_reason`` ``"patience"``; every log line records
@@ -88,10 +89,10 @@ from .checkpoint import CheckpointError, check_config_matches, load_checkpoint, 
 from .config import RUN_DEFINING, TrainConfig
 from .data.collate import PackedBatch, collate_packed
 from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
+from .denormals import auto_flush_denormals, denormals_flushed, flush_denormals
 from .evaluate import amp_context, amp_enabled, evaluate_model
 from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
-from .denormals import auto_flush_denormals, denormals_flushed, flush_denormals
 from .host_memory import tune_cpu_allocator
 from .runs import DataError, EpochSampler, InMemory, Limited, TrainingFields, TrainItems, auto_workers, cache_fits, \
     make_loader, open_split, resolve_device
@@ -262,8 +263,9 @@ class Trainer:
         self.matmul_precision = torch.get_float32_matmul_precision()  # restored by close()
         if cfg.tf32:
             torch.set_float32_matmul_precision("high")
-        self.denormals_flushed = denormals_flushed()  # restored by close()
-        if device.type == "cpu":  # subnormal gradients slow the CPU GEMMs 2-3x (grt.denormals)
+        # CPU: subnormal gradients slow the GEMMs 2-3x (grt.denormals); the state found is restored by close()
+        self.denormals_flushed = denormals_flushed() if device.type == "cpu" else None
+        if self.denormals_flushed is not None:
             auto_flush_denormals()
         self.ddp = self.train_loader = self.val_loader = self.writer = None
         resume = self._read_resume()
@@ -720,7 +722,7 @@ class Trainer:
         self.train_loader = self.val_loader = None
         self.ddp = self.run_model = None
         torch.set_float32_matmul_precision(self.matmul_precision)
-        if self.device.type == "cpu":
+        if self.denormals_flushed is not None:
             flush_denormals(self.denormals_flushed)
         if self.writer is not None:
             self.writer.close()
