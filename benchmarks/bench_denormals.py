@@ -34,9 +34,9 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import device_name, write_json  # noqa: E402
+from _common import device_name, median, radar_batch, write_json  # noqa: E402
 from bench_loader import cpu_name  # noqa: E402
-from profile_model import TABLE_II, case_fns, radar_batch  # noqa: E402
+from profile_model import TABLE_II, case_fns  # noqa: E402
 
 import grt.host_memory as host_memory  # noqa: E402
 from grt.denormals import flush_denormals  # noqa: E402
@@ -47,10 +47,6 @@ TINY = torch.finfo(torch.float32).tiny
 
 def subnormal_share(t: torch.Tensor) -> float:
     return float(((t != 0) & (t.abs() < TINY)).float().mean())
-
-
-def median(xs: list[float]) -> float:
-    return sorted(xs)[len(xs) // 2]
 
 
 def timed(fn) -> float:

@@ -172,36 +172,27 @@ void backward_impl(const T* __restrict go, const T* __restrict q, const T* __res
     at::parallel_for(0, P, 1, [&](int64_t b, int64_t e) {
       std::vector<A> acc(C);
       for (int64_t t = b; t < e; ++t) {
-        backward_rows<T, SOFTMAX, PIV, true>(go, q, k, v, pe, idx, out, lse, gq, gpe, buffer_k(t), buffer_v(t), t * N / P,
-                                             (t + 1) * N / P, M, K, C, ld, acc.data());
+        backward_rows<T, SOFTMAX, PIV, true>(go, q, k, v, pe, idx, out, lse, gq, gpe, buffer_k(t), buffer_v(t),
+                                             t * N / P, (t + 1) * N / P, M, K, C, ld, acc.data());
       }
     });
     if (kDirect && P == 1) return;
+    // chunk 0's buffers (the outputs themselves for float and double) gather the others, in chunk order
     at::parallel_for(0, M, std::max<int64_t>(1, 16384 / std::max<int64_t>(1, C)), [&](int64_t b, int64_t e) {
-      if constexpr (kDirect) {
-        for (int64_t t = 1; t < P; ++t) {
-          const A* __restrict bk = buffer_k(t);
-          const A* __restrict bv = buffer_v(t);
-          for (int64_t i = b * C; i < e * C; ++i) {
-            gk[i] += bk[i];
-            gv[i] += bv[i];
-          }
+      A* __restrict sk = buffer_k(0);
+      A* __restrict sv = buffer_v(0);
+      for (int64_t t = 1; t < P; ++t) {
+        const A* __restrict bk = buffer_k(t);
+        const A* __restrict bv = buffer_v(t);
+        for (int64_t i = b * C; i < e * C; ++i) {
+          sk[i] += bk[i];
+          sv[i] += bv[i];
         }
-      } else {
-        std::vector<A> sk(static_cast<size_t>((e - b) * C)), sv(static_cast<size_t>((e - b) * C));
-        std::copy(buffer_k(0) + b * C, buffer_k(0) + e * C, sk.begin());
-        std::copy(buffer_v(0) + b * C, buffer_v(0) + e * C, sv.begin());
-        for (int64_t t = 1; t < P; ++t) {
-          const A* __restrict bk = buffer_k(t) + b * C;
-          const A* __restrict bv = buffer_v(t) + b * C;
-          for (int64_t i = 0; i < (e - b) * C; ++i) {
-            sk[i] += bk[i];
-            sv[i] += bv[i];
-          }
-        }
-        for (int64_t i = 0; i < (e - b) * C; ++i) {
-          gk[b * C + i] = down<T>(sk[i]);
-          gv[b * C + i] = down<T>(sv[i]);
+      }
+      if constexpr (!kDirect) {
+        for (int64_t i = b * C; i < e * C; ++i) {
+          gk[i] = down<T>(sk[i]);
+          gv[i] = down<T>(sv[i]);
         }
       }
     });
