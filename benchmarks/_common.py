@@ -129,6 +129,15 @@ def print_table(rows: Sequence[dict], columns: Sequence[str]) -> None:
         print("  ".join(v.rjust(w) for v, w in zip(row, widths)))
 
 
+def report_compile_error(compiled, lines: int = 60) -> None:
+    """Print the end of the traceback of a failed compilation (``compile_error`` of a
+    ``grt.predictor.CompiledForward`` or ``grt.Predictor``), so a GPU log shows where it failed."""
+    error = getattr(compiled, "compile_error", None)
+    if error:
+        tail = error.rstrip().splitlines()[-lines:]
+        print(f"  compilation failed; the last {len(tail)} lines of its traceback:", *tail, sep="\n    ", flush=True)
+
+
 def write_json(path: str, rows: Sequence[dict], meta: dict | None = None) -> None:
     """Writes ``{"meta": meta, "rows": rows}`` to ``path`` (atomically)."""
     from grt._io import atomic_write_text  # here, so scripts that only build torch_cluster need no grt

@@ -57,7 +57,7 @@ from grt.nn import TABLE_II, GaussianRadarTransformer  # noqa: E402
 from grt.predictor import CompiledForward  # noqa: E402
 
 from _common import (device_name, load_torch_cluster, median, peak_memory, print_table, radar_batch,  # noqa: E402
-                     time_cpu, time_cuda, write_json)
+                     report_compile_error, time_cpu, time_cuda, write_json)
 from bench_attention import plain as plain_attention  # noqa: E402
 
 CASES = ("train_b32", "train_b32_tf32", "train_b32_bf16", "forward_b32", "infer_1")
@@ -298,6 +298,7 @@ def main(argv=None):
             for case in ("forward_b32", "infer_1"):
                 bench.record(case, "grt compiled + CUDA graph", cuda_graph(compiled[case]), size.get(case, n_points))
         print(f"  compiled eval forward ran compiled: {forward.compiled}", flush=True)
+        report_compile_error(forward)
     if cuda:
         given = case_fns(model, model, batch, single, given=True)
         for case in ("forward_b32", "infer_1"):

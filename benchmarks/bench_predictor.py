@@ -28,7 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import grt  # noqa: E402
 from grt.nn import GaussianRadarTransformer  # noqa: E402
 
-from _common import device_name, median, print_table, write_json  # noqa: E402
+from _common import device_name, median, print_table, report_compile_error, write_json  # noqa: E402
 
 
 def wall_ms(fn, reps: int, sync) -> float:
@@ -58,7 +58,7 @@ def main() -> None:
     model = GaussianRadarTransformer().eval()
     predictors = {"graph": grt.Predictor(model, device=device, compile=False)}
     if not args.no_compile:
-        predictors["compiled graph"] = grt.Predictor(model, device=device)
+        predictors["compiled graph"] = grt.Predictor(model, device=device, compile=True)
     rng = np.random.default_rng(0)
     rows = []
     for n in args.points:
@@ -82,6 +82,7 @@ def main() -> None:
             row[f"{name} label_agreement"] = float((ref == labels).mean())
             if name == "compiled graph":
                 row["compiled"] = pred.compiled  # False: compilation failed, eager fallback
+                report_compile_error(pred)
         rows.append(row)
     print(f"device: {device_name(device)}")
     print_table(rows, list(dict.fromkeys(k for r in rows for k in r)))

@@ -15,7 +15,9 @@
 #   tests        pytest -x -k cuda over tests/          tests-all   the whole suite
 #   tests-fps    the CUDA cases of tests/test_fps_small_cuda.py, test_fps.py and test_knn.py
 #   sanitize     compute-sanitizer memcheck over benchmarks/sanitize_ops.py, then racecheck --fast
-#   torch-cluster  JIT-build torch_cluster's fps/knn (also done on first use by sampling/model)
+#   torch-cluster  JIT-build torch_cluster's fps/knn (also done on first use by sampling/model; minutes
+#                on a fresh machine, give it STAGE_TIMEOUT >= 300), kept as $OUT/tc-build-KEY.tar.gz;
+#                copied into .devcarry/ and carried, a later call reuses it instead of compiling
 #   profile      benchmarks/profile_model.py            attention  benchmarks/bench_attention.py
 #   model        benchmarks/bench_model.py              sampling   benchmarks/bench_sampling.py
 #   predictor    benchmarks/bench_predictor.py          train      benchmarks/bench_train.py
@@ -71,7 +73,37 @@ torch_cluster_src() {
     [ -z "$tarball" ] && return
     local dest=/tmp/grt_tc
     [ -d "$dest" ] || { mkdir -p "$dest" && tar -xzf "$tarball" -C "$dest" 2>> "$LOG"; }
-    ls -d "$dest"/torch_cluster-* 2>/dev/null | head -n 1
+    local src
+    src=$(ls -d "$dest"/torch_cluster-* 2>/dev/null | head -n 1)
+    # a JIT build brought back by an earlier call: ninja finds it up to date and compiles nothing
+    local built="$REPO/.devcarry/tc-build-$(tc_build_key).tar.gz"
+    if [ -n "$src" ] && [ -f "$built" ] && [ ! -d "$src/build-cuda" ]; then
+        mkdir -p "$src/build-cuda" && tar -xzf "$built" -C "$src/build-cuda" 2>> "$LOG" \
+            && echo "torch_cluster: reusing the JIT build $built" >> "$LOG"
+    fi
+    echo "$src"
+}
+
+# The torch_cluster JIT build depends on torch, the card's arch and the source distribution.
+tc_build_key() {
+    { python3 -c "import torch; print(torch.__version__, torch.cuda.get_device_capability() if torch.cuda.is_available() else '')";
+      ls "$REPO"/.devcarry/torch_cluster-*.tar.gz 2>/dev/null | head -n 1 | xargs -r basename; } | sha256sum | cut -c1-16
+}
+
+# After a stage that may have JIT-built torch_cluster: leave the build as $OUT/tc-build-KEY.tar.gz
+# (copy it into .devcarry/ for the next call: the build takes minutes on a fresh machine).
+keep_tc_build() {
+    local src=${GRT_TORCH_CLUSTER_SRC:-} key
+    [ -n "$src" ] && ls "$src"/build-cuda/*.so > /dev/null 2>&1 || return 0
+    key=$(tc_build_key)
+    [ -f "$REPO/.devcarry/tc-build-$key.tar.gz" ] || [ -f "$OUT/tc-build-$key.tar.gz" ] && return 0
+    tar -czf "$OUT/tc-build-$key.tar.gz" -C "$src/build-cuda" . 2>> "$LOG"
+    if [ "$(stat -c %s "$OUT/tc-build-$key.tar.gz" 2>/dev/null || echo 0)" -gt $((16 << 20)) ]; then
+        log "torch_cluster: tc-build-$key.tar.gz is over 16 MiB and would not come back; not kept"
+        rm -f "$OUT/tc-build-$key.tar.gz"
+    else
+        log "torch_cluster: JIT build kept as \$OUT/tc-build-$key.tar.gz"
+    fi
 }
 
 # The compiled extension depends only on these inputs; hash them to name a reusable build.
@@ -168,11 +200,12 @@ for spec in "$@"; do
                       python3 "$REPO/benchmarks/sanitize_ops.py" "${args[@]}"
                   run_stage racecheck compute-sanitizer --tool racecheck --error-exitcode 3 \
                       python3 "$REPO/benchmarks/sanitize_ops.py" --fast ;;
-        torch-cluster) run_stage torch-cluster python3 "$REPO/benchmarks/bench_sampling.py" --build-torch-cluster-only ;;
+        torch-cluster) run_stage torch-cluster python3 "$REPO/benchmarks/bench_sampling.py" --build-torch-cluster-only
+                       keep_tc_build ;;
         profile) bench profile profile_model.py "${args[@]}" ;;
         attention) bench attention bench_attention.py "${args[@]}" ;;
-        model) bench model bench_model.py "${args[@]}" ;;
-        sampling) bench sampling bench_sampling.py "${args[@]}" ;;
+        model) bench model bench_model.py "${args[@]}"; keep_tc_build ;;
+        sampling) bench sampling bench_sampling.py "${args[@]}"; keep_tc_build ;;
         predictor) bench predictor bench_predictor.py "${args[@]}" ;;
         train) bench train bench_train.py "${args[@]}" ;;
         grid) [ "${MPS:-0}" = 1 ] && start_mps

@@ -360,6 +360,9 @@ def test_failed_compile_warns_and_falls_back_to_eager(monkeypatch):
     with pytest.warns(RuntimeWarning, match="running it eagerly"):
         labels = pred.predict(points, features)
     assert not pred.compiled
+    # the traceback is kept, down to the backend that raised
+    assert "no inductor here" in pred.compile_error and "in broken" in pred.compile_error
+    assert Predictor(model, norm, device="cpu").compile_error is None
     np.testing.assert_array_equal(labels, Predictor(model, norm, device="cpu").predict(points, features))
 
 

@@ -70,6 +70,7 @@ layout (``offset`` = cumulative END row of each cloud).
 
 from __future__ import annotations
 
+import traceback
 import warnings
 from dataclasses import dataclass
 from typing import Iterable, Optional, Sequence
@@ -191,11 +192,13 @@ class CompiledForward:
     """The eval forward ``(points, features, offset, num_samples) -> (logits, labels)`` of a model,
     the features normalised by ``mean``/``std`` first (when given).
 
-    ``compile=True``: ``torch.compile(fullgraph=True, dynamic=True)`` of the whole step (the
-    normalisation, the network and the argmax: inductor fuses the LayerNorm / GELU / residual /
-    positional-encoding tails into far fewer kernels), one compilation for every size of input
-    (the sizes and sample counts are symbols).  If compiling fails (no working inductor / Triton
-    here), it warns once and runs eagerly from then on.  ``compile=False``: eager.
+    ``compile=True``: ``torch.compile(fullgraph=True)`` of the whole step (the normalisation, the
+    network and the argmax: inductor fuses the LayerNorm / GELU / residual / positional-encoding
+    tails into far fewer kernels).  The first call compiles for its sizes; a call of other sizes
+    recompiles once with the point and sample counts as symbols (torch's automatic dynamic
+    shapes), and one cloud against several is a separate compilation.  If compiling fails (no
+    working inductor / Triton here), it warns once, keeps the traceback in :attr:`compile_error`
+    and runs eagerly from then on.  ``compile=False``: eager.
     ``num_samples`` (the per-level totals, from host offsets) keep the call free of host syncs, so
     either way the call can be captured in a CUDA graph.
     """
@@ -203,6 +206,8 @@ class CompiledForward:
     def __init__(self, model: torch.nn.Module, mean=None, std=None, *, compile: bool = False):
         self.model, self._mean, self._std = model, mean, std
         self._compiled = torch.compile(self._eager, fullgraph=True) if compile else None
+        #: The formatted traceback of a failed compilation (``None`` while none failed).
+        self.compile_error: str | None = None
 
     @property
     def compiled(self) -> bool:
@@ -220,8 +225,10 @@ class CompiledForward:
             try:
                 return self._compiled(points, features, offset, num_samples)
             except torch._dynamo.exc.TorchDynamoException as exc:
+                self.compile_error = "".join(traceback.format_exception(exc))
                 warnings.warn(f"torch.compile of the forward failed, running it eagerly: "
-                              f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
+                              f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''} "
+                              f"(the traceback is in CompiledForward.compile_error)",
                               RuntimeWarning, stacklevel=2)
                 self._compiled = None
         return self._eager(points, features, offset, num_samples)
@@ -361,6 +368,11 @@ class Predictor:
     def compiled(self) -> bool:
         """Whether the forward runs compiled (see the ``compile`` argument)."""
         return self._forward.compiled
+
+    @property
+    def compile_error(self) -> Optional[str]:
+        """The traceback of a failed compilation (``compile=True``), else ``None``."""
+        return self._forward.compile_error
 
     def _static_batch(self, size: int, offset: torch.Tensor) -> _StaticBatch:
         counts = self.model.sample_counts(offset)  # host offsets: no device read
