@@ -112,6 +112,44 @@ def test_segment_softmax_gradient(mean_one):
     assert torch.autograd.gradcheck(fn, (scores,))
 
 
+@pytest.mark.parametrize("case", ["2d", "3d", "3d_masked", "3d_all_masked", "empty"])
+@pytest.mark.parametrize("mean_one", [False, True])
+def test_segment_softmax_one_segment_matches_general_path(case, mean_one):
+    """One segment takes plain reductions; the same cloud beside an empty one takes the scatter path."""
+    g = torch.Generator().manual_seed(3)
+    n = 0 if case == "empty" else 7
+    scores = torch.randn((n, 5) if case == "2d" else (n, 3, 5), generator=g, dtype=torch.float64) * 20
+    scores.requires_grad_(True)
+    mask = None
+    if case.endswith("masked") or case == "empty":
+        mask = torch.rand(n, 3, generator=g) > 0.4
+        mask[:, 0] = case != "3d_all_masked"
+        if case == "3d_all_masked":
+            mask[:] = False
+    one = segment_softmax(scores, None, 1, mask=mask, mean_one=mean_one)
+    general = segment_softmax(scores, torch.zeros(n, dtype=torch.int64), 2, mask=mask, mean_one=mean_one)
+    assert one.shape == scores.shape and torch.isfinite(one).all()
+    torch.testing.assert_close(one, general, rtol=1e-12, atol=1e-12)
+    if case == "3d_all_masked":
+        assert (one == 0).all()
+    if n:
+        w = torch.randn(scores.shape, generator=g, dtype=torch.float64)
+        (g_one,) = torch.autograd.grad((one * w).sum(), scores)
+        (g_general,) = torch.autograd.grad((general * w).sum(), scores)
+        torch.testing.assert_close(g_one, g_general, rtol=1e-10, atol=1e-12)
+
+
+def test_segment_softmax_one_segment_keeps_nan_and_checks_ids():
+    scores = torch.randn(4, 3)
+    scores[2, 1] = float("nan")
+    w = segment_softmax(scores, None, 1)
+    assert torch.isnan(w[:, 1]).all() and torch.isfinite(w[:, [0, 2]]).all()  # one NaN spoils its channel
+    with pytest.raises(ValueError, match="ids may be None only for one segment"):
+        segment_softmax(scores, None, 2)
+    with pytest.raises(ValueError, match="mask is only for"):
+        segment_softmax(scores, None, 1, mask=torch.ones(4, 3, dtype=torch.bool))
+
+
 # ----------------------------------------------------------------------------- GTL / GTB
 
 

@@ -35,7 +35,7 @@ def segment_sum(src: torch.Tensor, ids: torch.Tensor, num_segments: int) -> torc
 
 def segment_softmax(
     scores: torch.Tensor,
-    ids: torch.Tensor,
+    ids: torch.Tensor | None,
     num_segments: int,
     mask: torch.Tensor | None = None,
     mean_one: bool = False,
@@ -47,8 +47,11 @@ def segment_softmax(
             row, e.g. one per neighbour pair); the softmax runs over every
             entry of rows ``r`` with ``ids[r] == b`` (all ``K`` of each row),
             separately for each channel ``c``.
-        ids: ``(N,)`` int64 segment of each row (see :func:`grt.packed.batch_from_offsets`).
-        num_segments: ``B``.
+        ids: ``(N,)`` int64 segment of each row (see :func:`grt.packed.batch_from_offsets`);
+            may be ``None`` when ``num_segments == 1``.
+        num_segments: ``B``.  One segment (a single cloud, as :class:`grt.Predictor`
+            runs it) takes plain reductions over all entries, without the ids: the
+            same weights up to rounding, in about half the kernels.
         mask: optional ``(N, K)`` bool for 3-D ``scores``: ``False`` entries
             (padding neighbours) take no part and get weight 0.
         mean_one: scale each segment's weights by its number of (unmasked)
@@ -62,19 +65,20 @@ def segment_softmax(
     """
     if scores.dim() not in (2, 3):
         raise ValueError(f"segment_softmax: scores must be (N, C) or (N, K, C), got shape {tuple(scores.shape)}")
-    if ids.shape != scores.shape[:1]:
+    if ids is None and num_segments != 1:
+        raise ValueError(f"segment_softmax: ids may be None only for one segment, got num_segments={num_segments}")
+    if ids is not None and ids.shape != scores.shape[:1]:
         raise ValueError(f"segment_softmax: ids must be ({scores.shape[0]},), got {tuple(ids.shape)}")
+    if mask is not None and scores.dim() != 3:
+        raise ValueError("segment_softmax: mask is only for (N, K, C) scores")
     # Accumulate in at least float32 (sums run over whole clouds).
     x = scores.float() if scores.dtype in (torch.float16, torch.bfloat16) else scores
+    if mask is not None:
+        x = torch.where(mask.unsqueeze(-1), x, float("-inf"))
+    if num_segments == 1:
+        return _one_segment_softmax(x, mask, mean_one)
     channels = x.shape[-1]
-    if x.dim() == 3:
-        if mask is not None:
-            x = torch.where(mask.unsqueeze(-1), x, float("-inf"))
-        row_max = x.amax(dim=1)
-    else:
-        if mask is not None:
-            raise ValueError("segment_softmax: mask is only for (N, K, C) scores")
-        row_max = x
+    row_max = x.amax(dim=1) if x.dim() == 3 else x
 
     # 1. per-segment maximum (for a stable exp; the softmax is shift invariant,
     #    so no gradient needs to flow through it).
@@ -100,3 +104,19 @@ def segment_softmax(
     else:
         entries = x.new_ones(x.shape[0])
     return e * per_row(segment_sum(entries, ids, num_segments).unsqueeze(-1) / seg_sum)
+
+
+def _one_segment_softmax(x: torch.Tensor, mask: torch.Tensor | None, mean_one: bool) -> torch.Tensor:
+    """:func:`segment_softmax` of one segment: reductions over every entry (all dims but the
+    channels), the same shift by the lowest finite value for an all-masked segment."""
+    if x.shape[0] == 0:
+        return torch.zeros_like(x)
+    dims = tuple(range(x.dim() - 1))
+    with torch.no_grad():
+        top = x.amax(dim=dims).clamp_min(torch.finfo(x.dtype).min)
+    e = torch.exp(x - top)
+    total = e.sum(dim=dims).clamp_min(torch.finfo(x.dtype).tiny)
+    if not mean_one:
+        return e / total
+    entries = mask.sum() if mask is not None else x.shape[0] * (x.shape[1] if x.dim() == 3 else 1)
+    return e * (entries / total)
