@@ -49,9 +49,9 @@ def segment_softmax(
             separately for each channel ``c``.
         ids: ``(N,)`` int64 segment of each row (see :func:`grt.packed.batch_from_offsets`);
             may be ``None`` when ``num_segments == 1``.
-        num_segments: ``B``.  One segment (a single cloud, as :class:`grt.Predictor`
-            runs it) takes plain reductions over all entries, without the ids: the
-            same weights up to rounding, in about half the kernels.
+        num_segments: ``B``.  One segment (a single cloud run on its own) takes
+            plain reductions over all entries, without the ids: the same weights
+            up to rounding, in about half the kernels.
         mask: optional ``(N, K)`` bool for 3-D ``scores``: ``False`` entries
             (padding neighbours) take no part and get weight 0.
         mean_one: scale each segment's weights by its number of (unmasked)
