@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 
 import h5py
 import numpy as np
@@ -369,3 +370,28 @@ def test_failed_compile_warns_and_falls_back_to_eager(monkeypatch):
 def test_compile_defaults_off_on_the_cpu():
     assert not Predictor(_model(), _normalizer(), device="cpu").compiled
     assert not Predictor(_model(), _normalizer(), device="cpu", static_shapes=True).compiled
+
+
+def _check_inductor_cuda():
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "check_inductor_cuda.py"
+    spec = importlib.util.spec_from_file_location("check_inductor_cuda", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_check_inductor_cuda_script(capsys):
+    """The development check refuses a CPU-only torch in one line; with a CUDA torch and no GPU
+    (GRT_SLOW_TESTS=1), inductor generates the single-cloud forward's CUDA kernels."""
+    check = _check_inductor_cuda()
+    if torch.version.cuda is None:
+        assert check.main([]) == 2
+        assert "needs a CUDA build of torch" in capsys.readouterr().err
+        return
+    if torch.cuda.is_available() or os.environ.get("GRT_SLOW_TESTS") != "1":
+        pytest.skip("a CUDA torch without a GPU, and GRT_SLOW_TESTS=1 (inductor runs for about a minute)")
+    assert check.main(["--clouds", "1", "--dynamic"]) == 0
+    assert capsys.readouterr().out.startswith("ok:")
