@@ -101,23 +101,25 @@ struct Vec {
   }
 };
 
-// Read-only path (__ldg): data that may be re-read by other rows (q, k, v, go, out, lse).
-template <typename T, int V>
+// How a vector is loaded or stored.  kKeep: loads through the read-only path
+// (__ldg), for data that other rows may read again (q, k, v, go, out, lse),
+// and plain stores.  kStream: evict-first (__ldcs / __stcs), for what is read
+// or written exactly once per kernel (pe, grad_pe).
+enum class Hint { kKeep, kStream };
+
+template <typename T, int V, Hint H = Hint::kKeep>
 __device__ __forceinline__ Vec<T, V> ld(const T* p) {
   using X = Vec<T, V>;
   X r;
+  const auto* w = reinterpret_cast<const typename X::R*>(p);
 #pragma unroll
-  for (int i = 0; i < X::kWords; ++i) r.w[i] = __ldg(reinterpret_cast<const typename X::R*>(p) + i);
-  return r;
-}
-
-// Streaming (__ldcs, evict-first): pe, read exactly once per kernel.
-template <typename T, int V>
-__device__ __forceinline__ Vec<T, V> ld_stream(const T* p) {
-  using X = Vec<T, V>;
-  X r;
-#pragma unroll
-  for (int i = 0; i < X::kWords; ++i) r.w[i] = __ldcs(reinterpret_cast<const typename X::R*>(p) + i);
+  for (int i = 0; i < X::kWords; ++i) {
+    if constexpr (H == Hint::kStream) {
+      r.w[i] = __ldcs(w + i);
+    } else {
+      r.w[i] = __ldg(w + i);
+    }
+  }
   return r;
 }
 
@@ -144,21 +146,19 @@ __device__ __forceinline__ Vec<T, V> from_acc(const A (&f)[V]) {
   return r;
 }
 
-template <typename T, int V, typename A>
+template <typename T, int V, Hint H = Hint::kKeep, typename A>
 __device__ __forceinline__ void st(T* p, const A (&f)[V]) {
   using X = Vec<T, V>;
   const X r = from_acc<T, V>(f);
+  auto* w = reinterpret_cast<typename X::R*>(p);
 #pragma unroll
-  for (int i = 0; i < X::kWords; ++i) reinterpret_cast<typename X::R*>(p)[i] = r.w[i];
-}
-
-// Streaming store (__stcs): grad_pe, written once and not re-read here.
-template <typename T, int V, typename A>
-__device__ __forceinline__ void st_stream(T* p, const A (&f)[V]) {
-  using X = Vec<T, V>;
-  const X r = from_acc<T, V>(f);
-#pragma unroll
-  for (int i = 0; i < X::kWords; ++i) __stcs(reinterpret_cast<typename X::R*>(p) + i, r.w[i]);
+  for (int i = 0; i < X::kWords; ++i) {
+    if constexpr (H == Hint::kStream) {
+      __stcs(w + i, r.w[i]);
+    } else {
+      w[i] = r.w[i];
+    }
+  }
 }
 
 template <int V, typename A>
@@ -209,7 +209,7 @@ struct Chunk {
     for (int u = 0; u < KC; ++u) {
       kx[u] = ok[u] ? ld<T, V>(k + m[u] * d.ldk + c0) : zero_vec<T, V>();
       vx[u] = ok[u] ? ld<T, V>(v + m[u] * d.ldv + c0) : zero_vec<T, V>();
-      px[u] = j0 + u < d.K ? ld_stream<T, V>(pn + static_cast<int64_t>(j0 + u) * d.C + c0) : zero_vec<T, V>();
+      px[u] = j0 + u < d.K ? ld<T, V, Hint::kStream>(pn + static_cast<int64_t>(j0 + u) * d.C + c0) : zero_vec<T, V>();
     }
   }
 };
@@ -335,7 +335,7 @@ __global__ void __launch_bounds__(kThreads)
           gpv[i] = PIV ? dz + ga[i] : dz;
           dkv[i] = -dz;
         }
-        if (j0 + u < d.K) st_stream<T, V>(gpn + static_cast<int64_t>(j0 + u) * d.C + c0, gpv);
+        if (j0 + u < d.K) st<T, V, Hint::kStream>(gpn + static_cast<int64_t>(j0 + u) * d.C + c0, gpv);
         if (ATOMIC && ch.ok[u]) {
           atomic_add_vec<V>(gk + ch.m[u] * d.C + c0, dkv);
           atomic_add_vec<V>(gv + ch.m[u] * d.C + c0, ga);
@@ -380,7 +380,7 @@ __global__ void __launch_bounds__(kThreads)
 #pragma unroll
       for (int u = 0; u < KC; ++u) {
         qx[u] = ok[u] ? ld<T, V>(q + n[u] * d.ldq + c0) : zero_vec<T, V>();
-        px[u] = ok[u] ? ld_stream<T, V>(pe + p[u] * d.C + c0) : zero_vec<T, V>();
+        px[u] = ok[u] ? ld<T, V, Hint::kStream>(pe + p[u] * d.C + c0) : zero_vec<T, V>();
         gx[u] = ok[u] ? ld<T, V>(go + n[u] * d.C + c0) : zero_vec<T, V>();
         if (SOFTMAX) {
           ox[u] = ok[u] ? ld<T, V>(out + n[u] * d.C + c0) : zero_vec<T, V>();
