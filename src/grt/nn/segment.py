@@ -75,48 +75,48 @@ def segment_softmax(
     x = scores.float() if scores.dtype in (torch.float16, torch.bfloat16) else scores
     if mask is not None:
         x = torch.where(mask.unsqueeze(-1), x, float("-inf"))
-    if num_segments == 1:
-        return _one_segment_softmax(x, mask, mean_one)
+    one = num_segments == 1  # a single cloud: plain reductions over all entries, no ids
+    if one and x.shape[0] == 0:
+        return torch.zeros_like(x)
     channels = x.shape[-1]
-    row_max = x.amax(dim=1) if x.dim() == 3 else x
+    entry_dims = tuple(range(x.dim() - 1))  # every dim but the channels
 
-    # 1. per-segment maximum (for a stable exp; the softmax is shift invariant,
-    #    so no gradient needs to flow through it).
-    #    The running max starts at the lowest finite value, not -inf, so an
-    #    all-masked segment gives exp(-inf - lowest) = 0 rather than NaN.
-    with torch.no_grad():
-        seg_max = x.new_full((num_segments, channels), torch.finfo(x.dtype).min)
-        seg_max = seg_max.scatter_reduce(0, ids.unsqueeze(-1).expand(-1, channels), row_max, "amax", include_self=True)
+    def per_segment_sum(t: torch.Tensor) -> torch.Tensor:  # like x -> (B, C); one segment: (C,)
+        if one:
+            return t.sum(dim=entry_dims)
+        return segment_sum(t.sum(dim=1) if t.dim() == 3 else t, ids, num_segments)
 
-    def per_row(t: torch.Tensor) -> torch.Tensor:  # (B, C) per segment -> broadcast against x
+    def per_row(t: torch.Tensor) -> torch.Tensor:  # per segment -> broadcast against x
+        if one:
+            return t
         t = t.index_select(0, ids)
         return t.unsqueeze(1) if x.dim() == 3 else t
 
+    # 1. per-segment maximum (for a stable exp; the softmax is shift invariant,
+    #    so no gradient needs to flow through it).
+    #    The max is at least the lowest finite value, not -inf, so an
+    #    all-masked segment gives exp(-inf - lowest) = 0 rather than NaN.
+    lowest = torch.finfo(x.dtype).min
+    with torch.no_grad():
+        if one:
+            seg_max = x.amax(dim=entry_dims).clamp_min(lowest)
+        else:
+            row_max = x.amax(dim=1) if x.dim() == 3 else x
+            seg_max = x.new_full((num_segments, channels), lowest).scatter_reduce(
+                0, ids.unsqueeze(-1).expand(-1, channels), row_max, "amax", include_self=True)
+
     # 2. exponentials (masked entries: exp(-inf) = 0) and per-segment sums.
     e = torch.exp(x - per_row(seg_max))
-    row_sum = e.sum(dim=1) if x.dim() == 3 else e
-    seg_sum = segment_sum(row_sum, ids, num_segments).clamp_min(torch.finfo(x.dtype).tiny)
+    seg_sum = per_segment_sum(e).clamp_min(torch.finfo(x.dtype).tiny)
     if not mean_one:
         return e / per_row(seg_sum)
     # 3. weights that average 1: e * (entries / sum) per segment, 0 for an all-masked segment
-    if x.dim() == 3:
-        entries = mask.sum(dim=1).to(x.dtype) if mask is not None else x.new_full((x.shape[0],), x.shape[1])
+    if one:
+        entries = mask.sum() if mask is not None else x.shape[0] * (x.shape[1] if x.dim() == 3 else 1)
     else:
-        entries = x.new_ones(x.shape[0])
-    return e * per_row(segment_sum(entries, ids, num_segments).unsqueeze(-1) / seg_sum)
-
-
-def _one_segment_softmax(x: torch.Tensor, mask: torch.Tensor | None, mean_one: bool) -> torch.Tensor:
-    """:func:`segment_softmax` of one segment: reductions over every entry (all dims but the
-    channels), the same shift by the lowest finite value for an all-masked segment."""
-    if x.shape[0] == 0:
-        return torch.zeros_like(x)
-    dims = tuple(range(x.dim() - 1))
-    with torch.no_grad():
-        top = x.amax(dim=dims).clamp_min(torch.finfo(x.dtype).min)
-    e = torch.exp(x - top)
-    total = e.sum(dim=dims).clamp_min(torch.finfo(x.dtype).tiny)
-    if not mean_one:
-        return e / total
-    entries = mask.sum() if mask is not None else x.shape[0] * (x.shape[1] if x.dim() == 3 else 1)
-    return e * (entries / total)
+        if mask is not None:
+            rows = mask.sum(dim=1).to(x.dtype)
+        else:
+            rows = x.new_full((x.shape[0],), x.shape[1] if x.dim() == 3 else 1)
+        entries = segment_sum(rows, ids, num_segments).unsqueeze(-1)
+    return e * per_row(entries / seg_sum)
