@@ -30,6 +30,7 @@
 #include <cstdint>
 #include <initializer_list>
 #include <limits>
+#include <optional>
 #include <sstream>
 #include <string>
 #include <utility>
@@ -361,6 +362,74 @@ inline void check_attention_idx(const at::Tensor& idx, int64_t M) {
   }
   TORCH_CHECK_INDEX(lo >= -1 && hi < M, GRT_ATTN "idx must be -1 or in [0, M=", M, "), got values in [", lo, ", ",
                     hi, "]");
+}
+
+// ------------------------------------------------------------------ segment_softmax
+//
+// The boundary of segment_softmax(_backward) (docs/ops.md): scores (N, C) or
+// (N, K, C) floating, offset (B,) the packed layout of the N rows, mask an
+// optional (N, K) bool for 3-D scores; the backward's grad and weights have
+// the shape of the scores and the weights' dtype (float32, or float64).
+
+#define GRT_SEGSM "segment_softmax: "
+
+// dtype of the weights: float64 for float64 scores, else float32 (the accumulation type).
+inline at::ScalarType segment_weight_dtype(at::ScalarType st) { return st == at::kDouble ? at::kDouble : at::kFloat; }
+
+inline void segment_same_device(const at::Tensor& t, const char* name, const at::Tensor& like, const char* like_name) {
+  TORCH_CHECK_VALUE(t.device() == like.device(), GRT_SEGSM, name, " is on ", t.device(), " but ", like_name, " is on ",
+                    like.device(), "; they must be on the same device");
+}
+
+// What picks the kernel (run before dispatch, by the Autograd kernel too).
+inline void check_segment_devices(const at::Tensor& scores, const at::Tensor& offset,
+                                  const std::optional<at::Tensor>& mask) {
+  TORCH_CHECK_TYPE(scores.defined(), GRT_SEGSM "scores must be a torch.Tensor, got None");
+  TORCH_CHECK_TYPE(offset.defined(), GRT_SEGSM "offset must be a torch.Tensor, got None");
+  segment_same_device(offset, "offset", scores, "scores");
+  if (mask.has_value() && mask->defined()) segment_same_device(*mask, "mask", scores, "scores");
+}
+
+// Shapes, dtypes and (CPU, or opted-in device) offset values.
+inline void check_segment_inputs(const at::Tensor& scores, const at::Tensor& offset,
+                                 const std::optional<at::Tensor>& mask) {
+  check_segment_devices(scores, offset, mask);
+  TORCH_CHECK_VALUE(scores.dim() == 2 || scores.dim() == 3,
+                    GRT_SEGSM "scores must be (N, C) or (N, K, C), got shape ", scores.sizes());
+  TORCH_CHECK_TYPE(at::isFloatingType(scores.scalar_type()), GRT_SEGSM "scores must be a floating tensor, got ",
+                   scores.scalar_type());
+  const int64_t n = scores.size(0);
+  TORCH_CHECK_VALUE(offset.dim() == 1,
+                    GRT_SEGSM "offset must be a 1-D tensor (B,) of cumulative cloud end rows, got shape ",
+                    offset.sizes());
+  TORCH_CHECK_TYPE(offset.scalar_type() == at::kInt || offset.scalar_type() == at::kLong,
+                   GRT_SEGSM "offset must be int32 or int64, got ", offset.scalar_type());
+  if (mask.has_value() && mask->defined()) {
+    TORCH_CHECK_VALUE(scores.dim() == 3, GRT_SEGSM "mask is only for (N, K, C) scores, got scores of shape ",
+                      scores.sizes());
+    TORCH_CHECK_TYPE(mask->scalar_type() == at::kBool, GRT_SEGSM "mask must be bool, got ", mask->scalar_type());
+    TORCH_CHECK_VALUE(mask->dim() == 2 && mask->size(0) == n && mask->size(1) == scores.size(1),
+                      GRT_SEGSM "mask must be (N, K) = (", n, ", ", scores.size(1), "), got shape ", mask->sizes());
+  }
+  const int64_t k = scores.dim() == 3 ? scores.size(1) : 1;
+  TORCH_CHECK_VALUE(k <= INT32_MAX && scores.size(-1) <= INT32_MAX, GRT_SEGSM "K and C must be < 2^31, got ",
+                    scores.sizes());
+  if (values_on_host(offset))
+    check_offset_values(host_offsets(offset), GRT_SEGSM "offset", n, "the number of rows of scores", n);
+}
+
+// The backward's grad and weights: the shape of the scores, the weights' dtype.
+inline void check_segment_backward_inputs(const at::Tensor& grad, const at::Tensor& weights, const at::Tensor& offset,
+                                          const std::optional<at::Tensor>& mask) {
+  TORCH_CHECK_TYPE(grad.defined(), GRT_SEGSM "grad must be a torch.Tensor, got None");
+  check_segment_inputs(weights, offset, mask);
+  segment_same_device(grad, "grad", weights, "weights");
+  TORCH_CHECK_VALUE(grad.sizes() == weights.sizes(), GRT_SEGSM "grad must have the shape of weights ",
+                    weights.sizes(), ", got ", grad.sizes());
+  TORCH_CHECK_TYPE(grad.scalar_type() == weights.scalar_type() &&
+                       (weights.scalar_type() == at::kFloat || weights.scalar_type() == at::kDouble),
+                   GRT_SEGSM "grad and weights must both be float32 or both float64, got ", grad.scalar_type(),
+                   " and ", weights.scalar_type());
 }
 
 }  // namespace grt

@@ -2,8 +2,10 @@
 //
 // Kernels are registered per backend in csrc/cpu/<op>.cpp
 // (TORCH_LIBRARY_IMPL(grt, CPU, m)) and csrc/cuda/<op>.cu
-// (TORCH_LIBRARY_IMPL(grt, CUDA, m)); fake kernels and autograd live in
-// src/grt/ops/<op>.py.  Call through torch.ops.grt.<name> (or grt.ops).
+// (TORCH_LIBRARY_IMPL(grt, CUDA, m)), their Autograd kernels in C++ too
+// (csrc/cpu/attention_autograd.cpp, csrc/cpu/segment.cpp); the fake kernels
+// that torch.compile traces with live in src/grt/ops/<op>.py.  Call through
+// torch.ops.grt.<name> (or grt.ops).
 //
 // Conventions (docs/ops.md): packed clouds, `offset` = (B,) int32/int64
 // cumulative END index of each cloud, no leading zero, offset[-1] == N.
@@ -58,6 +60,16 @@ TORCH_LIBRARY(grt, m) {
       "gaussian_vector_attention_backward(Tensor grad_out, Tensor q, Tensor k, Tensor v, Tensor pe, "
       "Tensor idx, Tensor out, Tensor lse, str mode, bool pe_in_value, bool deterministic) "
       "-> (Tensor, Tensor, Tensor, Tensor)");
+
+  // Softmax over all entries of each cloud, per channel (docs/ops.md).
+  //   scores (N, C) or (N, K, C) floating, offset (B,) of the N rows,
+  //   mask (N, K) bool or None (3-D scores; False entries take no part, weight 0),
+  //   mean_one: weights times the cloud's entry count (they average 1)
+  //   -> weights, the shape of scores, float32 (float64 for float64 scores).
+  m.def("segment_softmax(Tensor scores, Tensor offset, Tensor? mask, bool mean_one) -> Tensor");
+  //   grad, weights: float32/float64 like the forward's output
+  //   -> grad_scores in the weights' dtype.
+  m.def("segment_softmax_backward(Tensor grad, Tensor weights, Tensor offset, Tensor? mask, bool mean_one) -> Tensor");
 }
 
 namespace grt {

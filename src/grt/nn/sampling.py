@@ -17,9 +17,8 @@ from torch import nn
 import torch.nn.functional as F
 
 from .. import ops
-from ..packed import batch_from_offsets, check_packed, gather_rows, host_readable
+from ..packed import check_packed, gather_rows, host_readable
 from .attention import check_neighbor_count
-from .segment import segment_softmax
 
 __all__ = ["AttentiveDownsampling", "AttentiveUpsampling"]
 
@@ -104,7 +103,7 @@ class AttentiveDownsampling(nn.Module):
         if self.mode == "attentive":
             # attention weights from [x_j, p_j], one FC layer, normalised over the whole cloud
             scores = self.score(torch.cat([features, points.to(features.dtype)], dim=-1))
-            weights = segment_softmax(scores, _cloud_ids(offset, points.shape[0]), offset.shape[0], mean_one=True)
+            weights = ops.segment_softmax(scores, offset, mean_one=True)
             weighted = (weights * features).to(features.dtype)
             # y_i = sum over the centre's kNN of a_j * x_j (padding neighbours: 0)
             y = torch.where(valid, gather_rows(weighted, idx), 0.0).sum(dim=1)
@@ -198,8 +197,7 @@ class AttentiveUpsampling(nn.Module):
             f_j, score_j, p_j = pairs.split([d, d, coarse_points.shape[1]], dim=-1)  # backward: one cat
             # attention weights from W [f_j, p_i - p_j], normalised over all pairs of the cloud
             scores = score_j + self.score_pos((fine_points.unsqueeze(1) - p_j).to(f.dtype))
-            weights = segment_softmax(scores, _cloud_ids(fine_offset, fine_points.shape[0]),
-                                      fine_offset.shape[0], mask=idx >= 0, mean_one=True)
+            weights = ops.segment_softmax(scores, fine_offset, mask=idx >= 0, mean_one=True)
             # y_i = sum_j a_ij * f_j, then FC - Norm - GELU, added to the skip features
             y = (weights * f_j).sum(dim=1).to(f.dtype)
             return skip + self.out_proj(y)
@@ -209,11 +207,6 @@ class AttentiveUpsampling(nn.Module):
         inv = (dist2.sqrt() + 1e-8).reciprocal()
         w = inv / inv.sum(dim=1, keepdim=True).clamp_min(torch.finfo(inv.dtype).tiny)
         return skip + (w.unsqueeze(-1).to(f.dtype) * gather_rows(f, idx)).sum(dim=1)
-
-
-def _cloud_ids(offset: torch.Tensor, num_rows: int) -> torch.Tensor | None:
-    """The per-row cloud ids for :func:`segment_softmax`; ``None`` for one cloud, which needs none."""
-    return None if offset.shape[0] == 1 else batch_from_offsets(offset, num_rows)
 
 
 def _check_coarse_covers_fine(name: str, coarse_offset: torch.Tensor, fine_offset: torch.Tensor) -> None:

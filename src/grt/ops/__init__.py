@@ -14,6 +14,7 @@ from ._state import reference_enabled, use_reference
 from .fps import fps, sample_offsets
 from .knn import knn
 from .attention import gaussian_vector_attention
+from .segment import segment_softmax
 from . import reference
 
 __all__ = [
@@ -21,6 +22,7 @@ __all__ = [
     "sample_offsets",
     "knn",
     "gaussian_vector_attention",
+    "segment_softmax",
     "use_reference",
     "reference_enabled",
     "set_check_device_values",
