@@ -41,13 +41,7 @@
 
 #include "attention_math.h"
 
-// Several copies of the kernels, one per x86-64 instruction set, picked at run time (GCC/Clang on
-// x86-64 Linux; elsewhere only the baseline copy is built).
-#if defined(__x86_64__) && defined(__GNUC__) && defined(__linux__)
-#define GRT_CPU_MULTI_ISA 1
-#else
-#define GRT_CPU_MULTI_ISA 0
-#endif
+#include "cpu/cpu_isa.h"
 
 namespace grt {
 namespace {
@@ -127,41 +121,6 @@ namespace isa_avx512 {
 }  // namespace isa_avx512
 #pragma GCC pop_options
 #endif
-
-// Which copy runs: the widest the CPU has, or GRT_CPU_ISA=default|avx2|avx512 (never above the
-// CPU's; read at every call, so tests can compare the copies in one process).
-enum class Isa { kDefault, kAvx2, kAvx512 };
-
-Isa best_isa() {
-#if GRT_CPU_MULTI_ISA
-  static const Isa best = [] {
-    __builtin_cpu_init();
-    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
-        __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq"))
-      return Isa::kAvx512;
-    return __builtin_cpu_supports("avx2") ? Isa::kAvx2 : Isa::kDefault;
-  }();
-  return best;
-#else
-  return Isa::kDefault;
-#endif
-}
-
-Isa current_isa() {
-  Isa isa = best_isa();
-  if (const char* env = std::getenv("GRT_CPU_ISA")) {
-    const std::string want(env);
-    const Isa asked = want == "default" ? Isa::kDefault : want == "avx2" ? Isa::kAvx2 : Isa::kAvx512;
-    TORCH_CHECK(want == "default" || want == "avx2" || want == "avx512",
-                "GRT_CPU_ISA must be default, avx2 or avx512, got '", want, "'");
-    isa = std::min(isa, asked);
-  }
-  return isa;
-}
-
-const char* isa_name(Isa isa) {
-  return isa == Isa::kAvx512 ? "avx512" : isa == Isa::kAvx2 ? "avx2" : "default";
-}
 
 template <typename T>
 bool forward_kernel(bool softmax, bool piv, const T* q, const T* k, const T* v, const T* pe, const int64_t* idx,

@@ -16,10 +16,12 @@
 //   dL/dx = w * (g - t),  t = sum of g * w over the cloud's valid entries / (mean_one ? n : 1)
 // (0 for masked entries and for an all-masked cloud).
 //
-// CPU: at::parallel_for over (cloud, 64-channel chunk) tasks; three passes
-// (max, sum, write) over the cloud's entries, the channel loop innermost and
-// contiguous so the compiler vectorises it (gexp, attention_math.h, is the
-// branch-free host exp).  No atomics: bitwise repeatable.
+// CPU (csrc/cpu/segment_kernels.inc, one copy per instruction set as for the
+// attention, csrc/cpu/cpu_isa.h): at::parallel_for over (cloud, 16-channel
+// chunk) tasks; three passes (max, sum, write) over the cloud's entries, the
+// channel loop innermost and contiguous so the compiler vectorises it (gexp,
+// attention_math.h, is the branch-free host exp).  No atomics: bitwise
+// repeatable.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -32,90 +34,66 @@
 #include <optional>
 #include <vector>
 
+// Lets GCC if-convert the float max/select of the channel loops (and so vectorise them); this
+// file raises no FP exceptions.  Before attention_math.h, so that gexp gets the option too.
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("no-trapping-math")
+#endif
+
 #include "attention_math.h"
 #include "checks.h"
+#include "cpu/cpu_isa.h"
 
 namespace grt {
 namespace {
 
-constexpr int64_t kChunk = 64;  // channels per CPU task
+namespace isa_default {
+#include "cpu/segment_kernels.inc"
+}  // namespace isa_default
+
+#if GRT_CPU_MULTI_ISA
+#pragma GCC push_options
+#pragma GCC target("avx2")
+namespace isa_avx2 {
+#include "cpu/segment_kernels.inc"
+}  // namespace isa_avx2
+#pragma GCC pop_options
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512vl,avx512bw,avx512dq")
+namespace isa_avx512 {
+#include "cpu/segment_kernels.inc"
+}  // namespace isa_avx512
+#pragma GCC pop_options
+#endif
 
 template <typename scalar_t, typename acc_t>
 void forward_cpu(const scalar_t* x, const bool* mask, const int64_t* off, acc_t* w, int64_t B, int64_t N, int64_t K,
                  int64_t C, bool mean_one) {
-  const int64_t chunks = (C + kChunk - 1) / kChunk;
-  at::parallel_for(0, B * chunks, 1, [&](int64_t t0, int64_t t1) {
-    acc_t m[kChunk], s[kChunk];
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t b = t / chunks, c0 = (t % chunks) * kChunk, cw = std::min(kChunk, C - c0);
-      int64_t start, end;
-      segment(off, b, N, start, end);
-      const int64_t e0 = start * K, e1 = end * K;
-      for (int64_t c = 0; c < cw; ++c) {
-        m[c] = std::numeric_limits<acc_t>::lowest();
-        s[c] = acc_t(0);
-      }
-      int64_t n = 0;
-      for (int64_t e = e0; e < e1; ++e) {
-        if (mask && !mask[e]) continue;
-        ++n;
-        const scalar_t* xe = x + e * C + c0;
-        for (int64_t c = 0; c < cw; ++c) {
-          const acc_t v = static_cast<acc_t>(xe[c]);
-          m[c] = v > m[c] ? v : m[c];  // NaN never becomes the maximum; its exp makes S NaN below
-        }
-      }
-      for (int64_t e = e0; e < e1; ++e) {
-        if (mask && !mask[e]) continue;
-        const scalar_t* xe = x + e * C + c0;
-        for (int64_t c = 0; c < cw; ++c) s[c] += gexp(static_cast<acc_t>(xe[c]) - m[c]);
-      }
-      for (int64_t c = 0; c < cw; ++c) {
-        const acc_t sum = s[c] < std::numeric_limits<acc_t>::min() ? std::numeric_limits<acc_t>::min() : s[c];
-        s[c] = mean_one ? static_cast<acc_t>(n) / sum : sum;  // s is now the factor (mean_one) or the divisor
-      }
-      for (int64_t e = e0; e < e1; ++e) {
-        const scalar_t* xe = x + e * C + c0;
-        acc_t* we = w + e * C + c0;
-        const bool valid = !mask || mask[e];
-        for (int64_t c = 0; c < cw; ++c) {
-          const acc_t ex = valid ? gexp(static_cast<acc_t>(xe[c]) - m[c]) : acc_t(0);
-          we[c] = mean_one ? ex * s[c] : ex / s[c];
-        }
-      }
-    }
-  });
+  switch (current_isa()) {
+#if GRT_CPU_MULTI_ISA
+    case Isa::kAvx512:
+      return isa_avx512::forward<scalar_t, acc_t>(x, mask, off, w, B, N, K, C, mean_one);
+    case Isa::kAvx2:
+      return isa_avx2::forward<scalar_t, acc_t>(x, mask, off, w, B, N, K, C, mean_one);
+#endif
+    default:
+      return isa_default::forward<scalar_t, acc_t>(x, mask, off, w, B, N, K, C, mean_one);
+  }
 }
 
 template <typename acc_t>
 void backward_cpu(const acc_t* g, const acc_t* w, const bool* mask, const int64_t* off, acc_t* gx, int64_t B,
                   int64_t N, int64_t K, int64_t C, bool mean_one) {
-  const int64_t chunks = (C + kChunk - 1) / kChunk;
-  at::parallel_for(0, B * chunks, 1, [&](int64_t t0, int64_t t1) {
-    acc_t dot[kChunk];
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t b = t / chunks, c0 = (t % chunks) * kChunk, cw = std::min(kChunk, C - c0);
-      int64_t start, end;
-      segment(off, b, N, start, end);
-      const int64_t e0 = start * K, e1 = end * K;
-      for (int64_t c = 0; c < cw; ++c) dot[c] = acc_t(0);
-      int64_t n = 0;
-      for (int64_t e = e0; e < e1; ++e) {
-        if (mask && !mask[e]) continue;
-        ++n;
-        const acc_t *ge = g + e * C + c0, *we = w + e * C + c0;
-        for (int64_t c = 0; c < cw; ++c) dot[c] += ge[c] * we[c];
-      }
-      const acc_t scale = mean_one ? static_cast<acc_t>(n) : acc_t(1);
-      for (int64_t c = 0; c < cw; ++c) dot[c] = n > 0 ? dot[c] / scale : acc_t(0);
-      for (int64_t e = e0; e < e1; ++e) {
-        const acc_t *ge = g + e * C + c0, *we = w + e * C + c0;
-        acc_t* gxe = gx + e * C + c0;
-        const bool valid = !mask || mask[e];
-        for (int64_t c = 0; c < cw; ++c) gxe[c] = valid ? we[c] * (ge[c] - dot[c]) : acc_t(0);
-      }
-    }
-  });
+  switch (current_isa()) {
+#if GRT_CPU_MULTI_ISA
+    case Isa::kAvx512:
+      return isa_avx512::backward<acc_t>(g, w, mask, off, gx, B, N, K, C, mean_one);
+    case Isa::kAvx2:
+      return isa_avx2::backward<acc_t>(g, w, mask, off, gx, B, N, K, C, mean_one);
+#endif
+    default:
+      return isa_default::backward<acc_t>(g, w, mask, off, gx, B, N, K, C, mean_one);
+  }
 }
 
 // (N, K, C) geometry of scores of rank 2 or 3.
