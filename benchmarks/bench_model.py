@@ -61,7 +61,8 @@ from _common import (device_name, load_torch_cluster, median, peak_memory, print
 from bench_attention import plain as plain_attention  # noqa: E402
 
 CASES = ("train_b32", "train_b32_tf32", "train_b32_bf16", "forward_b32", "infer_1")
-STACKS = ("grt eager", "grt compiled", "grt compiled + CUDA graph", "grt CUDA graph", "anchor", "reference")
+STACKS = ("grt eager", "grt compiled", "grt compiled + CUDA graph", "grt CUDA graph", "anchor", "reference",
+          "grt eager, scatter softmax", "grt CUDA graph, scatter softmax")
 
 
 # --------------------------------------------------------------------------- the anchor stack
@@ -253,6 +254,9 @@ def parse_args(argv=None):
     ap.add_argument("--no-compile", action="store_true", help="skip every torch.compile row of grt")
     ap.add_argument("--no-anchor", action="store_true", help="skip the anchor stack")
     ap.add_argument("--reference", action="store_true", help="also time grt's pure-PyTorch reference ops")
+    ap.add_argument("--scatter-softmax", action="store_true",
+                    help="also time grt eager (and its CUDA graphs) with the cloud-wide softmax of ADS/AUS on its "
+                         "scatter twin instead of the fused grt.ops.segment_softmax (the network before that op)")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
     ap.add_argument("--quick", action="store_true", help="10 repetitions; no compiled TF32 step")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
@@ -317,6 +321,19 @@ def main(argv=None):
             anchor_diff = float((anchor_logits - eager["forward_b32"]()).abs().max())
             print(f"  anchor vs grt logits, forward_b32: max |diff| {anchor_diff:.3g}")
     print(f"  anchor stack: {anchor_state}")
+    if args.scatter_softmax:
+        # the network as it was before the fused op: the cloud-wide softmax on its scatter twin
+        fused = ops.segment_softmax
+        ops.segment_softmax = ops.reference.segment_softmax
+        try:
+            for case in cases:
+                bench.record(case, "grt eager, scatter softmax", eager[case], size.get(case, n_points))
+            if cuda:
+                for case in ("forward_b32", "infer_1"):
+                    bench.record(case, "grt CUDA graph, scatter softmax", cuda_graph(given[case]),
+                                 size.get(case, n_points))
+        finally:
+            ops.segment_softmax = fused
     if args.reference:
         with ops.use_reference():
             for case in cases:
