@@ -125,32 +125,14 @@ namespace isa_avx512 {
 template <typename T>
 bool forward_kernel(bool softmax, bool piv, const T* q, const T* k, const T* v, const T* pe, const int64_t* idx,
                     T* out, acc_t<T>* lse, int64_t N, int64_t M, int64_t K, int64_t C, const RowStrides& ld) {
-  switch (current_isa()) {
-#if GRT_CPU_MULTI_ISA
-    case Isa::kAvx512:
-      return isa_avx512::forward<T>(softmax, piv, q, k, v, pe, idx, out, lse, N, M, K, C, ld);
-    case Isa::kAvx2:
-      return isa_avx2::forward<T>(softmax, piv, q, k, v, pe, idx, out, lse, N, M, K, C, ld);
-#endif
-    default:
-      return isa_default::forward<T>(softmax, piv, q, k, v, pe, idx, out, lse, N, M, K, C, ld);
-  }
+  GRT_CALL_ISA_COPY(forward<T>, softmax, piv, q, k, v, pe, idx, out, lse, N, M, K, C, ld);
 }
 
 template <typename T>
 void backward_kernel(bool softmax, bool piv, const T* go, const T* q, const T* k, const T* v, const T* pe,
                      const int64_t* idx, const T* out, const acc_t<T>* lse, T* gq, T* gk, T* gv, T* gpe, int64_t N,
                      int64_t M, int64_t K, int64_t C, const RowStrides& ld) {
-  switch (current_isa()) {
-#if GRT_CPU_MULTI_ISA
-    case Isa::kAvx512:
-      return isa_avx512::backward<T>(softmax, piv, go, q, k, v, pe, idx, out, lse, gq, gk, gv, gpe, N, M, K, C, ld);
-    case Isa::kAvx2:
-      return isa_avx2::backward<T>(softmax, piv, go, q, k, v, pe, idx, out, lse, gq, gk, gv, gpe, N, M, K, C, ld);
-#endif
-    default:
-      return isa_default::backward<T>(softmax, piv, go, q, k, v, pe, idx, out, lse, gq, gk, gv, gpe, N, M, K, C, ld);
-  }
+  GRT_CALL_ISA_COPY(backward<T>, softmax, piv, go, q, k, v, pe, idx, out, lse, gq, gk, gv, gpe, N, M, K, C, ld);
 }
 
 // ----------------------------------------------------------------- op entry points

@@ -50,6 +50,22 @@ inline Isa current_isa() {
   return isa;
 }
 
+// `return isa_<name>::FN(args...)` for the copy current_isa() picks; the including file defines
+// the isa_* namespaces.  FN may name one template argument (`forward<T>`), not two (the comma).
+#if GRT_CPU_MULTI_ISA
+#define GRT_CALL_ISA_COPY(FN, ...)                   \
+  switch (::grt::current_isa()) {                    \
+    case ::grt::Isa::kAvx512:                        \
+      return isa_avx512::FN(__VA_ARGS__);            \
+    case ::grt::Isa::kAvx2:                          \
+      return isa_avx2::FN(__VA_ARGS__);              \
+    default:                                         \
+      return isa_default::FN(__VA_ARGS__);           \
+  }
+#else
+#define GRT_CALL_ISA_COPY(FN, ...) return isa_default::FN(__VA_ARGS__)
+#endif
+
 inline const char* isa_name(Isa isa) {
   return isa == Isa::kAvx512 ? "avx512" : isa == Isa::kAvx2 ? "avx2" : "default";
 }

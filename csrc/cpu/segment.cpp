@@ -69,31 +69,13 @@ namespace isa_avx512 {
 template <typename scalar_t, typename acc_t>
 void forward_cpu(const scalar_t* x, const bool* mask, const int64_t* off, acc_t* w, int64_t B, int64_t N, int64_t K,
                  int64_t C, bool mean_one) {
-  switch (current_isa()) {
-#if GRT_CPU_MULTI_ISA
-    case Isa::kAvx512:
-      return isa_avx512::forward<scalar_t, acc_t>(x, mask, off, w, B, N, K, C, mean_one);
-    case Isa::kAvx2:
-      return isa_avx2::forward<scalar_t, acc_t>(x, mask, off, w, B, N, K, C, mean_one);
-#endif
-    default:
-      return isa_default::forward<scalar_t, acc_t>(x, mask, off, w, B, N, K, C, mean_one);
-  }
+  GRT_CALL_ISA_COPY(forward, x, mask, off, w, B, N, K, C, mean_one);
 }
 
 template <typename acc_t>
 void backward_cpu(const acc_t* g, const acc_t* w, const bool* mask, const int64_t* off, acc_t* gx, int64_t B,
                   int64_t N, int64_t K, int64_t C, bool mean_one) {
-  switch (current_isa()) {
-#if GRT_CPU_MULTI_ISA
-    case Isa::kAvx512:
-      return isa_avx512::backward<acc_t>(g, w, mask, off, gx, B, N, K, C, mean_one);
-    case Isa::kAvx2:
-      return isa_avx2::backward<acc_t>(g, w, mask, off, gx, B, N, K, C, mean_one);
-#endif
-    default:
-      return isa_default::backward<acc_t>(g, w, mask, off, gx, B, N, K, C, mean_one);
-  }
+  GRT_CALL_ISA_COPY(backward, g, w, mask, off, gx, B, N, K, C, mean_one);
 }
 
 // (N, K, C) geometry of scores of rank 2 or 3.

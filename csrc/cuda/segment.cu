@@ -54,6 +54,31 @@ struct Geometry {
   int G;  // blocks per cloud
 };
 
+// What the block of a partial / write kernel covers: cloud b, its g-th share of the entries
+// (first, first + step, ... < last for this thread's row of the block) and channel c.
+struct Span {
+  int64_t b, slot, c, first, last, step;
+  __device__ Span(const int64_t* off, const Geometry& geo) {
+    b = blockIdx.x / geo.G;
+    slot = blockIdx.x;  // = b * G + g
+    c = static_cast<int64_t>(blockIdx.y) * kThreadsX + threadIdx.x;
+    int64_t start, end;
+    segment(off, b, geo.N, start, end);
+    first = start * geo.K + (blockIdx.x % geo.G) * kThreadsY + threadIdx.y;
+    last = end * geo.K;
+    step = static_cast<int64_t>(geo.G) * kThreadsY;
+  }
+};
+
+// The block's valid-entry count (the per-row counts of its kThreadsY rows, in sc) into pcount.
+__device__ __forceinline__ void write_count(const int* sc, int64_t slot, int* pcount) {
+  if (threadIdx.x == 0 && threadIdx.y == 0 && blockIdx.y == 0) {
+    int total = 0;
+    for (int y = 0; y < kThreadsY; ++y) total += sc[y];
+    pcount[slot] = total;
+  }
+}
+
 template <typename scalar_t, typename acc_t>
 __global__ void __launch_bounds__(kThreadsX* kThreadsY)
     forward_partial(const scalar_t* __restrict__ x, const bool* __restrict__ mask, const int64_t* __restrict__ off,
@@ -62,17 +87,14 @@ __global__ void __launch_bounds__(kThreadsX* kThreadsY)
   __shared__ acc_t ss[kThreadsY][kThreadsX];
   __shared__ int sc[kThreadsY];
   const int tx = threadIdx.x, ty = threadIdx.y;
-  const int64_t b = blockIdx.x / geo.G, g = blockIdx.x % geo.G;
-  const int64_t c = static_cast<int64_t>(blockIdx.y) * kThreadsX + tx;
-  int64_t start, end;
-  segment(off, b, geo.N, start, end);
+  const Span sp(off, geo);
   acc_t m = std::numeric_limits<acc_t>::lowest(), s = acc_t(0);
   int n = 0;
-  for (int64_t e = start * geo.K + g * kThreadsY + ty; e < end * geo.K; e += static_cast<int64_t>(geo.G) * kThreadsY) {
+  for (int64_t e = sp.first; e < sp.last; e += sp.step) {
     if (mask != nullptr && !mask[e]) continue;
     ++n;
-    if (c < geo.C) {
-      const acc_t v = static_cast<acc_t>(x[e * geo.C + c]);
+    if (sp.c < geo.C) {
+      const acc_t v = static_cast<acc_t>(x[e * geo.C + sp.c]);
       if (v > m) {  // a new maximum: rescale the sum (NaN never gets here; its exp makes s NaN)
         s = s * dexp(m - v) + acc_t(1);
         m = v;
@@ -85,24 +107,18 @@ __global__ void __launch_bounds__(kThreadsX* kThreadsY)
   ss[ty][tx] = s;
   if (tx == 0) sc[ty] = n;
   __syncthreads();
-  if (ty == 0) {
-    for (int y = 1; y < kThreadsY; ++y) {
-      const acc_t m2 = sm[y][tx], s2 = ss[y][tx];
-      const acc_t mm = m2 > m ? m2 : m;
-      s = s * dexp(m - mm) + s2 * dexp(m2 - mm);
-      m = mm;
-    }
-    const int64_t slot = b * geo.G + g;
-    if (c < geo.C) {
-      pmax[slot * geo.C + c] = m;
-      psum[slot * geo.C + c] = s;
-    }
-    if (tx == 0 && blockIdx.y == 0) {
-      int total = 0;
-      for (int y = 0; y < kThreadsY; ++y) total += sc[y];
-      pcount[slot] = total;
-    }
+  if (ty != 0) return;
+  for (int y = 1; y < kThreadsY; ++y) {
+    const acc_t m2 = sm[y][tx], s2 = ss[y][tx];
+    const acc_t mm = m2 > m ? m2 : m;
+    s = s * dexp(m - mm) + s2 * dexp(m2 - mm);
+    m = mm;
   }
+  if (sp.c < geo.C) {
+    pmax[sp.slot * geo.C + sp.c] = m;
+    psum[sp.slot * geo.C + sp.c] = s;
+  }
+  write_count(sc, sp.slot, pcount);
 }
 
 // stat_a = the cloud's max, stat_b = n / S (mean_one) or S.
@@ -133,17 +149,13 @@ __global__ void __launch_bounds__(kThreadsX* kThreadsY)
     forward_write(const scalar_t* __restrict__ x, const bool* __restrict__ mask, const int64_t* __restrict__ off,
                   Geometry geo, bool mean_one, const acc_t* __restrict__ stat_a, const acc_t* __restrict__ stat_b,
                   acc_t* __restrict__ w) {
-  const int tx = threadIdx.x, ty = threadIdx.y;
-  const int64_t b = blockIdx.x / geo.G, g = blockIdx.x % geo.G;
-  const int64_t c = static_cast<int64_t>(blockIdx.y) * kThreadsX + tx;
-  if (c >= geo.C) return;
-  int64_t start, end;
-  segment(off, b, geo.N, start, end);
-  const acc_t m = stat_a[b * geo.C + c], f = stat_b[b * geo.C + c];
-  for (int64_t e = start * geo.K + g * kThreadsY + ty; e < end * geo.K; e += static_cast<int64_t>(geo.G) * kThreadsY) {
+  const Span sp(off, geo);
+  if (sp.c >= geo.C) return;
+  const acc_t m = stat_a[sp.b * geo.C + sp.c], f = stat_b[sp.b * geo.C + sp.c];
+  for (int64_t e = sp.first; e < sp.last; e += sp.step) {
     const bool valid = mask == nullptr || mask[e];
-    const acc_t ex = valid ? dexp(static_cast<acc_t>(x[e * geo.C + c]) - m) : acc_t(0);
-    w[e * geo.C + c] = mean_one ? ex * f : ex / f;
+    const acc_t ex = valid ? dexp(static_cast<acc_t>(x[e * geo.C + sp.c]) - m) : acc_t(0);
+    w[e * geo.C + sp.c] = mean_one ? ex * f : ex / f;
   }
 }
 
@@ -154,30 +166,21 @@ __global__ void __launch_bounds__(kThreadsX* kThreadsY)
   __shared__ acc_t sd[kThreadsY][kThreadsX];
   __shared__ int sc[kThreadsY];
   const int tx = threadIdx.x, ty = threadIdx.y;
-  const int64_t b = blockIdx.x / geo.G, g = blockIdx.x % geo.G;
-  const int64_t c = static_cast<int64_t>(blockIdx.y) * kThreadsX + tx;
-  int64_t start, end;
-  segment(off, b, geo.N, start, end);
+  const Span sp(off, geo);
   acc_t d = acc_t(0);
   int n = 0;
-  for (int64_t e = start * geo.K + g * kThreadsY + ty; e < end * geo.K; e += static_cast<int64_t>(geo.G) * kThreadsY) {
+  for (int64_t e = sp.first; e < sp.last; e += sp.step) {
     if (mask != nullptr && !mask[e]) continue;
     ++n;
-    if (c < geo.C) d += gr[e * geo.C + c] * w[e * geo.C + c];
+    if (sp.c < geo.C) d += gr[e * geo.C + sp.c] * w[e * geo.C + sp.c];
   }
   sd[ty][tx] = d;
   if (tx == 0) sc[ty] = n;
   __syncthreads();
-  if (ty == 0) {
-    for (int y = 1; y < kThreadsY; ++y) d += sd[y][tx];
-    const int64_t slot = b * geo.G + g;
-    if (c < geo.C) pdot[slot * geo.C + c] = d;
-    if (tx == 0 && blockIdx.y == 0) {
-      int total = 0;
-      for (int y = 0; y < kThreadsY; ++y) total += sc[y];
-      pcount[slot] = total;
-    }
-  }
+  if (ty != 0) return;
+  for (int y = 1; y < kThreadsY; ++y) d += sd[y][tx];
+  if (sp.c < geo.C) pdot[sp.slot * geo.C + sp.c] = d;
+  write_count(sc, sp.slot, pcount);
 }
 
 template <typename acc_t>
@@ -201,16 +204,12 @@ __global__ void __launch_bounds__(kThreadsX* kThreadsY)
     backward_write(const acc_t* __restrict__ gr, const acc_t* __restrict__ w, const bool* __restrict__ mask,
                    const int64_t* __restrict__ off, Geometry geo, const acc_t* __restrict__ stat_t,
                    acc_t* __restrict__ gx) {
-  const int tx = threadIdx.x, ty = threadIdx.y;
-  const int64_t b = blockIdx.x / geo.G, g = blockIdx.x % geo.G;
-  const int64_t c = static_cast<int64_t>(blockIdx.y) * kThreadsX + tx;
-  if (c >= geo.C) return;
-  int64_t start, end;
-  segment(off, b, geo.N, start, end);
-  const acc_t t = stat_t[b * geo.C + c];
-  for (int64_t e = start * geo.K + g * kThreadsY + ty; e < end * geo.K; e += static_cast<int64_t>(geo.G) * kThreadsY) {
+  const Span sp(off, geo);
+  if (sp.c >= geo.C) return;
+  const acc_t t = stat_t[sp.b * geo.C + sp.c];
+  for (int64_t e = sp.first; e < sp.last; e += sp.step) {
     const bool valid = mask == nullptr || mask[e];
-    const int64_t i = e * geo.C + c;
+    const int64_t i = e * geo.C + sp.c;
     gx[i] = valid ? w[i] * (gr[i] - t) : acc_t(0);
   }
 }
