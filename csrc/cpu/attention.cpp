@@ -103,24 +103,8 @@ int64_t max_scratch() {
   return env ? std::atoll(env) : (int64_t(256) << 20);
 }
 
-namespace isa_default {
-#include "cpu/attention_kernels.inc"
-}  // namespace isa_default
-
-#if GRT_CPU_MULTI_ISA
-#pragma GCC push_options
-#pragma GCC target("avx2")
-namespace isa_avx2 {
-#include "cpu/attention_kernels.inc"
-}  // namespace isa_avx2
-#pragma GCC pop_options
-#pragma GCC push_options
-#pragma GCC target("avx512f,avx512vl,avx512bw,avx512dq")
-namespace isa_avx512 {
-#include "cpu/attention_kernels.inc"
-}  // namespace isa_avx512
-#pragma GCC pop_options
-#endif
+#define GRT_ISA_KERNELS "cpu/attention_kernels.inc"
+#include "cpu/isa_copies.inc"
 
 template <typename T>
 bool forward_kernel(bool softmax, bool piv, const T* q, const T* k, const T* v, const T* pe, const int64_t* idx,

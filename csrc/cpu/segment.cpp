@@ -47,24 +47,8 @@
 namespace grt {
 namespace {
 
-namespace isa_default {
-#include "cpu/segment_kernels.inc"
-}  // namespace isa_default
-
-#if GRT_CPU_MULTI_ISA
-#pragma GCC push_options
-#pragma GCC target("avx2")
-namespace isa_avx2 {
-#include "cpu/segment_kernels.inc"
-}  // namespace isa_avx2
-#pragma GCC pop_options
-#pragma GCC push_options
-#pragma GCC target("avx512f,avx512vl,avx512bw,avx512dq")
-namespace isa_avx512 {
-#include "cpu/segment_kernels.inc"
-}  // namespace isa_avx512
-#pragma GCC pop_options
-#endif
+#define GRT_ISA_KERNELS "cpu/segment_kernels.inc"
+#include "cpu/isa_copies.inc"
 
 template <typename scalar_t, typename acc_t>
 void forward_cpu(const scalar_t* x, const bool* mask, const int64_t* off, acc_t* w, int64_t B, int64_t N, int64_t K,
