@@ -38,6 +38,10 @@
 # Everything comes back in two files: $OUT/session.log (every stage's output and a summary at
 # the end) and $OUT/results.json (each benchmark's JSON, keyed by stage).
 set -uo pipefail
+# The CUDA kernels of grt.ops.segment_softmax await their first GPU run: grt sends CUDA tensors
+# to the twin unless this is set (src/grt/ops/segment.py, CUDA_KERNELS).  The tests and the
+# benchmarks of a GPU session run the kernels; bench_model.py --scatter-softmax times the twin.
+export GRT_SEGMENT_SOFTMAX_CUDA=${GRT_SEGMENT_SOFTMAX_CUDA:-1}
 
 REPO=$(pwd)
 OUT=${OUT:-$REPO/gpu_out}

@@ -18,6 +18,10 @@ from conftest import DEVICES, make_offset, requires_cuda
 
 SIZES = (5, 0, 17, 1, 300, 2)
 
+# The op itself (with its C++ autograd): grt.ops.segment_softmax sends CUDA tensors to the twin
+# unless GRT_SEGMENT_SOFTMAX_CUDA=1 (grt.ops.segment.CUDA_KERNELS), and these tests check the kernels.
+fused = torch.ops.grt.segment_softmax.default
+
 
 def _case(gen, sizes, k, channels, dtype, device, masked):
     n = sum(sizes)
@@ -42,7 +46,7 @@ def test_matches_twin_values_and_gradients(device, dtype, k, mean_one):
     gen = torch.Generator().manual_seed(hash((str(dtype), k, mean_one)) % 2**31)
     x, offset, mask = _case(gen, SIZES, k, 70, dtype, device, masked=True)
     x1, x2 = x.clone().requires_grad_(), x.clone().requires_grad_()
-    w1 = grt.ops.segment_softmax(x1, offset, mask, mean_one)
+    w1 = fused(x1, offset, mask, mean_one)
     w2 = reference.segment_softmax(x2, offset, mask, mean_one)
     assert w1.dtype == (torch.float64 if dtype == torch.float64 else torch.float32)
     assert w1.shape == x.shape and w1.device == x.device
@@ -61,8 +65,8 @@ def test_matches_twin_values_and_gradients(device, dtype, k, mean_one):
 def test_sums_per_cloud_and_channel(device):
     gen = torch.Generator().manual_seed(1)
     x, offset, mask = _case(gen, SIZES, 9, 33, torch.float64, device, masked=True)
-    w = grt.ops.segment_softmax(x, offset, mask, mean_one=False)
-    wm = grt.ops.segment_softmax(x, offset, mask, mean_one=True)
+    w = fused(x, offset, mask, mean_one=False)
+    wm = fused(x, offset, mask, mean_one=True)
     start = 0
     for size, end in zip(SIZES, offset.tolist()):
         rows = slice(start, end)
@@ -81,7 +85,7 @@ def test_all_masked_and_empty_clouds_give_zero_weight_and_gradient(device):
     offset = torch.tensor([2, 2, 6], device=device)
     mask = torch.ones(6, 3, dtype=torch.bool, device=device)
     mask[:2] = False  # cloud 0: every entry masked
-    w = grt.ops.segment_softmax(x, offset, mask, mean_one=True)
+    w = fused(x, offset, mask, mean_one=True)
     assert bool((w[:2] == 0).all()) and bool(torch.isfinite(w).all())
     w.sum().backward()
     assert bool((x.grad[:2] == 0).all()) and bool(torch.isfinite(x.grad).all())
@@ -93,8 +97,8 @@ def test_gradcheck(device):
     x, offset, mask = _case(gen, (4, 0, 7), 3, 5, torch.float64, device, masked=True)
     x.requires_grad_()
     for mean_one in (False, True):
-        assert torch.autograd.gradcheck(lambda s: grt.ops.segment_softmax(s, offset, mask, mean_one), (x,))
-        assert torch.autograd.gradcheck(lambda s: grt.ops.segment_softmax(s[:, 0], offset, None, mean_one), (x,))
+        assert torch.autograd.gradcheck(lambda s: fused(s, offset, mask, mean_one), (x,))
+        assert torch.autograd.gradcheck(lambda s: fused(s[:, 0], offset, None, mean_one), (x,))
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -102,11 +106,11 @@ def test_one_cloud_int32_offsets_and_nan(device):
     gen = torch.Generator().manual_seed(3)
     x, _, mask = _case(gen, (50,), 9, 40, torch.float32, device, masked=True)
     off32 = torch.tensor([50], dtype=torch.int32, device=device)
-    w = grt.ops.segment_softmax(x, off32, mask, True)
+    w = fused(x, off32, mask, True)
     torch.testing.assert_close(w, reference.segment_softmax(x, off32.long(), mask, True), rtol=2e-6, atol=1e-6)
     x[3, 0, 7] = float("nan")
     mask[3, 0] = True
-    w = grt.ops.segment_softmax(x, off32, mask, True)
+    w = fused(x, off32, mask, True)
     assert bool(w[..., 7].isnan().all())  # NaN spreads over its cloud's channel, no further
     assert bool(torch.isfinite(torch.cat([w[..., :7], w[..., 8:]], -1)).all())
 
@@ -114,13 +118,13 @@ def test_one_cloud_int32_offsets_and_nan(device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_empty_batch(device):
     x = torch.zeros(0, 9, 8, device=device)
-    assert grt.ops.segment_softmax(x, torch.zeros(0, dtype=torch.int64, device=device)).shape == (0, 9, 8)
-    assert grt.ops.segment_softmax(x, torch.tensor([0, 0], device=device), None, True).shape == (0, 9, 8)
+    assert fused(x, torch.zeros(0, dtype=torch.int64, device=device), None, False).shape == (0, 9, 8)
+    assert fused(x, torch.tensor([0, 0], device=device), None, True).shape == (0, 9, 8)
 
 
 def test_double_backward_raises():
     x = torch.randn(5, 2, 3, dtype=torch.float64, requires_grad=True)
-    w = grt.ops.segment_softmax(x, torch.tensor([5]), None, True)
+    w = fused(x, torch.tensor([5]), None, True)
     (g,) = torch.autograd.grad((w * w).sum(), x, create_graph=True)
     with pytest.raises(NotImplementedError, match="double backward"):
         g.sum().backward()
@@ -152,7 +156,7 @@ def test_bitwise_repeatable(device):
     x.requires_grad_()
     runs = []
     for _ in range(2):
-        w = grt.ops.segment_softmax(x, offset, mask, True)
+        w = fused(x, offset, mask, True)
         (gx,) = torch.autograd.grad(w.square().sum(), x)
         runs.append((w, gx))
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
@@ -166,18 +170,32 @@ def test_cuda_matches_cpu_on_large_clouds(k, channels):
     for sizes in ((20000,), tuple(range(300, 940, 20))):
         x, offset, mask = _case(gen, sizes, k, channels, torch.float32, "cpu", masked=True)
         x.requires_grad_()
-        w = grt.ops.segment_softmax(x, offset, mask, True)
+        w = fused(x, offset, mask, True)
         (gx,) = torch.autograd.grad((w * w.detach().flip(0)).sum(), x)
         xc = x.detach().cuda().requires_grad_()
-        wc = grt.ops.segment_softmax(xc, offset.cuda(), None if mask is None else mask.cuda(), True)
+        wc = fused(xc, offset.cuda(), None if mask is None else mask.cuda(), True)
         (gxc,) = torch.autograd.grad((wc * wc.detach().flip(0)).sum(), xc)
         assert _rel_err(wc.cpu(), w) < 1e-5
         assert _rel_err(gxc.cpu(), gx) < 1e-4
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_wrapper_runs_the_kernels_or_the_twin(device, monkeypatch):
+    gen = torch.Generator().manual_seed(6)
+    x, offset, mask = _case(gen, (7, 3), 4, 5, torch.float64, device, masked=True)
+    twin = reference.segment_softmax(x, offset, mask, True)
+    assert torch.equal(grt.ops.segment_softmax(x, offset, mask, True),
+                       fused(x, offset, mask, True) if device == "cpu" or grt.ops.segment.CUDA_KERNELS else twin)
+    monkeypatch.setattr(grt.ops.segment, "CUDA_KERNELS", True)
+    assert torch.equal(grt.ops.segment_softmax(x, offset, mask, True), fused(x, offset, mask, True))
+    with grt.ops.use_reference():
+        assert torch.equal(grt.ops.segment_softmax(x, offset, mask, True), twin)
 
 
 def test_compiles_fullgraph():
     x = torch.randn(30, 9, 8)
     offset = torch.tensor([10, 30])
     mask = torch.rand(30, 9) > 0.2
-    fn = torch.compile(lambda s: grt.ops.segment_softmax(s, offset, mask, True) * 2, fullgraph=True, backend="aot_eager")
-    torch.testing.assert_close(fn(x), grt.ops.segment_softmax(x, offset, mask, True) * 2)
+    fn = torch.compile(lambda s: grt.ops.segment_softmax(s, offset, mask, True) * 2, fullgraph=True,
+                       backend="aot_eager")
+    torch.testing.assert_close(fn(x), fused(x, offset, mask, True) * 2)
