@@ -199,3 +199,13 @@ def test_compiles_fullgraph():
     fn = torch.compile(lambda s: grt.ops.segment_softmax(s, offset, mask, True) * 2, fullgraph=True,
                        backend="aot_eager")
     torch.testing.assert_close(fn(x), fused(x, offset, mask, True) * 2)
+
+
+def test_twin_of_an_empty_cloud_stays_in_the_graph():
+    # found by tests/test_properties_segment.py: the twin's one-cloud path returned a detached zeros_like
+    x = torch.zeros(0, 3, dtype=torch.float64, requires_grad=True)
+    for fn in (fused, reference.segment_softmax):
+        w = fn(x, torch.tensor([0]), None, False)
+        assert w.requires_grad
+        (g,) = torch.autograd.grad(w.sum(), x)
+        assert g.shape == x.shape

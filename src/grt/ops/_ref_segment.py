@@ -80,7 +80,7 @@ def segment_softmax_ids(
         x = torch.where(mask.unsqueeze(-1), x, float("-inf"))
     one = num_segments == 1  # a single cloud: plain reductions over all entries, no ids
     if one and x.shape[0] == 0:
-        return torch.zeros_like(x)
+        return x * 0  # empty; still part of the autograd graph
     channels = x.shape[-1]
     entry_dims = tuple(range(x.dim() - 1))  # every dim but the channels
 
