@@ -256,7 +256,8 @@ def parse_args(argv=None):
     ap.add_argument("--reference", action="store_true", help="also time grt's pure-PyTorch reference ops")
     ap.add_argument("--scatter-softmax", action="store_true",
                     help="also time grt eager (and its CUDA graphs) with the cloud-wide softmax of ADS/AUS on its "
-                         "scatter twin instead of the fused grt.ops.segment_softmax (the network before that op)")
+                         "scatter twin instead of the fused grt.ops.segment_softmax (the network before that op); "
+                         "on CUDA the op's kernels run only under GRT_SEGMENT_SOFTMAX_CUDA=1, as gpu_session.sh sets")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
     ap.add_argument("--quick", action="store_true", help="10 repetitions; no compiled TF32 step")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
