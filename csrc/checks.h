@@ -418,6 +418,14 @@ inline void check_segment_inputs(const at::Tensor& scores, const at::Tensor& off
     check_offset_values(host_offsets(offset), GRT_SEGSM "offset", n, "the number of rows of scores", n);
 }
 
+// The mask's data for the kernels (a contiguous copy kept alive in `keep` if needed), or nullptr
+// for no mask.
+inline const bool* segment_mask_data(const std::optional<at::Tensor>& mask, at::Tensor& keep) {
+  if (!mask.has_value() || !mask->defined()) return nullptr;
+  keep = mask->contiguous();
+  return keep.data_ptr<bool>();
+}
+
 // The backward's grad and weights: the shape of the scores, the weights' dtype.
 inline void check_segment_backward_inputs(const at::Tensor& grad, const at::Tensor& weights, const at::Tensor& offset,
                                           const std::optional<at::Tensor>& mask) {

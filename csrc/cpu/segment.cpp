@@ -32,7 +32,6 @@
 #include <algorithm>
 #include <limits>
 #include <optional>
-#include <vector>
 
 // Lets GCC if-convert the float max/select of the channel loops (and so vectorise them); this
 // file raises no FP exceptions.  Before attention_math.h, so that gexp gets the option too.
@@ -69,12 +68,6 @@ void geometry(const at::Tensor& t, int64_t& N, int64_t& K, int64_t& C) {
   C = t.size(-1);
 }
 
-const bool* mask_ptr(const std::optional<at::Tensor>& mask, at::Tensor& keep) {
-  if (!mask.has_value() || !mask->defined()) return nullptr;
-  keep = mask->contiguous();
-  return keep.data_ptr<bool>();
-}
-
 at::Tensor segment_softmax_cpu(const at::Tensor& scores, const at::Tensor& offset, const std::optional<at::Tensor>& mask,
                                bool mean_one) {
   check_segment_inputs(scores, offset, mask);
@@ -85,7 +78,7 @@ at::Tensor segment_softmax_cpu(const at::Tensor& scores, const at::Tensor& offse
   if (w.numel() == 0) return w;
   const at::Tensor off = host_offsets(offset);
   at::Tensor keep;
-  const bool* mp = mask_ptr(mask, keep);
+  const bool* mp = segment_mask_data(mask, keep);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "grt_segment_softmax_cpu", [&] {
     using acc_t = std::conditional_t<std::is_same_v<scalar_t, double>, double, float>;
     forward_cpu<scalar_t, acc_t>(x.data_ptr<scalar_t>(), mp, off.data_ptr<int64_t>(), w.data_ptr<acc_t>(),
@@ -104,7 +97,7 @@ at::Tensor segment_softmax_backward_cpu(const at::Tensor& grad, const at::Tensor
   if (gx.numel() == 0) return gx;
   const at::Tensor off = host_offsets(offset);
   at::Tensor keep;
-  const bool* mp = mask_ptr(mask, keep);
+  const bool* mp = segment_mask_data(mask, keep);
   AT_DISPATCH_FLOATING_TYPES(w.scalar_type(), "grt_segment_softmax_backward_cpu", [&] {
     backward_cpu<scalar_t>(g.data_ptr<scalar_t>(), w.data_ptr<scalar_t>(), mp, off.data_ptr<int64_t>(),
                            gx.data_ptr<scalar_t>(), off.numel(), N, K, C, mean_one);

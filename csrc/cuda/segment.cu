@@ -229,12 +229,6 @@ Geometry geometry(const at::Tensor& t, int64_t B) {
   return geo;
 }
 
-const bool* mask_ptr(const std::optional<at::Tensor>& mask, at::Tensor& keep) {
-  if (!mask.has_value() || !mask->defined()) return nullptr;
-  keep = mask->contiguous();
-  return keep.data_ptr<bool>();
-}
-
 void check_grid(const Geometry& geo) {
   TORCH_CHECK_VALUE(geo.B * geo.G <= INT_MAX && (geo.C + kThreadsX - 1) / kThreadsX <= 65535,
                     GRT_SEGSM "too many clouds (", geo.B, ") or channels (", geo.C, ") for the CUDA kernels");
@@ -252,7 +246,7 @@ at::Tensor segment_softmax_cuda(const at::Tensor& scores, const at::Tensor& offs
   check_grid(geo);
   const at::Tensor x = scores.contiguous(), off = offset.to(at::kLong).contiguous();
   at::Tensor keep;
-  const bool* mp = mask_ptr(mask, keep);
+  const bool* mp = segment_mask_data(mask, keep);
   const int64_t slots = geo.B * geo.G;
   at::Tensor part = at::empty({2 * slots * geo.C + 2 * geo.B * geo.C}, scores.options().dtype(wt));
   at::Tensor count = at::empty({slots}, scores.options().dtype(at::kInt));
@@ -290,7 +284,7 @@ at::Tensor segment_softmax_backward_cuda(const at::Tensor& grad, const at::Tenso
   check_grid(geo);
   const at::Tensor g = grad.contiguous(), w = weights.contiguous(), off = offset.to(at::kLong).contiguous();
   at::Tensor keep;
-  const bool* mp = mask_ptr(mask, keep);
+  const bool* mp = segment_mask_data(mask, keep);
   const int64_t slots = geo.B * geo.G, stats = geo.B * geo.C;
   at::Tensor part = at::empty({slots * geo.C + stats}, weights.options());
   at::Tensor count = at::empty({slots}, weights.options().dtype(at::kInt));
