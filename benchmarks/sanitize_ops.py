@@ -5,7 +5,8 @@ kernel), knn (the small-cloud and the general kernel) and the fused attention
 forward+backward (both modes, with and without ``pe_in_value``,
 float32/float16/bfloat16/float64, atomics and the deterministic path; the
 vector and scalar paths, strided q/k/v rows and a neighbour-chunk tail) on
-ragged batches with empty, 1-point and fewer-than-k clouds, and checks each
+ragged batches with empty, 1-point and fewer-than-k clouds, and segment_softmax forward+backward
+(2-D and masked 3-D scores, every dtype, a cloud over several blocks), and checks each
 against the CPU kernel.  Meant to be run as::
 
     compute-sanitizer --tool memcheck  python benchmarks/sanitize_ops.py
@@ -22,7 +23,7 @@ import os
 import torch
 
 import grt
-from grt.ops import fps, gaussian_vector_attention, knn, sample_offsets
+from grt.ops import fps, gaussian_vector_attention, knn, sample_offsets, segment_softmax
 
 SIZES = (0, 1, 3, 17, 300, 0, 64, 700)
 
@@ -114,6 +115,36 @@ def check_attention(checks: list, fast: bool) -> None:
     torch.use_deterministic_algorithms(False)
 
 
+def check_segment_softmax(checks: list, fast: bool) -> None:
+    """segment_softmax forward+backward, 2-D and masked 3-D scores, against the CPU kernel (float64)."""
+    # one large cloud too, so a cloud spans several blocks (the partial/combine path)
+    sizes = SIZES + ((5000,) if not fast else ())
+    offset = torch.tensor(sizes).cumsum(0)
+    n = int(offset[-1])
+    g = torch.Generator().manual_seed(11)
+    dtypes = (torch.float32,) if fast else (torch.float32, torch.float16, torch.bfloat16, torch.float64)
+    for shape in ((n, 40), (n, 9, 33)):
+        base = torch.randn(*shape, generator=g, dtype=torch.float64) * 3
+        mask = torch.rand(n, shape[1], generator=g) > 0.3 if len(shape) == 3 else None
+        grad = torch.randn(*shape, generator=g, dtype=torch.float64)
+        for dtype in dtypes:
+            for mean_one in (False, True):
+                res = []
+                for dev in ("cpu", "cuda"):
+                    # the same rounded scores on both sides; the CPU computes in float64
+                    x = base.to(dtype).to(dev, torch.float64 if dev == "cpu" else dtype).requires_grad_()
+                    m = None if mask is None else mask.to(dev)
+                    w = segment_softmax(x, offset.to(dev), mask=m, mean_one=mean_one)
+                    (w.double() * grad.to(dev)).sum().backward()
+                    res.append((w.detach().double().cpu(), x.grad.double().cpu()))
+                tol = 1e-4 if dtype in (torch.float32, torch.float64) else 2e-2
+                what = f"segment_softmax {tuple(shape)} {dtype} mean_one={mean_one}"
+                for name, a, b in zip(("weights", "grad"), *res):
+                    err = (a - b).norm() / b.norm().clamp_min(1e-12)
+                    assert err < tol, f"{what}: {name} error {err}"
+                checks.append(what)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fast", action="store_true",
@@ -125,6 +156,7 @@ def main() -> None:
     for small in (None, "0"):
         check_knn(checks, small)
     check_attention(checks, args.fast)
+    check_segment_softmax(checks, args.fast)
     torch.cuda.synchronize()
     print(f"sanitize_ops: {len(checks)} checks ok on {torch.cuda.get_device_name()} (grt {grt.__version__})")
 
