@@ -5,6 +5,9 @@ Implementations (``--impls``):
 
 * ``grt``: the fused kernels (``grt_det``: with ``torch.use_deterministic_algorithms(True)``,
   the CSR backward instead of atomics);
+* ``grt:VARIANT``: the fused kernels with the forward schedule ``VARIANT`` under trial
+  (``chunk4``, ``chunk8-prefetch``, ``chunk4-prefetch``; ``GRT_ATTENTION_FWD`` in
+  ``csrc/cuda/attention.cu``; ``grt`` is ``chunk8``), set for that row's calls only;
 * ``grt_f32``: for float16/bfloat16 inputs, the same kernels on the inputs cast to float32,
   the output cast back (gradients through the casts): what CPU autocast ran before grt had
   half-type CPU kernels;
@@ -242,8 +245,32 @@ def inputs(n, c, kk, dtype, device):
     return mk(n, c), mk(n, c), mk(n, c), mk(n, kk, c), mk(n, c)
 
 
+FWD_VARIANTS = ("chunk8", "chunk4", "chunk8-prefetch", "chunk4-prefetch")
+
+
+class fwd_variant:
+    """``with fwd_variant(impl):`` sets ``GRT_ATTENTION_FWD`` for a ``grt:VARIANT`` row, else nothing."""
+
+    def __init__(self, impl: str):
+        self.value = impl.split(":", 1)[1] if impl.startswith("grt:") else None
+        if self.value is not None and self.value not in FWD_VARIANTS:
+            raise SystemExit(f"bench_attention: unknown forward variant {self.value!r} (one of {FWD_VARIANTS})")
+
+    def __enter__(self):
+        self.saved = os.environ.get("GRT_ATTENTION_FWD")
+        if self.value is not None:
+            os.environ["GRT_ATTENTION_FWD"] = self.value
+        return self
+
+    def __exit__(self, *exc):
+        if self.saved is None:
+            os.environ.pop("GRT_ATTENTION_FWD", None)
+        else:
+            os.environ["GRT_ATTENTION_FWD"] = self.saved
+
+
 def impl_fn(impl, baselines):
-    if impl in ("grt", "grt_det"):
+    if impl in ("grt", "grt_det") or impl.startswith("grt:"):
         return lambda *a: gva(*a, check_idx=False)
     if impl == "grt_f32":
         return lambda q, k, v, pe, idx: gva(q.float(), k.float(), v.float(), pe.float(), idx,
@@ -295,8 +322,9 @@ def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, base
             else:
                 fn = impl_fn(impl, baselines)
                 f = lambda fn=fn: fn(*tensors[:4], idx)  # noqa: E731
-                tf, tfb, mem = time_impl(impl, fn, tensors, idx, device, reps, True)
-            with torch.no_grad():
+                with fwd_variant(impl):
+                    tf, tfb, mem = time_impl(impl, fn, tensors, idx, device, reps, True)
+            with torch.no_grad(), fwd_variant(impl):
                 row["max_abs_err_vs_grt"] = float((f() - expect).abs().max())
         except torch.OutOfMemoryError:
             torch.cuda.empty_cache()
@@ -404,8 +432,9 @@ def parse_args(argv=None):
     p.add_argument("--sizes", default=None, help="comma list of NxCxK, e.g. 20000x32x16")
     p.add_argument("--patterns", default="knn,random")
     p.add_argument("--impls", default=None,
-                   help="comma list of grt,grt_det,grt_f32,compile,compile_masked,eager,triton "
-                        "(default: all but grt_det on CUDA; grt,eager on the CPU)")
+                   help="comma list of grt,grt_det,grt:VARIANT,grt_f32,compile,compile_masked,eager,triton "
+                        "(VARIANT: a CUDA forward schedule under trial, " + ", ".join(FWD_VARIANTS[1:]) + "; "
+                        "default: all but grt_det and the variants on CUDA; grt,eager on the CPU)")
     p.add_argument("--baseline-dtypes", default=None,
                    help="dtypes for which compile/compile_masked/eager run (default: every dtype; float32 with --quick)")
     p.add_argument("--reps", type=int, default=20)

@@ -664,6 +664,35 @@ def test_cuda_every_width_and_chunk(dtype, mode, pe_in_value, c, kk):
 
 
 @cuda_only
+@pytest.mark.parametrize("variant", ["chunk4", "chunk8-prefetch", "chunk4-prefetch"])
+@pytest.mark.parametrize("dtype", CUDA_DTYPES, ids=str)
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("pe_in_value", [True, False])
+@pytest.mark.parametrize("c,kk", [(32, 16), (64, 13), (8, 33), (128, 4), (67, 9)])
+def test_cuda_forward_variants_match_reference(variant, dtype, mode, pe_in_value, c, kk, monkeypatch):
+    # the forward schedules under trial (GRT_ATTENTION_FWD, csrc/cuda/attention.cu): every chunk
+    # tail, -1 entries and rows without neighbours; the Gaussian sum runs over the neighbours in
+    # the same order in every schedule, so its output is bit-identical to the default's
+    n, m = 90, 70
+    inp64 = make_inputs(n, m, kk, c, p_missing=0.2, empty_rows=3, seed=c * 10 + kk)
+    g64 = randn(n, c, seed=c + 7 * kk)
+    monkeypatch.delenv("GRT_ATTENTION_FWD", raising=False)
+    base, _ = _cuda_vs_float64_reference(inp64, g64, dtype, mode, pe_in_value, False)
+    monkeypatch.setenv("GRT_ATTENTION_FWD", variant)
+    out, _ = _cuda_vs_float64_reference(inp64, g64, dtype, mode, pe_in_value, False)
+    if mode == "gaussian":
+        assert torch.equal(out, base)
+
+
+@cuda_only
+def test_cuda_forward_variant_name_is_checked(monkeypatch):
+    inp = [t.cuda() for t in make_inputs(8, 8, 4, 8, p_missing=0.0, empty_rows=0, seed=1)]
+    monkeypatch.setenv("GRT_ATTENTION_FWD", "chunk9")
+    with pytest.raises(RuntimeError, match="GRT_ATTENTION_FWD"):
+        gva(*inp)
+
+
+@cuda_only
 @pytest.mark.parametrize("dtype", CUDA_DTYPES, ids=str)
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("c", [3, 32, 64])

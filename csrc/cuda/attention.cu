@@ -45,7 +45,10 @@
 #include <cuda_runtime.h>
 
 #include <cstdint>
+#include <cstdlib>
 #include <initializer_list>
+#include <cstring>
+#include <tuple>
 #include <type_traits>
 
 namespace grt {
@@ -196,15 +199,28 @@ struct Chunk {
   int64_t m[KC];
   Vec<T, V> kx[KC], vx[KC], px[KC];
 
-  __device__ __forceinline__ void load(const int64_t* __restrict__ in, const T* __restrict__ pn,
-                                       const T* __restrict__ k, const T* __restrict__ v, int j0, int c0,
-                                       const Dims& d) {
+  // The chunk's key rows (the first round trip): raw entries (-1 past K), then which are valid.
+  __device__ __forceinline__ static void load_raw(const int64_t* __restrict__ in, int j0, const Dims& d,
+                                                  int64_t (&raw)[KC]) {
+#pragma unroll
+    for (int u = 0; u < KC; ++u) raw[u] = j0 + u < d.K ? ld_index(in + j0 + u) : int64_t(-1);
+  }
+  __device__ __forceinline__ void set_index(const int64_t (&raw)[KC], const Dims& d) {
 #pragma unroll
     for (int u = 0; u < KC; ++u) {
-      const int64_t mm = j0 + u < d.K ? ld_index(in + j0 + u) : int64_t(-1);
-      ok[u] = valid_index(mm, d.M);
-      m[u] = ok[u] ? mm : 0;
+      ok[u] = valid_index(raw[u], d.M);
+      m[u] = ok[u] ? raw[u] : 0;
     }
+  }
+  __device__ __forceinline__ void load_index(const int64_t* __restrict__ in, int j0, const Dims& d) {
+    int64_t raw[KC];
+    load_raw(in, j0, d, raw);
+    set_index(raw, d);
+  }
+
+  // Their k, v, pe vectors (the second), all issued before any is used.
+  __device__ __forceinline__ void load_data(const T* __restrict__ pn, const T* __restrict__ k,
+                                            const T* __restrict__ v, int j0, int c0, const Dims& d) {
 #pragma unroll
     for (int u = 0; u < KC; ++u) {
       kx[u] = ok[u] ? ld<T, V>(k + m[u] * d.ldk + c0) : zero_vec<T, V>();
@@ -212,11 +228,28 @@ struct Chunk {
       px[u] = j0 + u < d.K ? ld<T, V, Hint::kStream>(pn + static_cast<int64_t>(j0 + u) * d.C + c0) : zero_vec<T, V>();
     }
   }
+
+  __device__ __forceinline__ void load(const int64_t* __restrict__ in, const T* __restrict__ pn,
+                                       const T* __restrict__ k, const T* __restrict__ v, int j0, int c0,
+                                       const Dims& d) {
+    load_index(in, j0, d);
+    load_data(pn, k, v, j0, c0, d);
+  }
 };
+
+// The raw key rows of the chunk after the current one, loaded while the current one is computed
+// (PF = true; first read at the next chunk): the index round trip of every chunk but the first
+// overlaps with arithmetic instead of preceding the chunk's data loads.
+template <int KC, bool PF>
+struct NextIndex {
+  int64_t raw[KC];
+};
+template <int KC>
+struct NextIndex<KC, false> {};
 
 // ----------------------------------------------------------------- forward
 
-template <typename T, int V, int KC, bool SOFTMAX, bool PIV>
+template <typename T, int V, int KC, bool SOFTMAX, bool PIV, bool PF = false>
 __global__ void __launch_bounds__(kThreads)
     gva_fwd_kernel(const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
                    const T* __restrict__ pe, const int64_t* __restrict__ idx, T* __restrict__ out,
@@ -236,9 +269,17 @@ __global__ void __launch_bounds__(kThreads)
       mx[i] = -INFINITY;
       s[i] = A(0);
     }
+    NextIndex<KC, PF> next;
+    if constexpr (PF) Chunk<T, V, KC>::load_raw(in, 0, d, next.raw);
     for (int j0 = 0; j0 < d.K; j0 += KC) {
       Chunk<T, V, KC> ch;
-      ch.load(in, pn, k, v, j0, c0, d);
+      if constexpr (PF) {
+        ch.set_index(next.raw, d);
+        ch.load_data(pn, k, v, j0, c0, d);
+        Chunk<T, V, KC>::load_raw(in, j0 + KC, d, next.raw);  // -1 past K: nothing read
+      } else {
+        ch.load(in, pn, k, v, j0, c0, d);
+      }
 #pragma unroll
       for (int i = 0; i < V; ++i) {
         A z[KC], val[KC];
@@ -491,6 +532,23 @@ void with_vec(int vec, F&& f) {
   }
 }
 
+// Forward schedules under trial (#11; benchmarks/bench_attention.py compares them in one run):
+// GRT_ATTENTION_FWD = "chunk8" (the default: 8 neighbours' loads in flight, each chunk's
+// indices read first), "chunk4" (4 in flight: fewer registers, more warps per SM),
+// "chunk8-prefetch" / "chunk4-prefetch" (the next chunk's indices loaded while the current
+// chunk is computed).  Read at every forward (a benchmark switches it between calls); the
+// vector path only.
+enum class FwdVariant { kChunk8, kChunk4, kChunk8Prefetch, kChunk4Prefetch };
+
+FwdVariant fwd_variant() {
+  const char* env = std::getenv("GRT_ATTENTION_FWD");
+  if (env == nullptr || env[0] == '\0' || std::strcmp(env, "chunk8") == 0) return FwdVariant::kChunk8;
+  if (std::strcmp(env, "chunk4") == 0) return FwdVariant::kChunk4;
+  if (std::strcmp(env, "chunk8-prefetch") == 0) return FwdVariant::kChunk8Prefetch;
+  if (std::strcmp(env, "chunk4-prefetch") == 0) return FwdVariant::kChunk4Prefetch;
+  TORCH_CHECK(false, "GRT_ATTENTION_FWD must be chunk8, chunk4, chunk8-prefetch or chunk4-prefetch, got '", env, "'");
+}
+
 Dims make_dims(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t K) {
   return Dims{q.size(0),
               k.size(0),
@@ -534,11 +592,24 @@ std::tuple<at::Tensor, at::Tensor> gva_forward_cuda(const at::Tensor& q_, const 
     d.G = group_size(C, vec);
     with_flags(softmax, pe_in_value, [&](auto sm, auto pv) {
       with_vec<T>(vec, [&](auto vt) {
-        gva_fwd_kernel<T, decltype(vt)::value, kFwdChunk, decltype(sm)::value, decltype(pv)::value>
-            <<<grid_for(N, d.G), kThreads, 0, stream>>>(
-                q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), pe.data_ptr<T>(), idx.data_ptr<int64_t>(),
-                out.data_ptr<T>(), softmax ? lse.data_ptr<acc_t<T>>() : nullptr, d);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
+        constexpr int VV = decltype(vt)::value;
+        constexpr bool SM = decltype(sm)::value, PV = decltype(pv)::value;
+        const auto args = std::make_tuple(q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), pe.data_ptr<T>(),
+                                          idx.data_ptr<int64_t>(), out.data_ptr<T>(),
+                                          softmax ? lse.data_ptr<acc_t<T>>() : nullptr, d);
+        auto launch = [&](auto kernel) {
+          std::apply([&](auto... a) { kernel<<<grid_for(N, d.G), kThreads, 0, stream>>>(a...); }, args);
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        };
+        if constexpr (VV > 1) {
+          switch (fwd_variant()) {
+            case FwdVariant::kChunk4: return launch(gva_fwd_kernel<T, VV, 4, SM, PV, false>);
+            case FwdVariant::kChunk8Prefetch: return launch(gva_fwd_kernel<T, VV, 8, SM, PV, true>);
+            case FwdVariant::kChunk4Prefetch: return launch(gva_fwd_kernel<T, VV, 4, SM, PV, true>);
+            default: break;
+          }
+        }
+        launch(gva_fwd_kernel<T, VV, kFwdChunk, SM, PV, false>);
       });
     });
   });
