@@ -62,7 +62,8 @@ from bench_attention import plain as plain_attention  # noqa: E402
 
 CASES = ("train_b32", "train_b32_tf32", "train_b32_bf16", "forward_b32", "infer_1")
 STACKS = ("grt eager", "grt compiled", "grt compiled + CUDA graph", "grt CUDA graph", "anchor", "reference",
-          "grt eager, scatter softmax", "grt CUDA graph, scatter softmax")
+          "grt eager, twin segment_softmax", "grt CUDA graph, twin segment_softmax",
+          "grt eager, twin layer_norm_gelu", "grt CUDA graph, twin layer_norm_gelu")
 
 
 # --------------------------------------------------------------------------- the anchor stack
@@ -254,10 +255,13 @@ def parse_args(argv=None):
     ap.add_argument("--no-compile", action="store_true", help="skip every torch.compile row of grt")
     ap.add_argument("--no-anchor", action="store_true", help="skip the anchor stack")
     ap.add_argument("--reference", action="store_true", help="also time grt's pure-PyTorch reference ops")
-    ap.add_argument("--scatter-softmax", action="store_true",
-                    help="also time grt eager (and its CUDA graphs) with the cloud-wide softmax of ADS/AUS on its "
-                         "scatter twin instead of the fused grt.ops.segment_softmax (the network before that op); "
-                         "on CUDA the op's kernels run only under GRT_SEGMENT_SOFTMAX_CUDA=1, as gpu_session.sh sets")
+    ap.add_argument("--twin-ops", default="",
+                    help="comma list of fused ops (segment_softmax, layer_norm_gelu): also time grt eager (and its "
+                         "CUDA graphs) with that one op on its pure-PyTorch twin (the network before the op: scatters "
+                         "for segment_softmax, PyTorch's layer_norm, GELU and add for layer_norm_gelu); on CUDA the "
+                         "ops' kernels run only under GRT_SEGMENT_SOFTMAX_CUDA=1 / GRT_LAYER_NORM_GELU_CUDA=1, as "
+                         "gpu_session.sh sets")
+    ap.add_argument("--scatter-softmax", action="store_true", help="the same as --twin-ops segment_softmax")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
     ap.add_argument("--quick", action="store_true", help="10 repetitions; no compiled TF32 step")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
@@ -322,19 +326,22 @@ def main(argv=None):
             anchor_diff = float((anchor_logits - eager["forward_b32"]()).abs().max())
             print(f"  anchor vs grt logits, forward_b32: max |diff| {anchor_diff:.3g}")
     print(f"  anchor stack: {anchor_state}")
-    if args.scatter_softmax:
-        # the network as it was before the fused op: the cloud-wide softmax on its scatter twin
-        fused = ops.segment_softmax
-        ops.segment_softmax = ops.reference.segment_softmax
+    twins = [t for t in args.twin_ops.split(",") if t] + (["segment_softmax"] if args.scatter_softmax else [])
+    for op_name in dict.fromkeys(twins):
+        if op_name not in ("segment_softmax", "layer_norm_gelu"):
+            raise SystemExit(f"bench_model: --twin-ops takes segment_softmax and layer_norm_gelu, got {op_name!r}")
+        # the network as it was before the fused op: that op on its pure-PyTorch twin
+        fused = getattr(ops, op_name)
+        setattr(ops, op_name, getattr(ops.reference, op_name))
         try:
             for case in cases:
-                bench.record(case, "grt eager, scatter softmax", eager[case], size.get(case, n_points))
+                bench.record(case, f"grt eager, twin {op_name}", eager[case], size.get(case, n_points))
             if cuda:
                 for case in ("forward_b32", "infer_1"):
-                    bench.record(case, "grt CUDA graph, scatter softmax", cuda_graph(given[case]),
+                    bench.record(case, f"grt CUDA graph, twin {op_name}", cuda_graph(given[case]),
                                  size.get(case, n_points))
         finally:
-            ops.segment_softmax = fused
+            setattr(ops, op_name, fused)
     if args.reference:
         with ops.use_reference():
             for case in cases:

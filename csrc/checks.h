@@ -440,4 +440,67 @@ inline void check_segment_backward_inputs(const at::Tensor& grad, const at::Tens
                    " and ", weights.scalar_type());
 }
 
+// ---- layer_norm_gelu --------------------------------------------------------
+// x (N, C) floating, weight and bias (C,) of x's dtype and device, eps >= 0
+// finite, residual None or x's shape, dtype and device; the backward's grad has
+// x's shape and dtype, mean and rstd are (N,) float32 (float64 for float64 x).
+
+#define GRT_LNG "layer_norm_gelu: "
+
+// dtype of mean and rstd: float64 for float64 x, else float32 (the accumulation type).
+inline at::ScalarType norm_stat_dtype(at::ScalarType st) { return st == at::kDouble ? at::kDouble : at::kFloat; }
+
+inline void norm_like(const at::Tensor& t, const char* name, const at::Tensor& x, bool same_shape) {
+  TORCH_CHECK_TYPE(t.defined(), GRT_LNG, name, " must be a torch.Tensor, got None");
+  TORCH_CHECK_VALUE(t.device() == x.device(), GRT_LNG, name, " is on ", t.device(), " but x is on ", x.device(),
+                    "; they must be on the same device");
+  TORCH_CHECK_TYPE(t.scalar_type() == x.scalar_type(), GRT_LNG, name, " must have the dtype of x (", x.scalar_type(),
+                   "), got ", t.scalar_type());
+  if (same_shape) {
+    TORCH_CHECK_VALUE(t.sizes() == x.sizes(), GRT_LNG, name, " must have the shape of x ", x.sizes(), ", got ",
+                      t.sizes());
+  } else {
+    TORCH_CHECK_VALUE(t.dim() == 1 && t.size(0) == x.size(1), GRT_LNG, name, " must be (C,) = (", x.size(1),
+                      ",), got shape ", t.sizes());
+  }
+}
+
+// What picks the kernel (run before dispatch by the Autograd kernel too, so no sizes: under
+// torch.compile / torch.export they may be symbolic there).
+inline void check_norm_devices(std::initializer_list<std::pair<const at::Tensor*, const char*>> ts) {
+  const at::Tensor* x = ts.begin()->first;
+  for (const auto& [t, name] : ts) {
+    TORCH_CHECK_TYPE(t->defined(), GRT_LNG, name, " must be a torch.Tensor, got None");
+    TORCH_CHECK_VALUE(t->device() == x->device(), GRT_LNG, name, " is on ", t->device(), " but x is on ",
+                      x->device(), "; they must be on the same device");
+  }
+}
+
+inline void check_norm_inputs(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias, double eps,
+                              const std::optional<at::Tensor>& residual) {
+  TORCH_CHECK_TYPE(x.defined(), GRT_LNG "x must be a torch.Tensor, got None");
+  TORCH_CHECK_VALUE(x.dim() == 2, GRT_LNG "x must be a 2-D tensor (N, C), got shape ", x.sizes());
+  TORCH_CHECK_TYPE(at::isFloatingType(x.scalar_type()), GRT_LNG "x must be a floating tensor, got ", x.scalar_type());
+  TORCH_CHECK_VALUE(x.size(1) >= 1 && x.size(1) <= INT32_MAX, GRT_LNG "x must have 1 to 2^31 - 1 channels, got shape ",
+                    x.sizes());
+  TORCH_CHECK_VALUE(std::isfinite(eps) && eps >= 0, GRT_LNG "eps must be finite and >= 0, got ", eps);
+  norm_like(weight, "weight", x, false);
+  norm_like(bias, "bias", x, false);
+  if (residual.has_value() && residual->defined()) norm_like(*residual, "residual", x, true);
+}
+
+inline void check_norm_backward_inputs(const at::Tensor& grad, const at::Tensor& x, const at::Tensor& weight,
+                                       const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& rstd) {
+  check_norm_inputs(x, weight, bias, 0.0, std::nullopt);
+  norm_like(grad, "grad", x, true);
+  for (const auto& [t, name] : {std::pair<const at::Tensor&, const char*>{mean, "mean"}, {rstd, "rstd"}}) {
+    TORCH_CHECK_TYPE(t.defined(), GRT_LNG, name, " must be a torch.Tensor, got None");
+    TORCH_CHECK_VALUE(t.device() == x.device() && t.dim() == 1 && t.size(0) == x.size(0), GRT_LNG, name,
+                      " must be (N,) = (", x.size(0), ",) on ", x.device(), ", got shape ", t.sizes(), " on ",
+                      t.device());
+    TORCH_CHECK_TYPE(t.scalar_type() == norm_stat_dtype(x.scalar_type()), GRT_LNG, name, " must be ",
+                     norm_stat_dtype(x.scalar_type()), " for ", x.scalar_type(), " x, got ", t.scalar_type());
+  }
+}
+
 }  // namespace grt

@@ -3,7 +3,7 @@
 // Kernels are registered per backend in csrc/cpu/<op>.cpp
 // (TORCH_LIBRARY_IMPL(grt, CPU, m)) and csrc/cuda/<op>.cu
 // (TORCH_LIBRARY_IMPL(grt, CUDA, m)), their Autograd kernels in C++ too
-// (csrc/cpu/attention_autograd.cpp, csrc/cpu/segment.cpp); the fake kernels
+// (csrc/cpu/attention_autograd.cpp, csrc/cpu/segment.cpp, csrc/cpu/norm.cpp); the fake kernels
 // that torch.compile traces with live in src/grt/ops/<op>.py.  Call through
 // torch.ops.grt.<name> (or grt.ops).
 //
@@ -70,6 +70,16 @@ TORCH_LIBRARY(grt, m) {
   //   grad, weights: float32/float64 like the forward's output
   //   -> grad_scores in the weights' dtype.
   m.def("segment_softmax_backward(Tensor grad, Tensor weights, Tensor offset, Tensor? mask, bool mean_one) -> Tensor");
+
+  // GELU(LayerNorm(x)) (+ residual), over the last dimension (docs/ops.md).
+  //   x (N, C) floating, weight and bias (C,) of x's dtype, eps >= 0, residual None or (N, C) like x
+  //   -> (y (N, C) like x, mean (N,), rstd (N,)): mean and 1 / sqrt(var + eps) of each row, float32
+  //      (float64 for float64 x), saved for the backward.  GELU is the exact (erf) one.
+  m.def("layer_norm_gelu(Tensor x, Tensor weight, Tensor bias, float eps, Tensor? residual) -> (Tensor, Tensor, Tensor)");
+  //   -> (grad_x like x, grad_weight, grad_bias like weight); the residual's gradient is grad itself.
+  m.def(
+      "layer_norm_gelu_backward(Tensor grad, Tensor x, Tensor weight, Tensor bias, Tensor mean, Tensor rstd) "
+      "-> (Tensor, Tensor, Tensor)");
 }
 
 namespace grt {

@@ -11,15 +11,34 @@ import operator
 
 import torch
 from torch import nn
-import torch.nn.functional as F
 
 from .. import ops, packed
 from ..ops.knn import MAX_K
 from ..packed import check_packed, relative_positions
 
-__all__ = ["GaussianTransformerLayer", "GaussianTransformerBlock"]
+__all__ = ["GaussianTransformerLayer", "GaussianTransformerBlock", "FCNormGELU"]
 
 _MODES = ("gaussian", "softmax")
+
+
+def norm_gelu(norm: nn.LayerNorm, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+    """``GELU(norm(x)) (+ residual)`` through ``grt.ops.layer_norm_gelu`` with ``norm``'s parameters."""
+    return ops.layer_norm_gelu(x, norm.weight, norm.bias, norm.eps, residual)
+
+
+class FCNormGELU(nn.Sequential):
+    """``GELU(LayerNorm(Linear(x))) (+ residual)``: a ``Sequential`` of the three modules (so
+    ``state_dict`` keys and printing are those of ``nn.Sequential(Linear, LayerNorm, GELU)``)
+    whose forward runs the norm and GELU as one op (``grt.ops.layer_norm_gelu``).
+
+    The Linear carries no bias: the norm's shift replaces it.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int):
+        super().__init__(nn.Linear(in_dim, out_dim, bias=False), nn.LayerNorm(out_dim), nn.GELU())
+
+    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        return norm_gelu(self[1], self[0](x), residual)
 
 
 def check_neighbor_count(name: str, num_neighbors) -> int:
@@ -150,10 +169,9 @@ class GaussianTransformerBlock(nn.Module):
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor,
                 neighbors: torch.Tensor | None = None, *, check_neighbors: bool = True,
                 relative: torch.Tensor | None = None) -> torch.Tensor:
-        # FC - Norm - GELU on the way in
-        h = F.gelu(self.norm_in(self.fc_in(features)))
+        # FC - Norm - GELU on the way in (the norm and GELU as one op: grt.ops.layer_norm_gelu)
+        h = norm_gelu(self.norm_in, self.fc_in(features))
         # Gaussian transformer layer
         h = self.attn(points, h, offset, neighbors, check_neighbors=check_neighbors, relative=relative)
-        # FC - Norm - GELU on the way out, then the residual connection
-        h = F.gelu(self.norm_out(self.fc_out(h)))
-        return features + h
+        # FC - Norm - GELU on the way out, and the residual connection, in the same op
+        return norm_gelu(self.norm_out, self.fc_out(h), residual=features)

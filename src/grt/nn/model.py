@@ -15,7 +15,7 @@ from .. import ops
 from ..ops.knn import MAX_K
 from ..ops._ref_sampling import ratio_fraction
 from ..packed import check_packed, host_readable, relative_positions
-from .attention import GaussianTransformerBlock
+from .attention import GaussianTransformerBlock, norm_gelu
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
 
 __all__ = ["GaussianRadarTransformer", "ModelConfig", "InputNormalizer", "TABLE_II"]
@@ -162,6 +162,18 @@ def stacked_level_offsets(offset: torch.Tensor, q: int, stages: int) -> torch.Te
     return kept.cumsum(1).to(offset.dtype)
 
 
+class _Head(nn.Sequential):
+    """``Linear - LayerNorm - GELU - Linear``, the norm and GELU as one op (keys and printing of
+    the plain ``nn.Sequential``)."""
+
+    def __init__(self, width: int, num_classes: int):
+        super().__init__(nn.Linear(width, width, bias=False), nn.LayerNorm(width), nn.GELU(),
+                         nn.Linear(width, num_classes))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self[3](norm_gelu(self[1], self[0](x)))
+
+
 class GaussianRadarTransformer(nn.Module):
     """U-Net of Gaussian transformer blocks for per-point semantic segmentation.
 
@@ -223,10 +235,7 @@ class GaussianRadarTransformer(nn.Module):
         )
         self.decoder = nn.ModuleList(GaussianTransformerBlock(widths[l - 1], **block)
                                      for l in range(len(widths) - 1, 0, -1))
-        self.head = nn.Sequential(
-            nn.Linear(widths[0], widths[0], bias=False), nn.LayerNorm(widths[0]), nn.GELU(),
-            nn.Linear(widths[0], cfg.num_classes),
-        )
+        self.head = _Head(widths[0], cfg.num_classes)
 
     def config(self) -> dict:
         """The config's fields: ``GaussianRadarTransformer(**model.config())`` rebuilds the architecture."""

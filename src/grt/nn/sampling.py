@@ -14,20 +14,19 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import nn
-import torch.nn.functional as F
 
 from .. import ops
 from ..packed import check_packed, gather_rows, host_readable
-from .attention import check_neighbor_count
+from .attention import FCNormGELU, check_neighbor_count
 
 __all__ = ["AttentiveDownsampling", "AttentiveUpsampling"]
 
 
-def _fc_norm_gelu(in_dim: int, out_dim: int) -> nn.Sequential:
+def _fc_norm_gelu(in_dim: int, out_dim: int) -> FCNormGELU:
     # The FC before a LayerNorm carries no bias (the norm's shift replaces it);
     # this also makes the block invariant to the scale of its input, which
     # matters after sums of cloud-normalised attention weights.
-    return nn.Sequential(nn.Linear(in_dim, out_dim, bias=False), nn.LayerNorm(out_dim), nn.GELU())
+    return FCNormGELU(in_dim, out_dim)
 
 
 class AttentiveDownsampling(nn.Module):
@@ -200,7 +199,7 @@ class AttentiveUpsampling(nn.Module):
             weights = ops.segment_softmax(scores, fine_offset, mask=idx >= 0, mean_one=True)
             # y_i = sum_j a_ij * f_j, then FC - Norm - GELU, added to the skip features
             y = (weights * f_j).sum(dim=1).to(f.dtype)
-            return skip + self.out_proj(y)
+            return self.out_proj(y, residual=skip)
 
         # inverse-distance weighted average of the 3 nearest coarse features
         # (padding neighbours: dist2 = +inf, so their weight 1 / (inf + 1e-8) is 0)

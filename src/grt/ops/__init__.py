@@ -15,6 +15,7 @@ from .fps import fps, sample_offsets
 from .knn import knn
 from .attention import gaussian_vector_attention
 from .segment import segment_softmax
+from .norm import layer_norm_gelu
 from . import reference
 
 __all__ = [
@@ -23,6 +24,7 @@ __all__ = [
     "knn",
     "gaussian_vector_attention",
     "segment_softmax",
+    "layer_norm_gelu",
     "use_reference",
     "reference_enabled",
     "set_check_device_values",

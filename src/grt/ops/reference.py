@@ -8,3 +8,4 @@ functions in :mod:`grt.ops`.
 from ._ref_sampling import fps, knn, sample_offsets  # noqa: F401
 from ._ref_attention import gaussian_vector_attention  # noqa: F401
 from ._ref_segment import segment_softmax  # noqa: F401
+from ._ref_norm import layer_norm_gelu  # noqa: F401
