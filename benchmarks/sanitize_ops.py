@@ -6,7 +6,8 @@ forward+backward (both modes, with and without ``pe_in_value``,
 float32/float16/bfloat16/float64, atomics and the deterministic path; the
 vector and scalar paths, strided q/k/v rows and a neighbour-chunk tail) on
 ragged batches with empty, 1-point and fewer-than-k clouds, and segment_softmax forward+backward
-(2-D and masked 3-D scores, every dtype, a cloud over several blocks), and checks each
+(2-D and masked 3-D scores, every dtype, a cloud over several blocks) and layer_norm_gelu
+forward+backward (every width class), and checks each
 against the CPU kernel.  Meant to be run as::
 
     compute-sanitizer --tool memcheck  python benchmarks/sanitize_ops.py
@@ -145,6 +146,31 @@ def check_segment_softmax(checks: list, fast: bool) -> None:
                 checks.append(what)
 
 
+def check_layer_norm_gelu(checks: list, fast: bool) -> None:
+    """torch.ops.grt.layer_norm_gelu forward+backward (every channels-per-lane class and the wide-row path)
+    against the CPU op on the same rounded inputs."""
+    op = torch.ops.grt.layer_norm_gelu.default
+    g = torch.Generator().manual_seed(13)
+    dtypes = (torch.float32,) if fast else (torch.float32, torch.float16, torch.bfloat16, torch.float64)
+    for c in ((32, 300) if fast else (1, 32, 33, 100, 256, 512, 600)):
+        n = 1000
+        base = [torch.randn(n, c, generator=g, dtype=torch.float64) * 2, torch.rand(c, generator=g, dtype=torch.float64) + 0.5,
+                torch.randn(c, generator=g, dtype=torch.float64), torch.randn(n, c, generator=g, dtype=torch.float64)]
+        grad = torch.randn(n, c, generator=g, dtype=torch.float64)
+        for dtype in dtypes:
+            res = []
+            for dev in ("cpu", "cuda"):
+                leaves = [t.to(dtype).to(dev, torch.float64 if dev == "cpu" else dtype).requires_grad_() for t in base]
+                y = op(*leaves[:3], 1e-5, leaves[3])[0]
+                (y.double() * grad.to(dev)).sum().backward()
+                res.append([y.detach().double().cpu()] + [t.grad.double().cpu() for t in leaves])
+            tol = 1e-4 if dtype in (torch.float32, torch.float64) else 3e-2
+            for name, a, b in zip(("y", "x", "weight", "bias", "residual"), *res):
+                err = (a - b).norm() / b.norm().clamp_min(1.0)
+                assert err < tol, f"layer_norm_gelu C={c} {dtype}: {name} error {err}"
+            checks.append(f"layer_norm_gelu C={c} {dtype}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fast", action="store_true",
@@ -157,6 +183,7 @@ def main() -> None:
         check_knn(checks, small)
     check_attention(checks, args.fast)
     check_segment_softmax(checks, args.fast)
+    check_layer_norm_gelu(checks, args.fast)
     torch.cuda.synchronize()
     print(f"sanitize_ops: {len(checks)} checks ok on {torch.cuda.get_device_name()} (grt {grt.__version__})")
 

@@ -35,7 +35,8 @@ Choices where the paper leaves room (``docs/model.md`` is followed otherwise):
   ``torch.compile(fullgraph=True)``).  Without them ``torch.compile(fullgraph=True)``
   works too: each ``grt.ops.fps`` then reads its own total inside the op (a
   data-dependent output size, no graph break).  No other module syncs: the
-  cloud-wide softmax uses scatter/index-add kernels over per-row cloud ids.
+  cloud-wide softmax (:func:`grt.ops.segment_softmax`) reads the offsets on
+  the device.
 * Validation: each module checks its own arguments (widths, ``point_dim``,
   ``num_neighbors <= grt.ops.knn.MAX_K``) and the packed input once per call
   (:func:`grt.packed.check_packed`; offset values where host-readable, i.e.
@@ -49,7 +50,7 @@ Choices where the paper leaves room (``docs/model.md`` is followed otherwise):
   backward are bitwise repeatable.
 """
 
-from .attention import GaussianTransformerBlock, GaussianTransformerLayer
+from .attention import FCNormGELU, GaussianTransformerBlock, GaussianTransformerLayer
 from .model import TABLE_II, GaussianRadarTransformer, InputNormalizer, ModelConfig
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
 from .segment import segment_softmax, segment_sum
@@ -57,6 +58,7 @@ from .segment import segment_softmax, segment_sum
 __all__ = [
     "GaussianTransformerLayer",
     "GaussianTransformerBlock",
+    "FCNormGELU",
     "AttentiveDownsampling",
     "AttentiveUpsampling",
     "GaussianRadarTransformer",
