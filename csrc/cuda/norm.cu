@@ -112,7 +112,7 @@ __global__ void __launch_bounds__(kWarps * 32)
                       T* __restrict__ gx, acc_t<T>* __restrict__ part_w, acc_t<T>* __restrict__ part_b, int64_t N,
                       int C) {
   using A = acc_t<T>;
-  extern __shared__ unsigned char smem_raw[];
+  extern __shared__ __align__(16) unsigned char smem_raw[];
   A* sw = reinterpret_cast<A*>(smem_raw);  // (C,) grad_weight sums of the block
   A* sb = sw + C;                          // (C,) grad_bias sums
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
