@@ -624,6 +624,9 @@ def test_compile_does_not_recompile_every_batch(tmp_path, monkeypatch):
 
     real = torch.compile
     monkeypatch.setattr(torch, "compile", lambda m, **kw: real(m, backend="eager", **kw))  # no C++ compiler
+    # dynamo's caches start empty: a model compiled by an earlier test in this process shares the
+    # forward's code object, and its cache entries made this count 10-11 graphs
+    torch._dynamo.reset()
     counters.clear()
     res = train(_cfg(tmp_path, "c", compile=True, epochs=2, model=ModelConfig(widths=(8, 16), num_neighbors=8)),
                 train_set=_Clouds(10, seed=1), val_set=_Clouds(3, seed=2))
