@@ -139,6 +139,8 @@ def test_wrapper_shapes_autocast_mixed_dtypes_and_reference():
         reference.layer_norm_gelu(x.double(), w, b)
     with pytest.raises(RuntimeError):
         grt.ops.layer_norm_gelu(x.double(), w, b)
+    # a norm without affine parameters (None) follows the twin
+    torch.testing.assert_close(grt.ops.layer_norm_gelu(x, None, None), F.gelu(F.layer_norm(x, (20,))))
     with grt.ops.use_reference():
         torch.testing.assert_close(grt.ops.layer_norm_gelu(x, w, b, 1e-3), F.gelu(F.layer_norm(x, (20,), w, b, 1e-3)))
 

@@ -72,8 +72,7 @@ def layer_norm_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, e
     (:func:`grt.ops.use_reference`) is twice differentiable.  Inputs the op does not take
     (mixed dtypes, ``eps`` not a number) follow the twin, which behaves as PyTorch does.
     """
-    if reference_enabled() or (x.is_cuda and not CUDA_KERNELS) or not isinstance(x, torch.Tensor) \
-            or x.dim() == 0:
+    if not isinstance(x, torch.Tensor) or x.dim() == 0 or reference_enabled() or (x.is_cuda and not CUDA_KERNELS):
         return _ref_norm.layer_norm_gelu(x, weight, bias, eps, residual)
     if torch.is_autocast_enabled(x.device.type):
         if not x.is_cuda:  # CPU autocast runs layer_norm in the input's dtype: the twin does just that
