@@ -48,6 +48,10 @@ bool set_device_value_checks(bool enabled);  // returns the previous setting
 
 // ---- metadata (never reads tensor data) -------------------------------------
 
+// The kernels' accumulation type, the dtype of the attention's lse, segment_softmax's weights and
+// layer_norm_gelu's mean / rstd: float64 for float64 inputs, else float32.
+inline at::ScalarType accumulation_dtype(at::ScalarType st) { return st == at::kDouble ? at::kDouble : at::kFloat; }
+
 inline void check_rank(const at::Tensor& t, int64_t ndim, const char* name) {
   TORCH_CHECK_VALUE(t.dim() == ndim, name, " must be a ", ndim, "-D tensor, got shape ", t.sizes());
 }
@@ -249,8 +253,6 @@ GRT_HD int64_t cloud_of(const index_t* off, int64_t B, int64_t row) {
 
 using NamedTensor = std::pair<const char*, const at::Tensor*>;
 
-// dtype of lse, the kernels' accumulation type: float64 for float64 inputs, else float32.
-inline at::ScalarType attention_lse_dtype(at::ScalarType st) { return st == at::kDouble ? at::kDouble : at::kFloat; }
 
 // Each named tensor is defined (Python passes None as an undefined tensor)
 // and on the device of the first one.
@@ -323,7 +325,7 @@ inline void check_attention_backward_devices(const at::Tensor& grad_out, const a
 }
 
 // The backward's extra inputs: grad_out (N, C) like q; in softmax mode the
-// forward's out (N, C) like q and lse (N, C) in attention_lse_dtype.
+// forward's out (N, C) like q and lse (N, C) in accumulation_dtype.
 inline void check_attention_backward_inputs(const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& out,
                                             const at::Tensor& lse, bool softmax) {
   check_attention_backward_devices(grad_out, q, out, lse);
@@ -332,7 +334,7 @@ inline void check_attention_backward_inputs(const at::Tensor& grad_out, const at
   TORCH_CHECK_TYPE(grad_out.scalar_type() == q.scalar_type(), GRT_ATTN "grad_out has dtype ",
                    grad_out.scalar_type(), " but q has ", q.scalar_type());
   if (!softmax) return;
-  const at::ScalarType lse_dtype = attention_lse_dtype(q.scalar_type());
+  const at::ScalarType lse_dtype = accumulation_dtype(q.scalar_type());
   TORCH_CHECK_VALUE(out.sizes() == q.sizes() && lse.sizes() == q.sizes(),
                     GRT_ATTN "softmax mode needs the forward's out and lse, both (N, C) = ", q.sizes(), ", got ",
                     out.sizes(), " and ", lse.sizes());
@@ -373,8 +375,6 @@ inline void check_attention_idx(const at::Tensor& idx, int64_t M) {
 
 #define GRT_SEGSM "segment_softmax: "
 
-// dtype of the weights: float64 for float64 scores, else float32 (the accumulation type).
-inline at::ScalarType segment_weight_dtype(at::ScalarType st) { return st == at::kDouble ? at::kDouble : at::kFloat; }
 
 inline void segment_same_device(const at::Tensor& t, const char* name, const at::Tensor& like, const char* like_name) {
   TORCH_CHECK_VALUE(t.device() == like.device(), GRT_SEGSM, name, " is on ", t.device(), " but ", like_name, " is on ",
@@ -447,8 +447,6 @@ inline void check_segment_backward_inputs(const at::Tensor& grad, const at::Tens
 
 #define GRT_LNG "layer_norm_gelu: "
 
-// dtype of mean and rstd: float64 for float64 x, else float32 (the accumulation type).
-inline at::ScalarType norm_stat_dtype(at::ScalarType st) { return st == at::kDouble ? at::kDouble : at::kFloat; }
 
 inline void norm_like(const at::Tensor& t, const char* name, const at::Tensor& x, bool same_shape) {
   TORCH_CHECK_TYPE(t.defined(), GRT_LNG, name, " must be a torch.Tensor, got None");
@@ -498,8 +496,8 @@ inline void check_norm_backward_inputs(const at::Tensor& grad, const at::Tensor&
     TORCH_CHECK_VALUE(t.device() == x.device() && t.dim() == 1 && t.size(0) == x.size(0), GRT_LNG, name,
                       " must be (N,) = (", x.size(0), ",) on ", x.device(), ", got shape ", t.sizes(), " on ",
                       t.device());
-    TORCH_CHECK_TYPE(t.scalar_type() == norm_stat_dtype(x.scalar_type()), GRT_LNG, name, " must be ",
-                     norm_stat_dtype(x.scalar_type()), " for ", x.scalar_type(), " x, got ", t.scalar_type());
+    TORCH_CHECK_TYPE(t.scalar_type() == accumulation_dtype(x.scalar_type()), GRT_LNG, name, " must be ",
+                     accumulation_dtype(x.scalar_type()), " for ", x.scalar_type(), " x, got ", t.scalar_type());
   }
 }
 

@@ -137,7 +137,7 @@ std::tuple<at::Tensor, at::Tensor> gva_forward_cpu(const at::Tensor& q_, const a
   const int64_t N = q.size(0), C = q.size(1), M = k.size(0), K = idx.size(1);
   const RowStrides ld = row_strides(q, k, v);
   auto out = at::empty({N, C}, q.options());
-  const auto lse_options = q.options().dtype(attention_lse_dtype(q.scalar_type()));
+  const auto lse_options = q.options().dtype(accumulation_dtype(q.scalar_type()));
   auto lse = softmax ? at::empty({N, C}, lse_options) : at::empty({0}, lse_options);
   if (N == 0 || C == 0) {
     check_attention_idx(idx, M);

@@ -41,7 +41,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> layer_norm_gelu_composite(const a
   auto [h, mean, rstd] = at::native_layer_norm(to_acc(x), {C}, to_acc(weight), to_acc(bias), eps);
   at::Tensor y = at::gelu(h);
   if (residual.has_value() && residual->defined()) y.add_(*residual);
-  const auto st = norm_stat_dtype(x.scalar_type());
+  const auto st = accumulation_dtype(x.scalar_type());
   return {y.to(x.scalar_type()), mean.reshape({N}).to(st), rstd.reshape({N}).to(st)};
 }
 

@@ -74,7 +74,7 @@ at::Tensor segment_softmax_cpu(const at::Tensor& scores, const at::Tensor& offse
   int64_t N, K, C;
   geometry(scores, N, K, C);
   const at::Tensor x = scores.contiguous();
-  at::Tensor w = at::empty(scores.sizes(), scores.options().dtype(segment_weight_dtype(scores.scalar_type())));
+  at::Tensor w = at::empty(scores.sizes(), scores.options().dtype(accumulation_dtype(scores.scalar_type())));
   if (w.numel() == 0) return w;
   const at::Tensor off = host_offsets(offset);
   at::Tensor keep;

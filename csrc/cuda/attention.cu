@@ -46,8 +46,8 @@
 
 #include <cstdint>
 #include <cstdlib>
-#include <initializer_list>
 #include <cstring>
+#include <initializer_list>
 #include <tuple>
 #include <type_traits>
 
@@ -237,16 +237,6 @@ struct Chunk {
   }
 };
 
-// The raw key rows of the chunk after the current one, loaded while the current one is computed
-// (PF = true; first read at the next chunk): the index round trip of every chunk but the first
-// overlaps with arithmetic instead of preceding the chunk's data loads.
-template <int KC, bool PF>
-struct NextIndex {
-  int64_t raw[KC];
-};
-template <int KC>
-struct NextIndex<KC, false> {};
-
 // ----------------------------------------------------------------- forward
 
 template <typename T, int V, int KC, bool SOFTMAX, bool PIV, bool PF = false>
@@ -269,14 +259,16 @@ __global__ void __launch_bounds__(kThreads)
       mx[i] = -INFINITY;
       s[i] = A(0);
     }
-    NextIndex<KC, PF> next;
-    if constexpr (PF) Chunk<T, V, KC>::load_raw(in, 0, d, next.raw);
+    // PF: the raw key rows of the next chunk, loaded while the current one is computed, so the
+    // index round trip of every chunk but the first overlaps with arithmetic (unused otherwise)
+    int64_t next[KC];
+    if constexpr (PF) Chunk<T, V, KC>::load_raw(in, 0, d, next);
     for (int j0 = 0; j0 < d.K; j0 += KC) {
       Chunk<T, V, KC> ch;
       if constexpr (PF) {
-        ch.set_index(next.raw, d);
+        ch.set_index(next, d);
         ch.load_data(pn, k, v, j0, c0, d);
-        Chunk<T, V, KC>::load_raw(in, j0 + KC, d, next.raw);  // -1 past K: nothing read
+        Chunk<T, V, KC>::load_raw(in, j0 + KC, d, next);  // -1 past K: nothing read
       } else {
         ch.load(in, pn, k, v, j0, c0, d);
       }
@@ -581,7 +573,7 @@ std::tuple<at::Tensor, at::Tensor> gva_forward_cuda(const at::Tensor& q_, const 
        idx = idx_.contiguous();
   const int64_t N = q.size(0), C = q.size(1), M = k.size(0);
   auto out = uninitialized({N, C}, q.options());
-  const auto lse_options = q.options().dtype(attention_lse_dtype(q.scalar_type()));
+  const auto lse_options = q.options().dtype(accumulation_dtype(q.scalar_type()));
   auto lse = softmax ? uninitialized({N, C}, lse_options) : uninitialized({0}, lse_options);
   if (N == 0 || C == 0) return {out, lse};
   Dims d = make_dims(q, k, v, M == 0 ? 0 : idx.size(1));  // no key rows: every neighbour is absent
@@ -656,7 +648,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> gva_backward_cuda(
     return {gq, at::zeros({M, C}, k.options()), at::zeros({M, C}, v.options()), gpe};
   }
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
-  const bool acc_is_t = attention_lse_dtype(q.scalar_type()) == q.scalar_type();
+  const bool acc_is_t = accumulation_dtype(q.scalar_type()) == q.scalar_type();
   at::Tensor gk, gv, scratch, gk_acc, gv_acc, rowptr, perm;
   if (deterministic) {
     gk = uninitialized({M, C}, k.options());
@@ -668,7 +660,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> gva_backward_cuda(
     zero_async(gk, stream);
     zero_async(gv, stream);
   } else {  // half types: one float32 scratch (2, M, C), cast afterwards
-    scratch = uninitialized({2, M, C}, k.options().dtype(attention_lse_dtype(q.scalar_type())));
+    scratch = uninitialized({2, M, C}, k.options().dtype(accumulation_dtype(q.scalar_type())));
     zero_async(scratch, stream);
     gk_acc = scratch[0];
     gv_acc = scratch[1];

@@ -214,7 +214,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> layer_norm_gelu_cuda(const at::Te
   const int64_t N = x.size(0);
   const int C = static_cast<int>(x.size(1));
   at::Tensor y = at::empty_like(x);
-  const auto st = x.options().dtype(norm_stat_dtype(x.scalar_type()));
+  const auto st = x.options().dtype(accumulation_dtype(x.scalar_type()));
   at::Tensor mean = at::empty({N}, st), rstd = at::empty({N}, st);
   if (N == 0) return {y, mean, rstd};
   const int64_t blocks = std::min<int64_t>((N + kWarps - 1) / kWarps, static_cast<int64_t>(sm_count()) * 16);
@@ -246,7 +246,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> layer_norm_gelu_backward_cuda(
   if (N == 0) return {gx, gw.zero_(), gb.zero_()};
   const int64_t per_block = static_cast<int64_t>(kWarps) * kRowsPerWarp;
   const int G = static_cast<int>(std::min<int64_t>((N + per_block - 1) / per_block, static_cast<int64_t>(sm_count()) * 4));
-  const auto st = x.options().dtype(norm_stat_dtype(x.scalar_type()));
+  const auto st = x.options().dtype(accumulation_dtype(x.scalar_type()));
   at::Tensor part_w = at::empty({G, C}, st), part_b = at::empty({G, C}, st);
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "grt_layer_norm_gelu_backward_cuda", [&] {

@@ -238,7 +238,7 @@ at::Tensor segment_softmax_cuda(const at::Tensor& scores, const at::Tensor& offs
                                 const std::optional<at::Tensor>& mask, bool mean_one) {
   check_segment_inputs(scores, offset, mask);
   const c10::cuda::CUDAGuard guard(scores.device());
-  const at::ScalarType wt = segment_weight_dtype(scores.scalar_type());
+  const at::ScalarType wt = accumulation_dtype(scores.scalar_type());
   at::Tensor w = at::empty(scores.sizes(), scores.options().dtype(wt));
   const int64_t B = offset.numel();
   if (w.numel() == 0 || B == 0) return w.zero_();

@@ -19,7 +19,7 @@ import torch
 from grt import _C
 
 from . import _ref_attention
-from ._checks import values_checkable
+from ._checks import accumulation_dtype, values_checkable
 from ._state import reference_enabled
 
 __all__ = ["gaussian_vector_attention"]
@@ -30,9 +30,8 @@ __all__ = ["gaussian_vector_attention"]
 
 @torch.library.register_fake("grt::gaussian_vector_attention")
 def _fwd_fake(q, k, v, pe, idx, mode, pe_in_value):
-    lse_dtype = torch.float64 if q.dtype == torch.float64 else torch.float32  # the kernels' accumulation type
     lse_shape = tuple(q.shape) if mode == "softmax" else (0,)
-    return q.new_empty(q.shape), q.new_empty(lse_shape, dtype=lse_dtype)
+    return q.new_empty(q.shape), q.new_empty(lse_shape, dtype=accumulation_dtype(q.dtype))
 
 
 @torch.library.register_fake("grt::gaussian_vector_attention_backward")

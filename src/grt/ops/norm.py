@@ -17,19 +17,17 @@ import torch
 from grt import _C  # noqa: F401  (loads the kernels)
 
 from . import _ref_norm
+from ._checks import accumulation_dtype
 from ._state import reference_enabled
 
 __all__ = ["layer_norm_gelu"]
 
 
-def _stat_dtype(dtype: torch.dtype) -> torch.dtype:
-    return torch.float64 if dtype == torch.float64 else torch.float32
-
-
 @torch.library.register_fake("grt::layer_norm_gelu")
 def _fwd_fake(x, weight, bias, eps, residual):
-    n = x.shape[0]
-    return x.new_empty(x.shape), x.new_empty((n,), dtype=_stat_dtype(x.dtype)), x.new_empty((n,), dtype=_stat_dtype(x.dtype))
+    stats = (x.shape[0],)
+    return x.new_empty(x.shape), x.new_empty(stats, dtype=accumulation_dtype(x.dtype)), \
+        x.new_empty(stats, dtype=accumulation_dtype(x.dtype))
 
 
 @torch.library.register_fake("grt::layer_norm_gelu_backward")
@@ -82,8 +80,7 @@ def layer_norm_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, e
     if not (isinstance(weight, torch.Tensor) and isinstance(bias, torch.Tensor)) or \
             weight.dtype != x.dtype or bias.dtype != x.dtype or not isinstance(eps, (int, float)):
         return _ref_norm.layer_norm_gelu(x, weight, bias, eps, residual)
-    fuse_residual = residual is not None and isinstance(residual, torch.Tensor) and residual.dtype == x.dtype \
-        and residual.shape == x.shape
+    fuse_residual = isinstance(residual, torch.Tensor) and residual.dtype == x.dtype and residual.shape == x.shape
     # (rows, C) without a size inference (-1), so data-dependent row counts trace without a guard
     flat = (lambda t: t) if x.dim() == 2 else (lambda t: t.flatten(0, -2) if t.dim() > 2 else t.unsqueeze(0))
     y, _, _ = _FWD(flat(x), weight, bias, float(eps), flat(residual) if fuse_residual else None)

@@ -17,18 +17,15 @@ import torch
 from grt import _C  # noqa: F401  (loads the kernels)
 
 from . import _ref_segment
+from ._checks import accumulation_dtype
 from ._state import reference_enabled
 
 __all__ = ["segment_softmax"]
 
 
-def _weight_dtype(dtype: torch.dtype) -> torch.dtype:
-    return torch.float64 if dtype == torch.float64 else torch.float32
-
-
 @torch.library.register_fake("grt::segment_softmax")
 def _fwd_fake(scores, offset, mask, mean_one):
-    return scores.new_empty(scores.shape, dtype=_weight_dtype(scores.dtype))
+    return scores.new_empty(scores.shape, dtype=accumulation_dtype(scores.dtype))
 
 
 @torch.library.register_fake("grt::segment_softmax_backward")
