@@ -13,6 +13,8 @@
 #                build files).  Copied into .devcarry/ and carried, a later call on a fresh machine
 #                reuses it instead of compiling (its Python files are refreshed from the checkout).
 #   tests        pytest -x -k cuda over tests/          tests-all   the whole suite
+#   tests-new    the CUDA cases of the ops whose kernels have not yet run on a GPU (layer_norm_gelu,
+#                segment_softmax) and of the network, predictor and trainer that call them
 #   tests-fps    the CUDA cases of tests/test_fps_small_cuda.py, test_fps.py and test_knn.py
 #   sanitize     compute-sanitizer memcheck over benchmarks/sanitize_ops.py, then racecheck --fast
 #   torch-cluster  JIT-build torch_cluster's fps/knn (also done on first use by sampling/model; minutes
@@ -199,6 +201,9 @@ for spec in "$@"; do
     case $stage in
         build) build_stage ;;
         tests) run_stage tests python3 -m pytest -q -x -k cuda "${args[@]}" "$REPO/tests" ;;
+        tests-new) run_stage tests-new python3 -m pytest -q -k cuda "${args[@]}" "$REPO/tests/test_norm.py" \
+                       "$REPO/tests/test_segment.py" "$REPO/tests/test_properties_segment.py" "$REPO/tests/test_nn.py" \
+                       "$REPO/tests/test_predictor.py" "$REPO/tests/test_train.py" "$REPO/tests/test_losses.py" ;;
         tests-all) run_stage tests-all python3 -m pytest -q -x "${args[@]}" "$REPO/tests" ;;
         tests-fps) run_stage tests-fps python3 -m pytest -q "${args[@]}" "$REPO/tests/test_fps_small_cuda.py" \
                        "$REPO/tests/test_fps.py" "$REPO/tests/test_knn.py" -k cuda ;;
