@@ -298,6 +298,54 @@ def test_ads_known_sample_count_and_errors():
         AttentiveDownsampling(4, 8, mode="avgpool")
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("mode", ["attentive", "maxpool"])
+def test_ads_given_self_knn_is_its_own_knn_bit_for_bit(mode, device):
+    """The first k columns of the points' self-kNN (k2 >= k) at the centres are the centres' kNN:
+    the same output bit for bit, on clouds smaller than k and k2, with duplicate points (ties)."""
+    points, features, offset = make_batch([40, 5, 0, 12, 1, 23], channels=6, seed=7)
+    points[3:9] = points[2]  # ties: equal distances go to the lower row in both indexes
+    points, features, offset = points.to(device), features.to(device), offset.to(device)
+    ads = seeded(lambda: AttentiveDownsampling(6, 10, num_neighbors=9, mode=mode)).to(device)
+    new_offset = ops.sample_offsets(offset, 0.5)
+    want = ads(points, features, offset, new_offset=new_offset)
+    for k2 in (9, 16):
+        self_knn, _ = ops.knn(points, offset, points, offset, k2)
+        got = ads(points, features, offset, new_offset=new_offset, neighbors=self_knn)
+        for a, b in zip(got, want):
+            assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="fewer than num_neighbors=9"):
+        ads(points, features, offset, neighbors=self_knn[:, :8])
+    with pytest.raises(ValueError, match="neighbors must be an"):
+        ads(points, features, offset, neighbors=self_knn[:-1])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("ads", [True, False])
+def test_model_reuses_the_level_knn_for_downsampling(ads, device, monkeypatch):
+    """The network hands each level's self-kNN to its ADS: 4 kNN calls fewer per forward for the
+    paper's config, the same logits and gradients as when every ADS runs its own kNN."""
+    points, features, offset = [t.to(device) for t in make_batch([300, 12, 0, 57, 1], seed=12)]
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, ads=ads)).to(device)
+    calls = []
+    knn = ops.knn
+    monkeypatch.setattr(ops, "knn", lambda *a, **kw: calls.append(1) or knn(*a, **kw))
+    logits = model(points, features, offset)
+    grads = torch.autograd.grad(logits.square().sum(), list(model.parameters()))
+    reusing = len(calls)
+    forward = AttentiveDownsampling.forward
+    monkeypatch.setattr(AttentiveDownsampling, "forward",
+                        lambda self, *a, neighbors=None, **kw: forward(self, *a, **kw))
+    calls.clear()
+    want = model(points, features, offset)
+    want_grads = torch.autograd.grad(want.square().sum(), list(model.parameters()))
+    stages = len(SMALL) - 1
+    assert (reusing, len(calls)) == (2 * stages + 1, 3 * stages + 1)
+    assert torch.equal(logits, want)
+    for g, w in zip(grads, want_grads):  # CUDA backwards sum with atomics: equal up to their order
+        assert torch.equal(g, w) if device == "cpu" else torch.allclose(g, w, rtol=1e-5, atol=1e-6)
+
+
 # ----------------------------------------------------------------------------- AUS
 
 

@@ -289,7 +289,11 @@ class GaussianRadarTransformer(nn.Module):
         # encoder: downsampling (FPS + ADS / max pooling) then a GTB per level
         p, o = points, offset
         for l in range(stages):
-            p, x, o = self.down[l](p, x, o, new_offset=offsets[l + 1], num_samples=num_samples[l])
+            # the centres' kNN among the level's points: the first rows of that level's own kNN
+            # (sorted by distance, so exact) when it has at least as many neighbours; else a kNN
+            reuse = neighbors if neighbors.shape[1] >= self.down[l].num_neighbors else None
+            p, x, o = self.down[l](p, x, o, new_offset=offsets[l + 1], num_samples=num_samples[l],
+                                   neighbors=reuse, check_neighbors=False)
             neighbors = self.encoder[l].neighbors(p, o)
             rel = relative_positions(p, p, neighbors)
             x = self.encoder[l](p, x, o, neighbors, check_neighbors=False, relative=rel)

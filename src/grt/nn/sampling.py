@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from .. import ops
-from ..packed import check_packed, gather_rows, host_readable
+from ..packed import check_neighbors as check_neighbors_index, check_packed, gather_rows, host_readable
 from .attention import FCNormGELU, check_neighbor_count
 
 __all__ = ["AttentiveDownsampling", "AttentiveUpsampling"]
@@ -58,11 +58,23 @@ class AttentiveDownsampling(nn.Module):
         mode: ``"attentive"`` or ``"maxpool"``.
         point_dim: ``D``.
 
-    ``forward(points (N, D), features (N, in_dim), offset (B,), *, new_offset=None, num_samples=None)
-    -> (points (M, D), features (M, out_dim), offset (B,))`` of the sampled centres,
-    ``M = new_offset[-1]``.  ``new_offset`` (from ``grt.ops.sample_offsets``)
-    and the int ``num_samples`` may be passed in when known; otherwise ``M`` is
-    read back from the device once (the one host sync of this module).
+    ``forward(points (N, D), features (N, in_dim), offset (B,), *, new_offset=None, num_samples=None,
+    neighbors=None, check_neighbors=True) -> (points (M, D), features (M, out_dim), offset (B,))``
+    of the sampled centres, ``M = new_offset[-1]``.  ``new_offset`` (from
+    ``grt.ops.sample_offsets``) and the int ``num_samples`` may be passed in
+    when known; otherwise ``M`` is read back from the device once (the one host
+    sync of this module).
+
+    ``neighbors``: the self-kNN of the input points as ``grt.ops.knn(points,
+    offset, points, offset, k2)`` returns it, with ``k2 >= num_neighbors``
+    (the index a GTB on the same points has computed).  The centres are input
+    points, and kNN rows are sorted by (distance, row), so the first
+    ``num_neighbors`` entries of a centre's row are exactly its kNN among the
+    input points: the module takes them instead of running its own kNN
+    (the network does this at every level; the result is the same, bit for
+    bit).  Its shape, dtype and device are always checked; with
+    ``check_neighbors`` (and CPU tensors) the rows' clouds too, but not the
+    order: an index not made by ``grt.ops.knn`` gives other neighbourhoods.
     """
 
     def __init__(self, in_dim: int, out_dim: int, num_neighbors: int = 9, ratio: float = 0.5,
@@ -88,15 +100,26 @@ class AttentiveDownsampling(nn.Module):
                 f"ratio={self.ratio}, mode={self.mode!r}, point_dim={self.point_dim}")
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
-                new_offset: torch.Tensor | None = None, num_samples: int | None = None):
-        offset = check_packed("AttentiveDownsampling", points, features, offset, self.point_dim, self.in_dim)
+                new_offset: torch.Tensor | None = None, num_samples: int | None = None,
+                neighbors: torch.Tensor | None = None, check_neighbors: bool = True):
+        name = "AttentiveDownsampling"
+        offset = check_packed(name, points, features, offset, self.point_dim, self.in_dim)
+        if neighbors is not None:
+            check_neighbors_index(name, neighbors, offset, points.shape[0], check_values=check_neighbors)
+            if neighbors.shape[1] < self.num_neighbors:
+                raise ValueError(f"{name}: neighbors has {neighbors.shape[1]} columns, fewer than "
+                                 f"num_neighbors={self.num_neighbors}")
         # farthest point sampling picks the centres of each cloud
         if new_offset is None:
             new_offset = ops.sample_offsets(offset, self.ratio)
         centre_idx = ops.fps(points, offset, new_offset, num_samples)
         centres = points.index_select(0, centre_idx)
-        # local areas: the k nearest input points of every centre, same cloud
-        idx, _ = ops.knn(centres, new_offset, points, offset, self.num_neighbors)
+        # local areas: the k nearest input points of every centre, same cloud; a centre is an input
+        # point, so these are the first k of its row in the points' own kNN index when one is given
+        if neighbors is None:
+            idx, _ = ops.knn(centres, new_offset, points, offset, self.num_neighbors)
+        else:
+            idx = neighbors.index_select(0, centre_idx)[:, :self.num_neighbors]
         valid = (idx >= 0).unsqueeze(-1)
 
         if self.mode == "attentive":
