@@ -318,29 +318,38 @@ def test_ads_given_self_knn_is_its_own_knn_bit_for_bit(mode, device):
         ads(points, features, offset, neighbors=self_knn[:, :8])
     with pytest.raises(ValueError, match="neighbors must be an"):
         ads(points, features, offset, neighbors=self_knn[:-1])
+    # the centres' rows given (FPS skipped): the same output; a malformed index names the argument
+    rows = ops.fps(points, offset, new_offset)
+    got = ads(points, features, offset, new_offset=new_offset, num_samples=rows.shape[0], sample_idx=rows)
+    assert all(torch.equal(a, b) for a, b in zip(got, want))
+    for bad in (rows.int(), rows[:-1], rows[:, None]):
+        with pytest.raises(ValueError, match="sample_idx must be the"):
+            ads(points, features, offset, new_offset=new_offset, num_samples=rows.shape[0], sample_idx=bad)
 
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("ads", [True, False])
-def test_model_reuses_the_level_knn_for_downsampling(ads, device, monkeypatch):
-    """The network hands each level's self-kNN to its ADS: 4 kNN calls fewer per forward for the
-    paper's config, the same logits and gradients as when every ADS runs its own kNN."""
+def test_model_reuses_the_level_knn_and_fps_for_downsampling(ads, device, monkeypatch):
+    """The network hands each level's self-kNN to its ADS, and from the second ADS on the centres
+    (the first rows of every cloud: an FPS sample is its own FPS): 4 kNN and 3 FPS calls fewer per
+    forward for the paper's config, the same logits and gradients as when every ADS runs its own."""
     points, features, offset = [t.to(device) for t in make_batch([300, 12, 0, 57, 1], seed=12)]
     model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, ads=ads)).to(device)
-    calls = []
-    knn = ops.knn
-    monkeypatch.setattr(ops, "knn", lambda *a, **kw: calls.append(1) or knn(*a, **kw))
+    calls = {"knn": 0, "fps": 0}
+    for op in calls:
+        monkeypatch.setattr(ops, op, lambda *a, _op=getattr(ops, op), _name=op, **kw:
+                            calls.__setitem__(_name, calls[_name] + 1) or _op(*a, **kw))
     logits = model(points, features, offset)
     grads = torch.autograd.grad(logits.square().sum(), list(model.parameters()))
-    reusing = len(calls)
+    reusing = dict(calls)
     forward = AttentiveDownsampling.forward
     monkeypatch.setattr(AttentiveDownsampling, "forward",
-                        lambda self, *a, neighbors=None, **kw: forward(self, *a, **kw))
-    calls.clear()
+                        lambda self, *a, neighbors=None, sample_idx=None, **kw: forward(self, *a, **kw))
+    calls.update(knn=0, fps=0)
     want = model(points, features, offset)
     want_grads = torch.autograd.grad(want.square().sum(), list(model.parameters()))
     stages = len(SMALL) - 1
-    assert (reusing, len(calls)) == (2 * stages + 1, 3 * stages + 1)
+    assert reusing == {"knn": 2 * stages + 1, "fps": 1} and calls == {"knn": 3 * stages + 1, "fps": stages}
     assert torch.equal(logits, want)
     for g, w in zip(grads, want_grads):  # CUDA backwards sum with atomics: equal up to their order
         assert torch.equal(g, w) if device == "cpu" else torch.allclose(g, w, rtol=1e-5, atol=1e-6)

@@ -79,6 +79,31 @@ def test_fps_matches_reference(batch, ratio):
 
 
 @SETTINGS
+@given(batch=ragged_batches(), ratios=st.lists(st.floats(0.01, 1.0), min_size=2, max_size=4),
+       nan_rows=st.lists(st.integers(0, 10**6), max_size=2))
+def test_fps_of_an_fps_sample_is_its_prefix(batch, ratios, nan_rows):
+    """The network's levels: an FPS sample in FPS order is its own FPS, so every later level's
+    centres are the first rows of each cloud (grt.packed.cloud_prefix_rows), with ties and NaN."""
+    points, offset = batch
+    for r in nan_rows:
+        if points.shape[0]:
+            points[r % points.shape[0]] = float("nan")
+    new_offset = grt.ops.sample_offsets(offset, ratios[0])
+    points, offset = points[grt.ops.fps(points, offset, new_offset)], new_offset
+    for ratio in ratios[1:]:
+        new_offset = grt.ops.sample_offsets(offset, ratio)
+        m = int(new_offset[-1])
+        prefix = grt.packed.cloud_prefix_rows(offset, new_offset, m)
+        assert torch.equal(grt.ops.fps(points, offset, new_offset), prefix)
+        assert torch.equal(ref.fps(points, offset, new_offset), prefix)
+        if CUDA_READY:
+            cuda_args = _on_cuda(points, offset, new_offset)
+            assert torch.equal(grt.ops.fps(*cuda_args).cpu(), prefix)
+            assert torch.equal(grt.packed.cloud_prefix_rows(*cuda_args[1:], m).cpu(), prefix)
+        points, offset = points[prefix], new_offset
+
+
+@SETTINGS
 @given(batch=ragged_batches(), data=st.data(), k=st.integers(1, 20))
 def test_knn_matches_reference(batch, data, k):
     ref_points, ref_offset = batch

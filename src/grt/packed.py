@@ -7,7 +7,7 @@ the cumulative END row of each cloud with no leading zero -- cloud ``b`` is rows
 an empty cloud repeats the previous value.
 
 * per-row cloud ids (PyG's sorted ``batch`` vector): :func:`batch_from_offsets`,
-  :func:`offsets_from_batch`;
+  :func:`offsets_from_batch`; the first rows of every cloud: :func:`cloud_prefix_rows`;
 * padded ``(B, P, ...)`` tensors with ``lengths`` (pytorch3d's layout):
   :func:`padded_from_packed`, :func:`packed_from_padded`;
 * gathers over a kNN index with ``-1`` padding: :func:`gather_rows`,
@@ -28,6 +28,7 @@ import torch
 
 __all__ = [
     "batch_from_offsets",
+    "cloud_prefix_rows",
     "offsets_from_batch",
     "padded_from_packed",
     "packed_from_padded",
@@ -79,6 +80,33 @@ def batch_from_offsets(offset, num_rows: int | None = None) -> torch.Tensor:
     rows = torch.arange(num_rows, device=offset.device, dtype=offset.dtype)
     # the number of cloud ends <= r is the cloud that owns row r
     return torch.searchsorted(offset, rows, right=True)
+
+
+def cloud_prefix_rows(offset: torch.Tensor, new_offset: torch.Tensor, num_rows: int) -> torch.Tensor:
+    """Rows of the first ``m_b = new_offset[b] - new_offset[b-1]`` points of every cloud: ``(M,)`` int64.
+
+    ``offset`` and ``new_offset`` are the ``(B,)`` end rows of the same clouds before and after a
+    sampling with ``m_b <= n_b``; ``num_rows`` is ``M = new_offset[-1]``.  Cloud by cloud, in row
+    order: ``offset[b-1] + 0, 1, ..., m_b - 1``.  One cloud: ``arange(M)`` (eager); otherwise a
+    handful of kernels, no host sync.  Nothing is checked (the network's levels call it).
+
+    Why the network needs it: the points of an FPS sample, in the order FPS chose them, are their
+    own farthest point sampling.  FPS starts at a cloud's first row and takes each next row as the
+    farthest from those chosen (ties to the lower row); on the sample, the first ``t`` rows are
+    the ``t`` rows chosen first, the next row chosen from all points was among the sample's
+    remaining rows and beats them with the same distances, and it is the lowest of them.  So
+    ``grt.ops.fps`` of a level made by ``grt.ops.fps`` returns this prefix, bit for bit (NaN rows
+    too: they come last, in row order, on both).
+    """
+    device = offset.device
+    if offset.shape[0] <= 1 and not torch.compiler.is_compiling():  # no guard on B while tracing
+        return torch.arange(num_rows, device=device, dtype=torch.int64)
+    rows = torch.arange(num_rows, device=device, dtype=new_offset.dtype)
+    cloud = torch.searchsorted(new_offset, rows, right=True)
+    # start of cloud b before minus start after: (offset - new_offset)[b - 1], 0 for the first cloud
+    # (entry b of the difference with a 0 in front: no slice of B - 1 entries, so no guard on B)
+    shift = torch.nn.functional.pad(offset.to(torch.int64) - new_offset.to(torch.int64), (1, 0))
+    return rows.to(torch.int64) + shift.index_select(0, cloud)
 
 
 def offsets_from_batch(batch, num_clouds: int | None = None) -> torch.Tensor:

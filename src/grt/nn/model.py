@@ -14,7 +14,7 @@ from torch import nn
 from .. import ops
 from ..ops.knn import MAX_K
 from ..ops._ref_sampling import ratio_fraction
-from ..packed import check_packed, host_readable, relative_positions
+from ..packed import check_packed, cloud_prefix_rows, host_readable, relative_positions
 from .attention import GaussianTransformerBlock, norm_gelu
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
 
@@ -292,8 +292,13 @@ class GaussianRadarTransformer(nn.Module):
             # the centres' kNN among the level's points: the first rows of that level's own kNN
             # (sorted by distance, so exact) when it has at least as many neighbours; else a kNN
             reuse = neighbors if neighbors.shape[1] >= self.down[l].num_neighbors else None
+            # from the second level on the points are an FPS sample in FPS order, which is its own
+            # FPS: the centres are the first rows of every cloud (grt.packed.cloud_prefix_rows)
+            rows = None
+            if l > 0 and num_samples[l] is not None:
+                rows = cloud_prefix_rows(o, offsets[l + 1], num_samples[l])
             p, x, o = self.down[l](p, x, o, new_offset=offsets[l + 1], num_samples=num_samples[l],
-                                   neighbors=reuse, check_neighbors=False)
+                                   sample_idx=rows, neighbors=reuse, check_neighbors=False)
             neighbors = self.encoder[l].neighbors(p, o)
             rel = relative_positions(p, p, neighbors)
             x = self.encoder[l](p, x, o, neighbors, check_neighbors=False, relative=rel)

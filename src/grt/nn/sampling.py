@@ -59,11 +59,18 @@ class AttentiveDownsampling(nn.Module):
         point_dim: ``D``.
 
     ``forward(points (N, D), features (N, in_dim), offset (B,), *, new_offset=None, num_samples=None,
-    neighbors=None, check_neighbors=True) -> (points (M, D), features (M, out_dim), offset (B,))``
+    sample_idx=None, neighbors=None, check_neighbors=True) -> (points (M, D), features (M, out_dim), offset (B,))``
     of the sampled centres, ``M = new_offset[-1]``.  ``new_offset`` (from
     ``grt.ops.sample_offsets``) and the int ``num_samples`` may be passed in
     when known; otherwise ``M`` is read back from the device once (the one host
     sync of this module).
+
+    ``sample_idx``: the ``(M,)`` int64 rows of the centres, cloud by cloud, as
+    ``grt.ops.fps(points, offset, new_offset)`` would return them; given, FPS
+    is skipped.  The network passes ``grt.packed.cloud_prefix_rows`` from the
+    second ADS on: the points of an FPS sample are their own FPS, so this is
+    the FPS result bit for bit.  Its shape, dtype and device are checked, its
+    values are not.
 
     ``neighbors``: the self-kNN of the input points as ``grt.ops.knn(points,
     offset, points, offset, k2)`` returns it, with ``k2 >= num_neighbors``
@@ -101,7 +108,8 @@ class AttentiveDownsampling(nn.Module):
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
                 new_offset: torch.Tensor | None = None, num_samples: int | None = None,
-                neighbors: torch.Tensor | None = None, check_neighbors: bool = True):
+                sample_idx: torch.Tensor | None = None, neighbors: torch.Tensor | None = None,
+                check_neighbors: bool = True):
         name = "AttentiveDownsampling"
         offset = check_packed(name, points, features, offset, self.point_dim, self.in_dim)
         if neighbors is not None:
@@ -112,7 +120,17 @@ class AttentiveDownsampling(nn.Module):
         # farthest point sampling picks the centres of each cloud
         if new_offset is None:
             new_offset = ops.sample_offsets(offset, self.ratio)
-        centre_idx = ops.fps(points, offset, new_offset, num_samples)
+        if sample_idx is None:
+            centre_idx = ops.fps(points, offset, new_offset, num_samples)
+        elif not isinstance(sample_idx, torch.Tensor) or sample_idx.dim() != 1 or sample_idx.dtype != torch.int64 \
+                or sample_idx.device != points.device \
+                or (isinstance(num_samples, int) and sample_idx.shape[0] != num_samples):
+            got = (f"shape {tuple(sample_idx.shape)}, {sample_idx.dtype} on {sample_idx.device}"
+                   if isinstance(sample_idx, torch.Tensor) else type(sample_idx).__name__)
+            raise ValueError(f"{name}: sample_idx must be the (M={num_samples},) int64 rows of the centres "
+                             f"on {points.device}, got {got}")
+        else:
+            centre_idx = sample_idx
         centres = points.index_select(0, centre_idx)
         # local areas: the k nearest input points of every centre, same cloud; a centre is an input
         # point, so these are the first k of its row in the points' own kNN index when one is given
