@@ -181,6 +181,33 @@ def test_double_backward_raises():
         gx.sum().backward()
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_backward_fills_no_zero_gradient_for_the_statistics(device):
+    """mean and rstd take no gradient, and none is materialised: the backward runs the fused
+    backward op and no zero fill (two per call, 70 per training step of the network, before)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Ops(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.names = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.names.append(func.__name__.split(".")[0])
+            return func(*args, **(kwargs or {}))
+
+    gen = torch.Generator().manual_seed(8)
+    x, w, b, r = (t.requires_grad_() for t in _inputs(gen, 40, 32, torch.float32, device))
+    y, mean, rstd = fused(x, w, b, 1e-5, r)
+    assert not (mean.requires_grad or rstd.requires_grad)
+    g = torch.randn_like(y)
+    with Ops() as ops:
+        y.backward(g)
+    assert "layer_norm_gelu_backward" in ops.names
+    assert not {"zeros", "zeros_like", "fill", "zero"} & set(ops.names), ops.names
+    torch.testing.assert_close(r.grad, g)
+
+
 def test_gradcheck_float64():
     gen = torch.Generator().manual_seed(7)
     x, w, b, r = (t.requires_grad_() for t in _inputs(gen, 6, 9, torch.float64, "cpu"))

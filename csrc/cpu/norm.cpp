@@ -106,12 +106,15 @@ class LayerNormGelu : public torch::autograd::Function<LayerNormGelu> {
     ctx->save_for_backward({x, weight, bias, mean, rstd});
     ctx->saved_data["residual"] = residual.has_value() && residual->defined();
     ctx->mark_non_differentiable({mean, rstd});
+    // mean and rstd get no gradient: not materialising theirs saves two (N,) zero fills per call
+    ctx->set_materialize_grads(false);
     return {y, mean, rstd};
   }
 
   static variable_list backward(AutogradContext* ctx, variable_list grads) {
+    if (!grads[0].defined()) return variable_list(5);  // y unused: every gradient is zero
     const variable_list s = ctx->get_saved_variables();
-    const at::Tensor gy = grads[0].defined() ? grads[0] : at::zeros_like(s[0]);
+    const at::Tensor& gy = grads[0];
     auto [gx, gw, gb] = backward_op().call(gy, s[0], s[1], s[2], s[3], s[4]);
     return {gx, gw, gb, at::Tensor(), ctx->saved_data["residual"].toBool() ? gy : at::Tensor()};
   }
