@@ -14,7 +14,8 @@
 #                reuses it instead of compiling (its Python files are refreshed from the checkout).
 #   tests        pytest -x -k cuda over tests/          tests-all   the whole suite
 #   tests-new    the CUDA cases of the ops whose kernels have not yet run on a GPU (layer_norm_gelu,
-#                segment_softmax) and of the network, predictor and trainer that call them
+#                segment_softmax) and of the network, predictor and trainer that call them, and the
+#                FPS-prefix property (grt.packed.cloud_prefix_rows) on CUDA
 #   tests-fps    the CUDA cases of tests/test_fps_small_cuda.py, test_fps.py and test_knn.py
 #   sanitize     compute-sanitizer memcheck over benchmarks/sanitize_ops.py, then racecheck --fast
 #   torch-cluster  JIT-build torch_cluster's fps/knn (also done on first use by sampling/model; minutes
@@ -201,8 +202,9 @@ for spec in "$@"; do
     case $stage in
         build) build_stage ;;
         tests) run_stage tests python3 -m pytest -q -x -k cuda "${args[@]}" "$REPO/tests" ;;
-        tests-new) run_stage tests-new python3 -m pytest -q -k cuda "${args[@]}" "$REPO/tests/test_norm.py" \
-                       "$REPO/tests/test_segment.py" "$REPO/tests/test_properties_segment.py" "$REPO/tests/test_nn.py" \
+        tests-new) run_stage tests-new python3 -m pytest -q -k "cuda or fps_of_an_fps_sample" "${args[@]}" \
+                       "$REPO/tests/test_norm.py" "$REPO/tests/test_segment.py" "$REPO/tests/test_properties_segment.py" \
+                       "$REPO/tests/test_properties_sampling.py" "$REPO/tests/test_nn.py" \
                        "$REPO/tests/test_predictor.py" "$REPO/tests/test_train.py" "$REPO/tests/test_losses.py" ;;
         tests-all) run_stage tests-all python3 -m pytest -q -x "${args[@]}" "$REPO/tests" ;;
         tests-fps) run_stage tests-fps python3 -m pytest -q "${args[@]}" "$REPO/tests/test_fps_small_cuda.py" \
