@@ -353,6 +353,12 @@ def test_model_reuses_the_level_knn_and_fps_for_downsampling(ads, device, monkey
     assert torch.equal(logits, want)
     for g, w in zip(grads, want_grads):  # CUDA backwards sum with atomics: equal up to their order
         assert torch.equal(g, w) if device == "cpu" else torch.allclose(g, w, rtol=1e-5, atol=1e-6)
+    # GTBs with fewer neighbours than the ADS: each ADS runs its own kNN
+    monkeypatch.setattr(AttentiveDownsampling, "forward", forward)
+    narrow = seeded(lambda: GaussianRadarTransformer(widths=SMALL, ads=ads, num_neighbors=4)).to(device)
+    calls.update(knn=0, fps=0)
+    narrow(points, features, offset)
+    assert calls == {"knn": 3 * stages + 1, "fps": 1}
 
 
 # ----------------------------------------------------------------------------- AUS
