@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+import grt
 from conftest import make_offset, requires_cuda, slow_test
 from grt.checkpoint import CheckpointError, save_checkpoint
 from grt.data import CLASS_NAMES, FEATURE_NAMES, FeatureNormalizer, RadarScenes
@@ -372,15 +373,39 @@ def test_compile_defaults_off_on_the_cpu():
     assert not Predictor(_model(), _normalizer(), device="cpu", static_shapes=True).compiled
 
 
-def _check_inductor_cuda():
+def _benchmark_script(name):
     import importlib.util
     import pathlib
 
-    path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "check_inductor_cuda.py"
-    spec = importlib.util.spec_from_file_location("check_inductor_cuda", path)
+    path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def _check_inductor_cuda():
+    return _benchmark_script("check_inductor_cuda")
+
+
+def test_count_ops_launch_budget(capsys):
+    """benchmarks/count_ops.py: the paper's network dispatches 9 kNN calls and 1 FPS per forward,
+    no zero fill for LayerNorm statistics in the backward, and no more operators than when this
+    budget was set (239 / 254 / 256 / 321); the twins' count is larger, and grt.ops is restored."""
+    count_ops = _benchmark_script("count_ops")
+    fused_norm = grt.ops.layer_norm_gelu
+    rows = {r["case"]: r for r in count_ops.main(["--top", "3"])}
+    assert {c: rows[c]["ops"] <= b for c, b in
+            {"infer_1": 239, "infer_b4": 254, "train_b4_forward": 256, "train_b4_backward": 321}.items()} \
+        == dict.fromkeys(rows, True), {c: r["ops"] for c, r in rows.items()}
+    for case in ("infer_1", "infer_b4", "train_b4_forward"):
+        assert rows[case]["by_op"]["knn"] == 9 and rows[case]["by_op"]["fps"] == 1
+        assert not {"view", "detach", "expand"} & set(rows[case]["by_op"])
+    assert "zeros" not in rows["train_b4_backward"]["by_op"]
+    twins = count_ops.main(["--cases", "infer_1", "--twin-ops", "layer_norm_gelu,segment_softmax"])
+    assert twins[0]["ops"] > rows["infer_1"]["ops"] and "layer_norm_gelu" not in twins[0]["by_op"]
+    assert grt.ops.layer_norm_gelu is fused_norm
+    assert "device: cpu" in capsys.readouterr().out
 
 
 def test_check_inductor_cuda_script(capsys):
