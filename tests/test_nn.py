@@ -308,20 +308,24 @@ def test_ads_given_self_knn_is_its_own_knn_bit_for_bit(mode, device):
     points, features, offset = points.to(device), features.to(device), offset.to(device)
     ads = seeded(lambda: AttentiveDownsampling(6, 10, num_neighbors=9, mode=mode)).to(device)
     new_offset = ops.sample_offsets(offset, 0.5)
+    rows = ops.fps(points, offset, new_offset)
+    own, _ = ops.knn(points[rows], new_offset, points, offset, 9)
+    # on CUDA the softmax twin sums with atomics: outputs equal up to their order there
+    same = (lambda a, b: torch.equal(a, b)) if device == "cpu" else \
+        (lambda a, b: torch.allclose(a, b, rtol=1e-5, atol=1e-6))
     want = ads(points, features, offset, new_offset=new_offset)
     for k2 in (9, 16):
         self_knn, _ = ops.knn(points, offset, points, offset, k2)
+        assert torch.equal(self_knn[rows, :9], own)
         got = ads(points, features, offset, new_offset=new_offset, neighbors=self_knn)
-        for a, b in zip(got, want):
-            assert torch.equal(a, b)
+        assert all(same(a, b) for a, b in zip(got, want))
     with pytest.raises(ValueError, match="fewer than num_neighbors=9"):
         ads(points, features, offset, neighbors=self_knn[:, :8])
     with pytest.raises(ValueError, match="neighbors must be an"):
         ads(points, features, offset, neighbors=self_knn[:-1])
     # the centres' rows given (FPS skipped): the same output; a malformed index names the argument
-    rows = ops.fps(points, offset, new_offset)
     got = ads(points, features, offset, new_offset=new_offset, num_samples=rows.shape[0], sample_idx=rows)
-    assert all(torch.equal(a, b) for a, b in zip(got, want))
+    assert all(same(a, b) for a, b in zip(got, want))
     for bad in (rows.int(), rows[:-1], rows[:, None]):
         with pytest.raises(ValueError, match="sample_idx must be the"):
             ads(points, features, offset, new_offset=new_offset, num_samples=rows.shape[0], sample_idx=bad)
@@ -350,8 +354,9 @@ def test_model_reuses_the_level_knn_and_fps_for_downsampling(ads, device, monkey
     want_grads = torch.autograd.grad(want.square().sum(), list(model.parameters()))
     stages = len(SMALL) - 1
     assert reusing == {"knn": 2 * stages + 1, "fps": 1} and calls == {"knn": 3 * stages + 1, "fps": stages}
-    assert torch.equal(logits, want)
-    for g, w in zip(grads, want_grads):  # CUDA backwards sum with atomics: equal up to their order
+    # bit for bit on the CPU; on CUDA, sums with atomics (backwards, the softmax twin's index_add)
+    # are equal up to their order
+    for g, w in zip([logits, *grads], [want, *want_grads]):
         assert torch.equal(g, w) if device == "cpu" else torch.allclose(g, w, rtol=1e-5, atol=1e-6)
     # GTBs with fewer neighbours than the ADS: each ADS runs its own kNN
     monkeypatch.setattr(AttentiveDownsampling, "forward", forward)
