@@ -31,6 +31,7 @@
 #include <torch/autograd.h>
 #include <torch/library.h>
 
+#include "autograd_common.h"
 #include "checks.h"
 
 #include <string>
@@ -102,23 +103,10 @@ class AttentionBackward : public torch::autograd::Function<AttentionBackward> {
   }
 
   static variable_list backward(AutogradContext*, variable_list) {
-    TORCH_CHECK_NOT_IMPLEMENTED(false,
-                                "gaussian_vector_attention does not support double backward (second-order "
-                                "gradients): its fused backward is differentiable once only. Differentiate "
-                                "twice through the pure-PyTorch twin instead (with grt.ops.use_reference(): ...).");
+    refuse_double_backward("gaussian_vector_attention");
     return {};
   }
 };
-
-// Whether autograd records the call: grad mode on and an input that requires
-// grad.  Otherwise (inference, and the backward op inside a backward pass)
-// the kernel is called directly, without building an autograd node.
-bool records(std::initializer_list<const at::Tensor*> inputs) {
-  if (!at::GradMode::is_enabled()) return false;
-  for (const at::Tensor* t : inputs)
-    if (t->requires_grad()) return true;
-  return false;
-}
 
 std::tuple<at::Tensor, at::Tensor> attention_autograd(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                                                       const at::Tensor& pe, const at::Tensor& idx,

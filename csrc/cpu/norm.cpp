@@ -22,6 +22,7 @@
 #include <optional>
 #include <tuple>
 
+#include "autograd_common.h"
 #include "checks.h"
 #include "norm_composite.h"
 
@@ -130,19 +131,10 @@ class LayerNormGeluBackward : public torch::autograd::Function<LayerNormGeluBack
   }
 
   static variable_list backward(AutogradContext*, variable_list) {
-    TORCH_CHECK_NOT_IMPLEMENTED(false,
-                                "layer_norm_gelu does not support double backward (second-order gradients): its "
-                                "fused backward is differentiable once only. Differentiate twice through the "
-                                "pure-PyTorch twin instead (with grt.ops.use_reference(): ...).");
+    refuse_double_backward("layer_norm_gelu");
     return {};
   }
 };
-
-bool any_requires_grad(std::initializer_list<const at::Tensor*> ts) {
-  for (const at::Tensor* t : ts)
-    if (t->defined() && t->requires_grad()) return true;
-  return false;
-}
 
 Triple layer_norm_gelu_autograd(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias, double eps,
                                 const std::optional<at::Tensor>& residual) {
@@ -151,7 +143,7 @@ Triple layer_norm_gelu_autograd(const at::Tensor& x, const at::Tensor& weight, c
   const at::Tensor none;
   const at::Tensor& res = residual.has_value() ? *residual : none;
   if (res.defined()) check_norm_devices({{&x, "x"}, {&res, "residual"}});
-  if (!at::GradMode::is_enabled() || !any_requires_grad({&x, &weight, &bias, &res})) {
+  if (!records({&x, &weight, &bias, &res})) {
     at::AutoDispatchBelowADInplaceOrView below;
     return forward_op().call(x, weight, bias, eps, residual);
   }
@@ -164,7 +156,7 @@ Triple layer_norm_gelu_backward_autograd(const at::Tensor& grad, const at::Tenso
   TORCH_CHECK_TYPE(x.defined(), GRT_LNG "x must be a torch.Tensor, got None");
   check_norm_devices({{&x, "x"}, {&grad, "grad"}, {&weight, "weight"}, {&bias, "bias"}, {&mean, "mean"},
                       {&rstd, "rstd"}});
-  if (!at::GradMode::is_enabled() || !any_requires_grad({&grad, &x, &weight, &bias})) {
+  if (!records({&grad, &x, &weight, &bias})) {
     at::AutoDispatchBelowADInplaceOrView below;
     return backward_op().call(grad, x, weight, bias, mean, rstd);
   }

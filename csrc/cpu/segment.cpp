@@ -40,6 +40,7 @@
 #endif
 
 #include "attention_math.h"
+#include "autograd_common.h"
 #include "checks.h"
 #include "cpu/cpu_isa.h"
 
@@ -157,10 +158,7 @@ class SegmentSoftmaxBackward : public torch::autograd::Function<SegmentSoftmaxBa
   }
 
   static variable_list backward(AutogradContext*, variable_list) {
-    TORCH_CHECK_NOT_IMPLEMENTED(false,
-                                "segment_softmax does not support double backward (second-order gradients): its "
-                                "fused backward is differentiable once only. Differentiate twice through the "
-                                "pure-PyTorch twin instead (with grt.ops.use_reference(): ...).");
+    refuse_double_backward("segment_softmax");
     return {};
   }
 };
@@ -168,7 +166,7 @@ class SegmentSoftmaxBackward : public torch::autograd::Function<SegmentSoftmaxBa
 at::Tensor segment_softmax_autograd(const at::Tensor& scores, const at::Tensor& offset,
                                     const std::optional<at::Tensor>& mask, bool mean_one) {
   check_segment_devices(scores, offset, mask);
-  if (!at::GradMode::is_enabled() || !scores.requires_grad()) {
+  if (!records({&scores})) {
     at::AutoDispatchBelowADInplaceOrView below;
     return forward_op().call(scores, offset, mask, mean_one);
   }
@@ -180,7 +178,7 @@ at::Tensor segment_softmax_backward_autograd(const at::Tensor& grad, const at::T
                                              bool mean_one) {
   check_segment_devices(weights, offset, mask);
   TORCH_CHECK_TYPE(grad.defined(), GRT_SEGSM "grad must be a torch.Tensor, got None");
-  if (!at::GradMode::is_enabled() || !(grad.requires_grad() || weights.requires_grad())) {
+  if (!records({&grad, &weights})) {
     at::AutoDispatchBelowADInplaceOrView below;
     return backward_op().call(grad, weights, offset, mask, mean_one);
   }
