@@ -146,7 +146,10 @@ build_stage() {
     fi
     run_stage build env TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}" MAX_JOBS="${MAX_JOBS:-16}" \
         python3 -m pip install --no-build-isolation --no-deps --upgrade --target "$SITE" "$REPO"
-    tar -czf "$OUT/site-$key.tar.gz" -C "$SITE" . 2>> "$LOG"
+    # the extension's host debug sections are two thirds of its 53 MB; without them (device code and
+    # its -lineinfo stay) the kept site is ~5 MB, which travels as a carry far more reliably
+    command -v strip > /dev/null && find "$SITE/grt" -maxdepth 1 -name '_C*.so' -exec strip --strip-debug {} + 2>> "$LOG"
+    tar -czf "$OUT/site-$key.tar.gz" -C "$SITE" --exclude=__pycache__ . 2>> "$LOG"
     if [ "$(stat -c %s "$OUT/site-$key.tar.gz" 2>/dev/null || echo 0)" -gt $((16 << 20)) ]; then
         log "build: site-$key.tar.gz is over 16 MiB and would not come back; not kept"
         rm -f "$OUT/site-$key.tar.gz"
