@@ -8,7 +8,9 @@
   forward and argmax);
 * ``grt compiled + CUDA graph``: that compiled eval forward captured in a CUDA
   graph and replayed (what ``grt.Predictor`` does per size bucket), for the
-  batch and the single cloud; ``grt CUDA graph``: the eager forward captured;
+  batch and the single cloud; ``grt CUDA graph``: the eager forward captured,
+  and the eager training steps (forward, cross-entropy and backward, counts
+  given: what a graph-captured training loop would replay per size bucket);
 * ``anchor``: what a user would assemble from existing parts - the same
   network and weights with ``torch_cluster``'s fps and knn and ``torch.compile``
   of the plain attention formula (``bench_attention.plain``), swapped in for
@@ -168,7 +170,9 @@ def case_fns(model, net, batch, single, given: bool, infer=None) -> dict:
 
 
 def cuda_graph(fn):
-    """Replay of a CUDA graph of ``fn`` (a sync-free eval forward), captured after a warm-up."""
+    """Replay of a CUDA graph of ``fn`` (a sync-free eval forward or training step), captured after a
+    warm-up on a side stream.  A training step's ``zero_grad(set_to_none=True)`` runs at capture, so
+    its backward allocates the gradients in the graph's pool and every replay overwrites them."""
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side):
@@ -310,7 +314,7 @@ def main(argv=None):
         report_compile_error(forward)
     if cuda:
         given = case_fns(model, model, batch, single, given=True)
-        for case in ("forward_b32", "infer_1"):
+        for case in [c for c in ("train_b32", "train_b32_bf16") if c in cases] + ["forward_b32", "infer_1"]:
             bench.record(case, "grt CUDA graph", cuda_graph(given[case]), size.get(case, n_points))
 
     anchor_state = "skipped (--no-anchor)"
