@@ -366,6 +366,83 @@ def test_model_reuses_the_level_knn_and_fps_for_downsampling(ads, device, monkey
     assert calls == {"knn": 3 * stages + 1, "fps": 1}
 
 
+# ----------------------------------------------------------------------------- size buckets
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("ads", [True, False])
+def test_padded_bucket_keeps_the_real_clouds_logits_and_gradients(ads, device):
+    """pad_to_bucket appends one filler cloud; given its level_offsets and num_samples, the real
+    clouds' logits are those of the unpadded batch (bit for bit on the CPU) and a loss that
+    ignores the filler's labels has the same gradients."""
+    points, features, offset = make_batch([300, 12, 0, 57, 1, 33], seed=21)
+    labels = torch.randint(0, 6, (points.shape[0],), generator=torch.Generator().manual_seed(3))
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, ads=ads)).to(device)
+    n = points.shape[0]
+    pad = model.pad_to_bucket(points, features, offset, n + model.bucket_padding(6) + 5, labels=labels)
+    assert pad["points"].shape[0] == n + model.bucket_padding(6) + 5 and pad["offset"].shape == (7,)
+    assert pad["labels"][n:].eq(-100).all() and torch.equal(pad["labels"][:n], labels)
+    dev = {k: v.to(device) for k, v in pad.items() if isinstance(v, torch.Tensor)}
+    levels = [o.to(device) for o in pad["level_offsets"]]
+    points, features, offset, labels = (t.to(device) for t in (points, features, offset, labels))
+    want = model(points, features, offset)
+    got = model(dev["points"], dev["features"], dev["offset"], num_samples=pad["num_samples"],
+                level_offsets=levels)
+    assert torch.equal(got[:n], want) if device == "cpu" else torch.allclose(got[:n], want, rtol=1e-5, atol=1e-6)
+    params = list(model.parameters())
+    want_grads = torch.autograd.grad(F.cross_entropy(want, labels), params)
+    grads = torch.autograd.grad(F.cross_entropy(got, dev["labels"], ignore_index=-100), params)
+    for g, w in zip(grads, want_grads):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-7)
+
+
+def test_bucket_totals_depend_on_the_bucket_only():
+    """Batches of the same cloud count padded to one bucket share every level's total, at the
+    smallest padding bucket_padding allows, also for sizes where every ceil rounds up (2^L k + 1),
+    single points and empty clouds; each level keeps 1..all of the filler of the level above."""
+    model = GaussianRadarTransformer(widths=SMALL)
+    b = 8
+    bucket = 8 * 905 + model.bucket_padding(b)
+    g = torch.Generator().manual_seed(4)
+    batches = [[17 * 16 + 1] * b, [1] * b, [0, 1, 2, 3, 905, 905, 0, 40],
+               torch.randint(0, 906, (b,), generator=g).tolist(), [905] * b]
+    seen = set()
+    for sizes in batches:
+        points, features, offset = make_batch(sizes, seed=len(seen))
+        pad = model.pad_to_bucket(points, features, offset, bucket)
+        assert pad["num_samples"] == model.bucket_totals(bucket, b)
+        assert [int(o[-1]) for o in pad["level_offsets"]] == pad["num_samples"]
+        filler = [bucket - sum(sizes)] + [int(o[-1] - o[-2]) for o in pad["level_offsets"]]
+        assert all(1 <= filler[l] <= filler[l - 1] for l in range(1, len(filler))), filler
+        seen.add(tuple(pad["num_samples"]))
+    assert len(seen) == 1
+    # the bound is the tight one of docs: 528 filler points for 32 clouds at ratio 1/2, 4 stages
+    assert GaussianRadarTransformer().bucket_padding(32) == 528
+
+
+def test_pad_to_bucket_and_level_offsets_refuse_bad_input():
+    model = GaussianRadarTransformer(widths=SMALL)
+    points, features, offset = make_batch([30, 9], seed=5)
+    with pytest.raises(ValueError, match="bucket_points=40 is too small"):
+        model.pad_to_bucket(points, features, offset, 40)
+    with pytest.raises(ValueError, match="labels must be"):
+        model.pad_to_bucket(points, features, offset, 200, labels=torch.zeros(3, dtype=torch.long))
+    levels = model.level_offsets(offset)[1:]
+    with pytest.raises(ValueError, match="level_offsets must be a sequence of 4"):
+        model(points, features, offset, level_offsets=levels[:2])
+    with pytest.raises(ValueError, match=r"level_offsets\[1\] \(level 2\) must be a 1-D"):
+        model(points, features, offset, level_offsets=[levels[0], levels[1].float(), *levels[2:]])
+    grown = [levels[0], levels[0].clone(), *levels[2:]]  # level 2 keeps all of level 1, then level 3 ...
+    grown[0] = torch.tensor([15, 39])  # ... cloud 1 keeps 24 of its 9 points
+    with pytest.raises(ValueError, match="cloud 1 24 points of the 9"):
+        model(points, features, offset, level_offsets=grown)
+    emptied = [torch.tensor([15, 15]), *levels[1:]]
+    with pytest.raises(ValueError, match="cloud 1 0 points of the 9"):
+        model(points, features, offset, level_offsets=emptied)
+    with pytest.raises(ValueError, match="must be the totals of level_offsets"):
+        model(points, features, offset, level_offsets=levels, num_samples=[1, 2, 3, 4])
+
+
 # ----------------------------------------------------------------------------- AUS
 
 

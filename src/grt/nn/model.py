@@ -5,6 +5,8 @@ and the switches of the paper's Table II ablation."""
 from __future__ import annotations
 
 import dataclasses
+import math
+import operator
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
@@ -162,6 +164,41 @@ def stacked_level_offsets(offset: torch.Tensor, q: int, stages: int) -> torch.Te
     return kept.cumsum(1).to(offset.dtype)
 
 
+def _check_level_offsets(level_offsets, offset: torch.Tensor, stages: int) -> list[torch.Tensor]:
+    """The caller's ``level_offsets``: ``stages`` int tensors ``(B,)`` on ``offset``'s device, each
+    level's clouds keeping ``1 <= m_b <= n_b`` points of the level above (0 of an empty cloud);
+    values checked where host-readable, trusted on CUDA (like ``num_samples``)."""
+    name = "GaussianRadarTransformer: level_offsets"
+    if isinstance(level_offsets, torch.Tensor) or not hasattr(level_offsets, "__len__") \
+            or len(level_offsets) != stages:
+        got = len(level_offsets) if hasattr(level_offsets, "__len__") and not isinstance(
+            level_offsets, torch.Tensor) else type(level_offsets).__name__
+        raise ValueError(f"{name} must be a sequence of {stages} offset tensors (levels 1..{stages}), got {got}")
+    out = []
+    sizes_above = torch.diff(offset.long(), prepend=offset.new_zeros(1, dtype=torch.long)) \
+        if host_readable(offset) else None
+    for l, o in enumerate(level_offsets, start=1):
+        if not isinstance(o, torch.Tensor) or o.dim() != 1 or o.shape != offset.shape \
+                or o.dtype not in (torch.int32, torch.int64) or o.device != offset.device:
+            got = (f"shape {tuple(o.shape)}, {o.dtype} on {o.device}" if isinstance(o, torch.Tensor)
+                   else type(o).__name__)
+            raise ValueError(f"{name}[{l - 1}] (level {l}) must be a 1-D int32/int64 tensor of shape "
+                             f"{tuple(offset.shape)} on {offset.device}, like offset; got {got}")
+        if sizes_above is not None and host_readable(o):
+            sizes = torch.diff(o.long(), prepend=o.new_zeros(1, dtype=torch.long))
+            bad = (sizes < 0) | (sizes > sizes_above) | ((sizes == 0) & (sizes_above > 0))
+            if bool(bad.any()):
+                b = int(bad.nonzero()[0, 0])
+                raise ValueError(f"{name}[{l - 1}] (level {l}) gives cloud {b} {int(sizes[b])} points of the "
+                                 f"{int(sizes_above[b])} of the level above; each cloud keeps between 1 and all "
+                                 f"of them (0 only of an empty cloud)")
+            sizes_above = sizes
+        else:
+            sizes_above = None
+        out.append(o)
+    return out
+
+
 class _Head(nn.Sequential):
     """``Linear - LayerNorm - GELU - Linear``, the norm and GELU as one op (keys and printing of
     the plain ``nn.Sequential``)."""
@@ -204,6 +241,14 @@ class GaussianRadarTransformer(nn.Module):
     op (a data-dependent size), so ``fullgraph=True`` traces either way.  They must
     equal ``model.sample_counts(offset)`` (checked on the CPU; trusted on CUDA, where
     the kernels stay memory safe but the result would be wrong).
+
+    ``level_offsets`` (optional) replaces the rule ``ceil(n * ratio)`` per cloud and level: a
+    sequence of ``len(widths) - 1`` int tensors ``(B,)`` like ``offset``, the cumulative points
+    each cloud keeps at levels ``1, 2, ...`` (between 1 and all of the level above; 0 only of an
+    empty cloud), checked where host-readable, trusted on CUDA.  ``num_samples`` are then their
+    totals.  A filler cloud appended to a batch takes the points the real clouds leave, so every
+    batch of a size bucket has the same per-level totals (:func:`grt.data.collate.pad_to_bucket`:
+    static shapes for CUDA graphs); the real clouds' logits do not depend on it.
     """
 
     def __init__(self, config: ModelConfig | None = None, /, **fields):
@@ -255,6 +300,88 @@ class GaussianRadarTransformer(nn.Module):
             offsets.append(ops.sample_offsets(offsets[-1], self.ratio))
         return offsets
 
+    def bucket_padding(self, num_clouds: int) -> int:
+        """The fewest filler points :meth:`pad_to_bucket` needs for a batch of ``num_clouds`` clouds.
+
+        With ratio ``r = p/q`` and ``L`` stages a bucket of ``T_0`` points has the totals
+        ``T_l = ceil(r T_(l-1)) + B``; the real clouds keep ``S_l`` with ``r S_(l-1) <= S_l <
+        r S_(l-1) + B`` (each ``ceil`` adds less than one point per cloud), and the filler the
+        rest, ``d_l = T_l - S_l``.  Then ``d_l > r d_(l-1) > 0``, and ``d_l <= d_(l-1)`` (a level
+        never keeps more filler than the level above) holds once ``d_(l-1) (1 - r) >= B + 1``,
+        which ``d_0 >= (B + 1) / ((1 - r) r^(L-1))`` guarantees: 528 points for 32 clouds at the
+        paper's ``r = 1/2``, ``L = 4`` (2.5 % of a 21k-point batch).
+        """
+        stages = len(self.widths) - 1
+        p, q = ratio_fraction(self.ratio)
+        if stages == 0 or p == q:
+            return 1
+        need = (operator.index(num_clouds) + 1) * q ** stages
+        den = (q - p) * p ** (stages - 1)
+        return max(1, -(-need // den))
+
+    def bucket_totals(self, bucket_points: int, num_clouds: int) -> list[int]:
+        """``num_samples`` of every batch of ``num_clouds`` clouds padded to ``bucket_points`` points
+        (:meth:`pad_to_bucket`): the per-level totals depend on the bucket only."""
+        p, q = ratio_fraction(self.ratio)
+        totals, t = [], operator.index(bucket_points)
+        for _ in range(len(self.widths) - 1):
+            t = t if p == q else (p * t + q - 1) // q + operator.index(num_clouds)
+            totals.append(t)
+        return totals
+
+    def pad_to_bucket(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor,
+                      bucket_points: int, labels: torch.Tensor | None = None,
+                      ignore_index: int = -100) -> dict:
+        """A batch of host tensors padded to ``bucket_points`` rows with one filler cloud, so that
+        every batch of the same bucket and cloud count has the same shapes at every level.
+
+        Returns a dict with ``points``, ``features``, ``offset`` (``B + 1`` clouds), ``labels``
+        (filler rows ``ignore_index``; only if ``labels`` is given), ``level_offsets`` (the real
+        clouds keep what the model's rule gives them, ``ceil(n r)`` per level; the filler keeps
+        the rest of :meth:`bucket_totals`) and ``num_samples`` (those totals).  Pass the last
+        two to :meth:`forward`: the real clouds' logits are those of the unpadded batch (clouds
+        never exchange information), and a loss that ignores ``ignore_index`` sees only them.
+        The filler is a grid of unit spacing with zero features.  ``offset`` must be
+        host-readable; ``bucket_points`` at least ``N +`` :meth:`bucket_padding` ``(B)``, else
+        :class:`ValueError`.
+        """
+        name = "GaussianRadarTransformer.pad_to_bucket"
+        offset = check_packed(name, points, features, offset, self.point_dim, self.in_channels)
+        if not host_readable(offset):
+            raise ValueError(f"{name}: offset must be on the CPU (the padding is planned on the host), "
+                             f"got {offset.device}")
+        n, b = points.shape[0], offset.shape[0]
+        bucket_points = operator.index(bucket_points)
+        need = n + self.bucket_padding(b)
+        if bucket_points < need:
+            raise ValueError(f"{name}: bucket_points={bucket_points} is too small for {n} points in {b} clouds: "
+                             f"the filler cloud needs at least {need - n} points (bucket_points >= {need})")
+        if labels is not None and (not isinstance(labels, torch.Tensor) or labels.shape != (n,)):
+            raise ValueError(f"{name}: labels must be a (N,) = ({n},) tensor, got "
+                             f"{tuple(labels.shape) if isinstance(labels, torch.Tensor) else type(labels).__name__}")
+        real = self.level_offsets(offset)[1:]
+        totals = self.bucket_totals(bucket_points, b)
+        filler = [bucket_points - n] + [t - (int(o[-1]) if b else 0) for o, t in zip(real, totals)]
+        for l in range(1, len(filler)):  # guaranteed by bucket_padding; checked all the same
+            if not 1 <= filler[l] <= filler[l - 1]:
+                raise AssertionError(f"{name}: filler sizes {filler} are not non-increasing")
+        d0 = filler[0]
+        side = max(1, int(math.ceil(math.sqrt(d0))))
+        grid = torch.arange(d0, dtype=torch.float64)
+        fill_points = torch.zeros(d0, self.point_dim, dtype=points.dtype, device=points.device)
+        fill_points[:, 0] = (grid % side).to(points.dtype)
+        fill_points[:, 1] = torch.div(grid, side, rounding_mode="floor").to(points.dtype)
+        out = {
+            "points": torch.cat([points, fill_points]),
+            "features": torch.cat([features, features.new_zeros(d0, features.shape[1])]),
+            "offset": torch.cat([offset, offset.new_tensor([bucket_points])]),
+            "level_offsets": [torch.cat([o, o.new_tensor([t])]) for o, t in zip(real, totals)],
+            "num_samples": totals,
+        }
+        if labels is not None:
+            out["labels"] = torch.cat([labels, labels.new_full((d0,), ignore_index)])
+        return out
+
     def sample_counts(self, offset: torch.Tensor, level_offsets: list[torch.Tensor] | None = None) -> list[int]:
         """Total points ``M_l`` of levels ``1 .. len(widths)-1`` (ints); one device->host copy
         when ``offset`` is on the GPU, none when it is on the CPU."""
@@ -266,16 +393,25 @@ class GaussianRadarTransformer(nn.Module):
         return [int(m) for m in torch.stack([o[-1] for o in level_offsets[1:]]).tolist()]
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
-                num_samples: Sequence[int] | None = None) -> torch.Tensor:
+                num_samples: Sequence[int] | None = None,
+                level_offsets: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
         offset = check_packed("GaussianRadarTransformer", points, features, offset, self.point_dim, self.in_channels)
         stages = len(self.widths) - 1
-        offsets = self.level_offsets(offset)
+        if level_offsets is None:
+            offsets = self.level_offsets(offset)
+        else:
+            offsets = [offset, *_check_level_offsets(level_offsets, offset, stages)]
         if num_samples is None and torch.compiler.is_compiling():
             num_samples = [None] * stages  # each fps reads its total: data-dependent sizes, no graph break
         elif num_samples is None:
             num_samples = self.sample_counts(offset, offsets)  # the forward's one device->host sync
         elif len(num_samples) != stages:
             raise ValueError(f"GaussianRadarTransformer: num_samples needs {stages} ints, got {len(num_samples)}")
+        elif level_offsets is not None and host_readable(offsets[-1]):
+            ends = [int(o[-1]) if o.numel() else 0 for o in offsets[1:]]
+            if list(num_samples) != ends:
+                raise ValueError(f"GaussianRadarTransformer: num_samples {list(num_samples)} must be the totals "
+                                 f"of level_offsets, {ends}")
         x = self.stem(self.input_norm(features))
         if points.shape[0] == 0:  # nothing to segment (every cloud empty)
             return self.head(x)
