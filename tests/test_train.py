@@ -468,6 +468,41 @@ def test_cache_trains_the_same_weights(tmp_path):
         assert torch.equal(v, _weights(cached.model)[k]), k
 
 
+def test_size_buckets_train_the_same_weights(tmp_path):
+    """--bucket-points: every batch gets a filler cloud (ignored by the loss) up to a multiple of the
+    bucket; the run trains the weights of the unpadded run, counts only the real points, and its
+    batches take two shapes instead of one per batch."""
+    from grt.data.collate import BucketCollate
+    from grt.train import train
+
+    tr, va = _Clouds(10, seed=1), _Clouds(3, seed=2)
+    plain = train(_cfg(tmp_path, "plain"), train_set=tr, val_set=va)
+    bucketed = train(_cfg(tmp_path, "bucketed", bucket_points=64), train_set=tr, val_set=va)
+    for k, v in _weights(plain.model).items():
+        torch.testing.assert_close(_weights(bucketed.model)[k], v, rtol=1e-4, atol=2e-5, msg=k)  # sum order
+    for key in ("loss", "lovasz", "ce"):
+        np.testing.assert_allclose([r[key] for r in bucketed.history], [r[key] for r in plain.history], rtol=1e-5)
+    from grt.train import _EpochMeter
+
+    collate = BucketCollate(64, 0.5, len(TINY) - 1, -100)
+    shapes = set()
+    for start in range(0, 10, 4):
+        items = tr.items[start:start + 4]
+        batch = collate(items).unpack()
+        n = sum(len(it["points"]) for it in items)
+        assert batch["points"].shape[0] % 64 == 0 and batch["points"].shape[0] >= n + 16 * (len(items) + 1)
+        assert batch["real_clouds"] == len(items) and batch["real_points"] == n
+        assert batch["labels"][n:].eq(-100).all()
+        meter, zero = _EpochMeter("cpu", 0), torch.zeros(())
+        meter.add(zero, {"lovasz": zero, "ce": zero}, zero, batch)
+        assert (meter.clouds, meter.points) == (len(items), n)  # the filler is not counted
+        shapes.add((batch["points"].shape[0], tuple(batch["num_samples"])))
+        assert batch["level_offsets"][:, -1].tolist() == batch["num_samples"]
+    assert len(shapes) <= 2
+    with pytest.raises(ValueError, match="--bucket-points"):
+        _cfg(tmp_path, "bad", bucket_points=-1)
+
+
 def test_validation_workers_fork_before_training_and_change_nothing(tmp_path):
     """The validation loader's workers are forked when the Trainer is built (before the steps
     grow the process, so no copy-on-write of its memory later); the batches their early

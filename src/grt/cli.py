@@ -112,7 +112,7 @@ def _add_model_args(p: argparse.ArgumentParser, d) -> None:
 def _add_train_args(p: argparse.ArgumentParser) -> None:
     """Every option defaults to 'not given' (SUPPRESS), so the config file and the resumed run's
     options are overridden only by flags that are on the command line."""
-    from .config import ON_NONFINITE, TrainConfig
+    from .config import COMPILE_MODES, ON_NONFINITE, TrainConfig
     from .data.labels import SPLITS
 
     d, S = TrainConfig(), argparse.SUPPRESS
@@ -140,6 +140,14 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
                    help=f"autocast dtype for --amp; fp16 adds a gradient scaler (default: {d.amp_dtype})")
     p.add_argument("--compile", action="store_true", default=S,
                    help="wrap the model in torch.compile (point dimension dynamic: no recompile per batch)")
+    p.add_argument("--compile-mode", choices=COMPILE_MODES, default=S,
+                   help=f"torch.compile mode of --compile; reduce-overhead replays CUDA graphs (one per batch "
+                        f"shape: use it with --bucket-points) (default: {d.compile_mode})")
+    p.add_argument("--bucket-points", type=int, default=S,
+                   help="pad every training batch with one filler cloud (ignored by the loss) to a multiple of "
+                        "this many points, so that batches of a bucket have the same shapes at every level "
+                        "(static shapes: few compiled graphs or CUDA graphs); costs >= 16 (B + 1) filler points "
+                        f"at the paper's ratio and depth; 0 = off (default: {d.bucket_points})")
     p.add_argument("--tf32", action="store_true", default=S,
                    help="TF32 matmuls on CUDA (torch.set_float32_matmul_precision('high')): faster GEMMs with a "
                         "10-bit mantissa, about 1e-3 relative error per product (default: off, full fp32)")

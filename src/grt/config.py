@@ -59,6 +59,10 @@ def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+#: ``torch.compile`` modes of ``grt train --compile-mode``.
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune-no-cudagraphs")
+
+
 @dataclass
 class TrainConfig:
     """All options of ``grt train`` (see ``grt train --help`` for each); checked when made."""
@@ -76,6 +80,8 @@ class TrainConfig:
     amp: bool = False
     amp_dtype: str = "bf16"
     compile: bool = False
+    compile_mode: str = "default"
+    bucket_points: int = 0
     tf32: bool = False
     workers: Union[int, str] = "auto"
     cache: bool = False
@@ -115,6 +121,9 @@ class TrainConfig:
         _check(_finite(self.weight_decay) and self.weight_decay >= 0, "--weight-decay", self.weight_decay,
                "a finite number >= 0")
         _check(self.amp_dtype in ("bf16", "fp16"), "--amp-dtype", self.amp_dtype, "bf16 or fp16")
+        _check(self.compile_mode in COMPILE_MODES, "--compile-mode", self.compile_mode, " or ".join(COMPILE_MODES))
+        _check(_is_int(self.bucket_points) and self.bucket_points >= 0, "--bucket-points", self.bucket_points,
+               "an int >= 0 (0: no size buckets)")
         _check(self.on_nonfinite in ON_NONFINITE, "--on-nonfinite", self.on_nonfinite, " or ".join(ON_NONFINITE))
         _check(isinstance(self.model, ModelConfig), "model", self.model, "a grt.nn.model.ModelConfig")
         self.model = dataclasses.replace(self.model, in_channels=len(self.features), num_classes=len(CLASS_NAMES))

@@ -51,7 +51,11 @@ are computed there (``model.sample_counts``) and passed as ``num_samples``;
 ``compile`` wraps the model in ``torch.compile`` with the point dimension
 marked dynamic (one graph for every batch size instead of one per batch;
 padding to buckets would waste compute on every step); ``tf32`` allows TF32
-matmuls for the run.  On the CPU, subnormal floats are flushed to zero for the
+matmuls for the run.  ``bucket_points`` pads each batch with one filler cloud (labels ignored by
+the loss) to a multiple of that many points, with per-level totals that depend on the bucket only
+(:func:`grt.nn.model.pad_to_bucket`): the real clouds' logits and the loss are those of the unpadded
+batch, and batches repeat a few shapes, which ``compile_mode="reduce-overhead"`` (CUDA graphs of the
+compiled step) needs.  On the CPU, subnormal floats are flushed to zero for the
 run (:mod:`grt.denormals`; ``GRT_FLUSH_DENORMALS=0`` keeps them).  The
 loader's workers (``workers="auto"``: a share of the cores) return only the
 fields a step uses, each batch as one :class:`grt.data.collate.PackedBatch`
@@ -87,7 +91,7 @@ from . import distributed as gdist
 from ._io import atomic_write_text, remove_stale_temporaries
 from .checkpoint import CheckpointError, check_config_matches, load_checkpoint, nonfinite_entry, save_checkpoint
 from .config import RUN_DEFINING, TrainConfig
-from .data.collate import PackedBatch, collate_packed
+from .data.collate import BucketCollate, PackedBatch, collate_packed
 from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
 from .denormals import auto_flush_denormals, denormals_flushed, flush_denormals
 from .evaluate import amp_context, amp_enabled, evaluate_model
@@ -335,7 +339,8 @@ class Trainer:
         pin = self.device.type == "cuda"
         self.train_loader = make_loader(TrainItems(items, cfg.features, cfg.seed, cfg.augment, bank_from=train_set),
                                         self.per_rank_batch, workers=self.workers, seed=cfg.seed + self.rank,
-                                        sampler=self.sampler, pin=pin, persistent=True, collate_fn=collate_packed)
+                                        sampler=self.sampler, pin=pin, persistent=True,
+                                        collate_fn=self._train_collate())
         if val_set is not None:
             self.val_loader = make_loader(TrainingFields(val_set), self.per_rank_batch, workers=self.workers,
                                           pin=pin, sampler=gdist.ShardSampler(len(val_set), self.rank, self.world),
@@ -381,7 +386,7 @@ class Trainer:
         if self.info.distributed:
             self.ddp = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
-        self.run_model = torch.compile(self.ddp) if cfg.compile else self.ddp
+        self.run_model = torch.compile(self.ddp, mode=cfg.compile_mode) if cfg.compile else self.ddp
         self.criterion = GRTLoss(class_weights(len(CLASS_NAMES), static_index=STATIC),
                                  ignore_index=IGNORE_INDEX).to(self.device)
 
@@ -558,6 +563,13 @@ class Trainer:
         meter.stop()
         return meter
 
+    def _train_collate(self):
+        """The training loader's collate: packed batches, padded to size buckets with ``bucket_points``."""
+        if not self.cfg.bucket_points:
+            return collate_packed
+        m = self.cfg.model
+        return BucketCollate(self.cfg.bucket_points, m.ratio, len(m.widths) - 1, IGNORE_INDEX)
+
     def train_step(self, packed: PackedBatch, meter: "_EpochMeter") -> None:
         """One optimiser step on ``batch``, without a host sync: a non-finite loss sets the fused
         optimiser's ``found_inf``, so the update is skipped on the device (the schedule still
@@ -566,11 +578,17 @@ class Trainer:
         batch = packed.unpack()  # host views
         on_device = packed.to(dev, non_blocking=True)  # one copy of one buffer
         points, feats, offset, labels = (on_device[k] for k in ("points", "features", "offset", "labels"))
-        num_samples = self.model.sample_counts(batch["offset"])  # from the CPU offsets: no device sync
+        # from the CPU offsets (no device sync), or a size bucket's fixed totals and level offsets
+        levels = {}
+        if "level_offsets" in on_device:
+            num_samples = batch["num_samples"]
+            levels = dict(level_offsets=list(on_device["level_offsets"].unbind(0)))
+        else:
+            num_samples = self.model.sample_counts(batch["offset"])
         if self.cfg.compile:
             _mark_dynamic(points, feats, offset)
         with amp_context(dev, self.amp_dtype if self.use_amp else None):
-            logits = self.run_model(points, feats, offset, num_samples=num_samples)
+            logits = self.run_model(points, feats, offset, num_samples=num_samples, **levels)
         loss, parts = self.criterion(logits, labels)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
@@ -745,8 +763,9 @@ class _EpochMeter:
     def add(self, loss: torch.Tensor, parts: dict, bad: torch.Tensor, batch: dict) -> None:
         self.pending.append(torch.stack([loss.float(), parts["lovasz"].detach().float(),
                                          parts["ce"].detach().float(), bad]))
-        self.clouds += int(batch["offset"].numel())
-        self.points += int(batch["points"].shape[0])
+        # a size bucket's filler cloud is not counted
+        self.clouds += int(batch.get("real_clouds", batch["offset"].numel()))
+        self.points += int(batch.get("real_points", batch["points"].shape[0]))
 
     def flush(self) -> Optional[tuple]:
         """Sum the pending steps with a finite loss; ``(global step, loss)`` of the first one

@@ -118,6 +118,40 @@ def collate_packed(items: Sequence[dict]) -> PackedBatch:
     return PackedBatch.of(collate(items))
 
 
+class BucketCollate:
+    """:func:`collate_packed` with every batch padded to a size bucket (``grt train --bucket-points``).
+
+    The batch of ``N`` points in ``B`` clouds gets one filler cloud (zero features, labels
+    ``ignore_index``) up to the next multiple of ``granularity`` of at least
+    ``N + bucket_padding(B)`` points (:func:`grt.nn.model.pad_to_bucket`), and carries the
+    per-level ``level_offsets`` (one ``(L, B + 1)`` tensor) and ``num_samples`` (a list) that make
+    every batch of a bucket the same shapes at every level: the static shapes a CUDA graph or a
+    compiled step with few graphs needs.  ``real_points`` / ``real_clouds`` are ``N`` and ``B``.
+    Picklable (DataLoader workers run it).
+    """
+
+    def __init__(self, granularity: int, ratio: float, stages: int, ignore_index: int = -100):
+        if isinstance(granularity, bool) or not isinstance(granularity, int) or granularity < 1:
+            raise ValueError(f"BucketCollate: granularity must be an int >= 1, got {granularity!r}")
+        self.granularity, self.ratio, self.stages, self.ignore_index = granularity, ratio, stages, ignore_index
+
+    def __call__(self, items: Sequence[dict]) -> PackedBatch:
+        from ..nn.model import bucket_padding, pad_to_bucket
+
+        batch = collate(items)
+        n, b = batch["points"].shape[0], batch["offset"].shape[0]
+        g = self.granularity
+        bucket = -(-(n + bucket_padding(b, self.ratio, self.stages)) // g) * g
+        pad = pad_to_bucket(batch["points"], batch["features"], batch["offset"], bucket, ratio=self.ratio,
+                            stages=self.stages, labels=batch.get("labels"), ignore_index=self.ignore_index)
+        out = {k: pad[k] for k in ("points", "features", "offset", "labels") if k in pad}
+        out["level_offsets"] = torch.stack(pad["level_offsets"]) if self.stages else \
+            torch.empty(0, b + 1, dtype=torch.int64)
+        out.update(num_samples=pad["num_samples"], real_points=n, real_clouds=b)
+        out.update({k: v for k, v in batch.items() if k not in out and k not in _PACKED and k != "offset"})
+        return PackedBatch.of(out)
+
+
 class FeatureNormalizer:
     """Per-column standardisation ``(features - mean) / std`` of the input features.
 

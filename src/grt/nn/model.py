@@ -20,7 +20,8 @@ from ..packed import check_packed, cloud_prefix_rows, host_readable, relative_po
 from .attention import GaussianTransformerBlock, norm_gelu
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
 
-__all__ = ["GaussianRadarTransformer", "ModelConfig", "InputNormalizer", "TABLE_II"]
+__all__ = ["GaussianRadarTransformer", "ModelConfig", "InputNormalizer", "TABLE_II", "bucket_padding", "bucket_totals",
+           "pad_to_bucket"]
 
 #: ``ModelConfig`` switches of the paper's Table II (component ablation on the
 #: RadarScenes validation set; paper mIoU A 61.0, B 64.7, C 65.5, D 66.8, E 68.3):
@@ -199,6 +200,88 @@ def _check_level_offsets(level_offsets, offset: torch.Tensor, stages: int) -> li
     return out
 
 
+def bucket_padding(num_clouds: int, ratio: float, stages: int) -> int:
+    """The fewest filler points :func:`pad_to_bucket` needs for a batch of ``num_clouds`` clouds.
+
+    With ratio ``r = p/q`` and ``L`` stages a bucket of ``T_0`` points has the totals
+    ``T_l = ceil(r T_(l-1)) + B`` (:func:`bucket_totals`); the real clouds keep ``S_l`` with
+    ``r S_(l-1) <= S_l < r S_(l-1) + B`` (each ``ceil`` adds less than one point per cloud), and
+    the filler the rest, ``d_l = T_l - S_l``.  Then ``d_l > r d_(l-1) > 0``, and ``d_l <= d_(l-1)``
+    (a level never keeps more filler than the level above) holds once ``d_(l-1) (1 - r) >= B + 1``,
+    which ``d_0 >= (B + 1) / ((1 - r) r^(L-1))`` guarantees: 528 points for 32 clouds at the
+    paper's ``r = 1/2``, ``L = 4`` (2.5 % of a 21k-point batch).  Ratio 1 keeps every point: 1.
+    """
+    p, q = ratio_fraction(ratio)
+    if stages == 0 or p == q:
+        return 1
+    need = (operator.index(num_clouds) + 1) * q ** stages
+    return max(1, -(-need // ((q - p) * p ** (stages - 1))))
+
+
+def bucket_totals(bucket_points: int, num_clouds: int, ratio: float, stages: int) -> list[int]:
+    """``num_samples`` of every batch of ``num_clouds`` clouds padded to ``bucket_points`` points by
+    :func:`pad_to_bucket`: ``T_l = ceil(r T_(l-1)) + B``, which depends on the bucket only."""
+    p, q = ratio_fraction(ratio)
+    totals, t = [], operator.index(bucket_points)
+    for _ in range(stages):
+        t = t if p == q else (p * t + q - 1) // q + operator.index(num_clouds)
+        totals.append(t)
+    return totals
+
+
+def pad_to_bucket(points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, bucket_points: int, *,
+                  ratio: float, stages: int, labels: torch.Tensor | None = None, ignore_index: int = -100) -> dict:
+    """A packed batch of host tensors padded to ``bucket_points`` rows with one filler cloud, so that
+    every batch of the same bucket and cloud count has the same shapes at every level.
+
+    Returns a dict with ``points``, ``features``, ``offset`` (``B + 1`` clouds), ``labels``
+    (filler rows ``ignore_index``; only if ``labels`` is given), ``level_offsets`` (the real clouds
+    keep what the network's rule gives them, ``ceil(n r)`` per level; the filler the rest of
+    :func:`bucket_totals`) and ``num_samples`` (those totals).  Passed to
+    :meth:`GaussianRadarTransformer.forward`, the real clouds' logits are those of the unpadded
+    batch (clouds never exchange information), and a loss that ignores ``ignore_index`` sees only
+    them.  The filler is a grid of unit spacing with zero features.  ``offset`` must be on the CPU
+    and ``bucket_points`` at least ``N +`` :func:`bucket_padding` ``(B)``, else :class:`ValueError`.
+    """
+    name = "pad_to_bucket"
+    if not host_readable(offset):
+        raise ValueError(f"{name}: offset must be on the CPU (the padding is planned on the host), "
+                         f"got {offset.device}")
+    n, b = points.shape[0], offset.shape[0]
+    bucket_points = operator.index(bucket_points)
+    need = n + bucket_padding(b, ratio, stages)
+    if bucket_points < need:
+        raise ValueError(f"{name}: bucket_points={bucket_points} is too small for {n} points in {b} clouds: "
+                         f"the filler cloud needs at least {need - n} points (bucket_points >= {need})")
+    if labels is not None and (not isinstance(labels, torch.Tensor) or labels.shape != (n,)):
+        raise ValueError(f"{name}: labels must be a (N,) = ({n},) tensor, got "
+                         f"{tuple(labels.shape) if isinstance(labels, torch.Tensor) else type(labels).__name__}")
+    real = [offset]
+    for _ in range(stages):
+        real.append(ops.sample_offsets(real[-1], ratio))
+    totals = bucket_totals(bucket_points, b, ratio, stages)
+    filler = [bucket_points - n] + [t - (int(o[-1]) if b else 0) for o, t in zip(real[1:], totals)]
+    for l in range(1, len(filler)):  # guaranteed by bucket_padding; checked all the same
+        if not 1 <= filler[l] <= filler[l - 1]:
+            raise AssertionError(f"{name}: filler sizes {filler} are not non-increasing")
+    d0 = filler[0]
+    side = max(1, int(math.ceil(math.sqrt(d0))))
+    grid = torch.arange(d0, dtype=torch.float64)
+    fill_points = torch.zeros(d0, points.shape[1], dtype=points.dtype, device=points.device)
+    fill_points[:, 0] = (grid % side).to(points.dtype)
+    fill_points[:, 1] = torch.div(grid, side, rounding_mode="floor").to(points.dtype)
+    out = {
+        "points": torch.cat([points, fill_points]),
+        "features": torch.cat([features, features.new_zeros(d0, features.shape[1])]),
+        "offset": torch.cat([offset, offset.new_tensor([bucket_points])]),
+        "level_offsets": [torch.cat([o, o.new_tensor([t])]) for o, t in zip(real[1:], totals)],
+        "num_samples": totals,
+    }
+    if labels is not None:
+        out["labels"] = torch.cat([labels, labels.new_full((d0,), ignore_index)])
+    return out
+
+
 class _Head(nn.Sequential):
     """``Linear - LayerNorm - GELU - Linear``, the norm and GELU as one op (keys and printing of
     the plain ``nn.Sequential``)."""
@@ -301,86 +384,20 @@ class GaussianRadarTransformer(nn.Module):
         return offsets
 
     def bucket_padding(self, num_clouds: int) -> int:
-        """The fewest filler points :meth:`pad_to_bucket` needs for a batch of ``num_clouds`` clouds.
-
-        With ratio ``r = p/q`` and ``L`` stages a bucket of ``T_0`` points has the totals
-        ``T_l = ceil(r T_(l-1)) + B``; the real clouds keep ``S_l`` with ``r S_(l-1) <= S_l <
-        r S_(l-1) + B`` (each ``ceil`` adds less than one point per cloud), and the filler the
-        rest, ``d_l = T_l - S_l``.  Then ``d_l > r d_(l-1) > 0``, and ``d_l <= d_(l-1)`` (a level
-        never keeps more filler than the level above) holds once ``d_(l-1) (1 - r) >= B + 1``,
-        which ``d_0 >= (B + 1) / ((1 - r) r^(L-1))`` guarantees: 528 points for 32 clouds at the
-        paper's ``r = 1/2``, ``L = 4`` (2.5 % of a 21k-point batch).
-        """
-        stages = len(self.widths) - 1
-        p, q = ratio_fraction(self.ratio)
-        if stages == 0 or p == q:
-            return 1
-        need = (operator.index(num_clouds) + 1) * q ** stages
-        den = (q - p) * p ** (stages - 1)
-        return max(1, -(-need // den))
+        """:func:`bucket_padding` with this model's ratio and number of stages."""
+        return bucket_padding(num_clouds, self.ratio, len(self.widths) - 1)
 
     def bucket_totals(self, bucket_points: int, num_clouds: int) -> list[int]:
-        """``num_samples`` of every batch of ``num_clouds`` clouds padded to ``bucket_points`` points
-        (:meth:`pad_to_bucket`): the per-level totals depend on the bucket only."""
-        p, q = ratio_fraction(self.ratio)
-        totals, t = [], operator.index(bucket_points)
-        for _ in range(len(self.widths) - 1):
-            t = t if p == q else (p * t + q - 1) // q + operator.index(num_clouds)
-            totals.append(t)
-        return totals
+        """:func:`bucket_totals` with this model's ratio and number of stages."""
+        return bucket_totals(bucket_points, num_clouds, self.ratio, len(self.widths) - 1)
 
     def pad_to_bucket(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor,
-                      bucket_points: int, labels: torch.Tensor | None = None,
-                      ignore_index: int = -100) -> dict:
-        """A batch of host tensors padded to ``bucket_points`` rows with one filler cloud, so that
-        every batch of the same bucket and cloud count has the same shapes at every level.
-
-        Returns a dict with ``points``, ``features``, ``offset`` (``B + 1`` clouds), ``labels``
-        (filler rows ``ignore_index``; only if ``labels`` is given), ``level_offsets`` (the real
-        clouds keep what the model's rule gives them, ``ceil(n r)`` per level; the filler keeps
-        the rest of :meth:`bucket_totals`) and ``num_samples`` (those totals).  Pass the last
-        two to :meth:`forward`: the real clouds' logits are those of the unpadded batch (clouds
-        never exchange information), and a loss that ignores ``ignore_index`` sees only them.
-        The filler is a grid of unit spacing with zero features.  ``offset`` must be
-        host-readable; ``bucket_points`` at least ``N +`` :meth:`bucket_padding` ``(B)``, else
-        :class:`ValueError`.
-        """
-        name = "GaussianRadarTransformer.pad_to_bucket"
-        offset = check_packed(name, points, features, offset, self.point_dim, self.in_channels)
-        if not host_readable(offset):
-            raise ValueError(f"{name}: offset must be on the CPU (the padding is planned on the host), "
-                             f"got {offset.device}")
-        n, b = points.shape[0], offset.shape[0]
-        bucket_points = operator.index(bucket_points)
-        need = n + self.bucket_padding(b)
-        if bucket_points < need:
-            raise ValueError(f"{name}: bucket_points={bucket_points} is too small for {n} points in {b} clouds: "
-                             f"the filler cloud needs at least {need - n} points (bucket_points >= {need})")
-        if labels is not None and (not isinstance(labels, torch.Tensor) or labels.shape != (n,)):
-            raise ValueError(f"{name}: labels must be a (N,) = ({n},) tensor, got "
-                             f"{tuple(labels.shape) if isinstance(labels, torch.Tensor) else type(labels).__name__}")
-        real = self.level_offsets(offset)[1:]
-        totals = self.bucket_totals(bucket_points, b)
-        filler = [bucket_points - n] + [t - (int(o[-1]) if b else 0) for o, t in zip(real, totals)]
-        for l in range(1, len(filler)):  # guaranteed by bucket_padding; checked all the same
-            if not 1 <= filler[l] <= filler[l - 1]:
-                raise AssertionError(f"{name}: filler sizes {filler} are not non-increasing")
-        d0 = filler[0]
-        side = max(1, int(math.ceil(math.sqrt(d0))))
-        grid = torch.arange(d0, dtype=torch.float64)
-        fill_points = torch.zeros(d0, self.point_dim, dtype=points.dtype, device=points.device)
-        fill_points[:, 0] = (grid % side).to(points.dtype)
-        fill_points[:, 1] = torch.div(grid, side, rounding_mode="floor").to(points.dtype)
-        out = {
-            "points": torch.cat([points, fill_points]),
-            "features": torch.cat([features, features.new_zeros(d0, features.shape[1])]),
-            "offset": torch.cat([offset, offset.new_tensor([bucket_points])]),
-            "level_offsets": [torch.cat([o, o.new_tensor([t])]) for o, t in zip(real, totals)],
-            "num_samples": totals,
-        }
-        if labels is not None:
-            out["labels"] = torch.cat([labels, labels.new_full((d0,), ignore_index)])
-        return out
+                      bucket_points: int, labels: torch.Tensor | None = None, ignore_index: int = -100) -> dict:
+        """:func:`pad_to_bucket` with this model's ratio and stages, the inputs checked as by :meth:`forward`."""
+        offset = check_packed("GaussianRadarTransformer.pad_to_bucket", points, features, offset, self.point_dim,
+                              self.in_channels)
+        return pad_to_bucket(points, features, offset, bucket_points, ratio=self.ratio,
+                             stages=len(self.widths) - 1, labels=labels, ignore_index=ignore_index)
 
     def sample_counts(self, offset: torch.Tensor, level_offsets: list[torch.Tensor] | None = None) -> list[int]:
         """Total points ``M_l`` of levels ``1 .. len(widths)-1`` (ints); one device->host copy
