@@ -49,8 +49,8 @@ sync of its own; the one read of the device per ``log_every`` steps is the
 loop's.  Offsets come from the loader on the CPU, so the per-level sample counts
 are computed there (``model.sample_counts``) and passed as ``num_samples``;
 ``compile`` wraps the model in ``torch.compile`` with the point dimension
-marked dynamic (one graph for every batch size instead of one per batch;
-padding to buckets would waste compute on every step); ``tf32`` allows TF32
+marked dynamic (one graph for every batch size instead of one per batch) and
+``compile_mode`` (``torch.compile``'s ``mode``); ``tf32`` allows TF32
 matmuls for the run.  ``bucket_points`` pads each batch with one filler cloud (labels ignored by
 the loss) to a multiple of that many points, with per-level totals that depend on the bucket only
 (:func:`grt.nn.model.pad_to_bucket`): the real clouds' logits and the loss are those of the unpadded
