@@ -17,6 +17,7 @@ The device name is printed.  Examples::
 
     python benchmarks/bench_train.py --quick                         # GPU: under ~2 min on an H100
     python benchmarks/bench_train.py --quick --compile --tf32 --cache
+    python benchmarks/bench_train.py --quick --compile --compile-mode reduce-overhead --bucket-points 1024
     python benchmarks/bench_train.py --device cpu --quick --widths 16,32,48,64,96 --batch-size 8
     python benchmarks/bench_train.py --device cpu --step-only --steps 3 --profile   # the CPU step, batch 32
     python benchmarks/bench_train.py --device cpu --data SYN --limit 320 --run-epochs 3   # steps inside real epochs
@@ -54,6 +55,7 @@ def sync(device: torch.device) -> None:
 def make_trainer(args, out: Path, epochs: int = 1000, val_limit: int | None = None) -> Trainer:
     cfg = TrainConfig(data="", out=str(out), epochs=epochs, batch_size=args.batch_size, device=args.device,
                       workers=args.workers, cache=args.cache, compile=args.compile, tf32=args.tf32,
+                      compile_mode=args.compile_mode, bucket_points=args.bucket_points,
                       amp=args.amp, overwrite=True, progress=False, quiet=True, log_every=args.log_every,
                       model=ModelConfig(widths=args.widths))
     device = resolve_device(cfg.device)
@@ -207,6 +209,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", default="auto")
     ap.add_argument("--cache", action="store_true")
     ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--compile-mode", default="default", help="torch.compile mode of --compile (grt train's)")
+    ap.add_argument("--bucket-points", type=int, default=0,
+                    help="grt train --bucket-points: pad batches to size buckets (0: off)")
     ap.add_argument("--tf32", action="store_true")
     ap.add_argument("--amp", action="store_true", help="bf16 autocast")
     ap.add_argument("--log-every", type=int, default=50)
@@ -238,9 +243,11 @@ def main(argv=None) -> int:
     print(f"device: {device_name(dev)}; CPU {cpu_name()}, {os.cpu_count()} cores; torch {torch.__version__}; "
           f"threads {torch.get_num_threads()}; load average {load_avg()}")
     print(f"data: {len(tr.train_set)} training clouds, batch {args.batch_size}, widths {args.widths}; workers "
-          f"{tr.workers}, cache {args.cache}, compile {args.compile}, tf32 {args.tf32}, amp {args.amp}")
+          f"{tr.workers}, cache {args.cache}, compile {args.compile} ({args.compile_mode}), buckets "
+          f"{args.bucket_points}, tf32 {args.tf32}, amp {args.amp}")
     row = {"device": device_name(dev), "batch_size": args.batch_size, "workers": tr.workers, "cache": args.cache,
-           "compile": args.compile, "tf32": args.tf32, "amp": args.amp, "num_train": len(tr.train_set)}
+           "compile": args.compile, "compile_mode": args.compile_mode, "bucket_points": args.bucket_points,
+           "tf32": args.tf32, "amp": args.amp, "num_train": len(tr.train_set)}
     try:
         rate, step_ms = step_alone(tr, steps)
         row["step_clouds_per_s"], row["step_ms_median"] = rate, step_ms
