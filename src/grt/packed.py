@@ -82,6 +82,17 @@ def batch_from_offsets(offset, num_rows: int | None = None) -> torch.Tensor:
     return torch.searchsorted(offset, rows, right=True)
 
 
+def filler_points(count: int, dim: int, *, dtype=torch.float32, device=None) -> torch.Tensor:
+    """``(count, dim)`` distinct points on a 1 m grid, 32 to a row (z and higher coordinates 0): the
+    rows of a filler cloud that pads a batch to a fixed size (``grt.Predictor``'s buckets,
+    :func:`grt.nn.model.pad_to_bucket`).  Distinct, so its kNN and FPS have no degenerate ties."""
+    i = torch.arange(count, dtype=torch.float32, device=device)
+    pts = torch.zeros(count, dim, dtype=dtype, device=device)
+    pts[:, 0] = i % 32
+    pts[:, 1] = torch.div(i, 32, rounding_mode="floor")
+    return pts
+
+
 def cloud_prefix_rows(offset: torch.Tensor, new_offset: torch.Tensor, num_rows: int) -> torch.Tensor:
     """Rows of the first ``m_b = new_offset[b] - new_offset[b-1]`` points of every cloud: ``(M,)`` int64.
 

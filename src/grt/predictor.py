@@ -81,6 +81,7 @@ import torch
 from .data.labels import CLASS_NAMES, FEATURE_NAMES
 from .data.radarscenes import SENSOR_IDS, build_clouds
 from .ops._checks import check_offset_values
+from .packed import filler_points
 
 __all__ = ["Predictor", "Frame", "bucket_size", "CompiledForward"]
 
@@ -179,15 +180,6 @@ def _host_offset(offset, n: int) -> torch.Tensor:
     return t
 
 
-def _padding_points(size: int, dim: int, device) -> torch.Tensor:
-    """Distinct points on a 1 m grid: the coordinates of the padding cloud's rows."""
-    i = torch.arange(size, dtype=torch.float32, device=device)
-    pts = torch.zeros(size, dim, device=device)
-    pts[:, 0] = i % 32
-    pts[:, 1] = torch.div(i, 32, rounding_mode="floor")
-    return pts
-
-
 class CompiledForward:
     """The eval forward ``(points, features, offset, num_samples) -> (logits, labels)`` of a model,
     the features normalised by ``mean``/``std`` first (when given).
@@ -240,7 +232,7 @@ class _StaticBatch:
     def __init__(self, infer, size: int, batch: int, num_samples: list, point_dim: int, channels: int,
                  device: torch.device, pool):
         self._infer, self._num_samples, self._pool = infer, num_samples, pool
-        self._pad = _padding_points(size, point_dim, device)
+        self._pad = filler_points(size, point_dim, device=device)
         self.points = self._pad.clone()
         self.features = torch.zeros(size, channels, device=device)
         self.offset = torch.zeros(batch, dtype=torch.int64, device=device)

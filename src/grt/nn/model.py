@@ -5,7 +5,6 @@ and the switches of the paper's Table II ablation."""
 from __future__ import annotations
 
 import dataclasses
-import math
 import operator
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
@@ -16,7 +15,7 @@ from torch import nn
 from .. import ops
 from ..ops.knn import MAX_K
 from ..ops._ref_sampling import ratio_fraction
-from ..packed import check_packed, cloud_prefix_rows, host_readable, relative_positions
+from ..packed import check_packed, cloud_prefix_rows, filler_points, host_readable, relative_positions
 from .attention import GaussianTransformerBlock, norm_gelu
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
 
@@ -240,7 +239,7 @@ def pad_to_bucket(points: torch.Tensor, features: torch.Tensor, offset: torch.Te
     :func:`bucket_totals`) and ``num_samples`` (those totals).  Passed to
     :meth:`GaussianRadarTransformer.forward`, the real clouds' logits are those of the unpadded
     batch (clouds never exchange information), and a loss that ignores ``ignore_index`` sees only
-    them.  The filler is a grid of unit spacing with zero features.  ``offset`` must be on the CPU
+    them.  The filler is :func:`grt.packed.filler_points` with zero features.  ``offset`` must be on the CPU
     and ``bucket_points`` at least ``N +`` :func:`bucket_padding` ``(B)``, else :class:`ValueError`.
     """
     name = "pad_to_bucket"
@@ -265,11 +264,7 @@ def pad_to_bucket(points: torch.Tensor, features: torch.Tensor, offset: torch.Te
         if not 1 <= filler[l] <= filler[l - 1]:
             raise AssertionError(f"{name}: filler sizes {filler} are not non-increasing")
     d0 = filler[0]
-    side = max(1, int(math.ceil(math.sqrt(d0))))
-    grid = torch.arange(d0, dtype=torch.float64)
-    fill_points = torch.zeros(d0, points.shape[1], dtype=points.dtype, device=points.device)
-    fill_points[:, 0] = (grid % side).to(points.dtype)
-    fill_points[:, 1] = torch.div(grid, side, rounding_mode="floor").to(points.dtype)
+    fill_points = filler_points(d0, points.shape[1], dtype=points.dtype, device=points.device)
     out = {
         "points": torch.cat([points, fill_points]),
         "features": torch.cat([features, features.new_zeros(d0, features.shape[1])]),
