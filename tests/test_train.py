@@ -649,9 +649,11 @@ def test_cuda_training_step_does_not_sync(tmp_path):
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("GRT_SLOW_TESTS") != "1",
                     reason="dynamo traces the model for ~1-3 min on a 2-core machine; set GRT_SLOW_TESTS=1")
-def test_compile_does_not_recompile_every_batch(tmp_path, monkeypatch):
+@pytest.mark.parametrize("bucket_points", [0, 64])
+def test_compile_does_not_recompile_every_batch(tmp_path, monkeypatch, bucket_points):
     """--compile with batches of 4, 4 and 2 clouds (different point counts and sample counts):
-    the point dimension is dynamic, so at most one recompile (when the ints go symbolic)."""
+    the point dimension is dynamic, so at most one recompile (when the ints go symbolic); also
+    with size buckets (level_offsets traced through the model's checks)."""
     from torch._dynamo.utils import counters
 
     from grt.nn.model import ModelConfig
@@ -663,7 +665,8 @@ def test_compile_does_not_recompile_every_batch(tmp_path, monkeypatch):
     # forward's code object, and its cache entries made this count 10-11 graphs
     torch._dynamo.reset()
     counters.clear()
-    res = train(_cfg(tmp_path, "c", compile=True, epochs=2, model=ModelConfig(widths=(8, 16), num_neighbors=8)),
+    res = train(_cfg(tmp_path, "c", compile=True, epochs=2, model=ModelConfig(widths=(8, 16), num_neighbors=8),
+                     bucket_points=bucket_points),
                 train_set=_Clouds(10, seed=1), val_set=_Clouds(3, seed=2))
     assert res.global_step == 6 and all(math.isfinite(r["loss"]) for r in res.history)
     assert counters["stats"]["unique_graphs"] <= 2, dict(counters["stats"])

@@ -586,7 +586,7 @@ class Trainer:
         else:
             num_samples = self.model.sample_counts(batch["offset"])
         if self.cfg.compile:
-            _mark_dynamic(points, feats, offset)
+            _mark_dynamic(points, feats, offset, *levels.get("level_offsets", ()))
         with amp_context(dev, self.amp_dtype if self.use_amp else None):
             logits = self.run_model(points, feats, offset, num_samples=num_samples, **levels)
         loss, parts = self.criterion(logits, labels)
