@@ -646,10 +646,7 @@ def test_cuda_training_step_does_not_sync(tmp_path):
         tr.close()
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("GRT_SLOW_TESTS") != "1",
-                    reason="dynamo traces the model for ~1-3 min on a 2-core machine; set GRT_SLOW_TESTS=1")
-@pytest.mark.parametrize("bucket_points", [0, 64])
+@pytest.mark.parametrize("bucket_points", [0, 64])  # ~3 s each on 2 cores: dynamo with the eager backend
 def test_compile_does_not_recompile_every_batch(tmp_path, monkeypatch, bucket_points):
     """--compile with batches of 4, 4 and 2 clouds (different point counts and sample counts):
     the point dimension is dynamic, so at most one recompile (when the ints go symbolic); also
