@@ -175,3 +175,31 @@ def test_sample_offsets_numpy_ratio():
             grt.ops.sample_offsets(off, bad)
     assert ratio_fraction(0.123456789) == (123456789, 10**9)
     assert math.isclose(float(Fraction(*ratio_fraction(0.1234567891234))), 0.1234567891234, rel_tol=1e-15)
+
+
+@SETTINGS
+@given(sizes=st.lists(st.integers(0, 300), min_size=0, max_size=12),
+       ratio=st.sampled_from([0.5, 0.25, 0.4, 0.75, 1 / 3, 1.0]), stages=st.integers(0, 5),
+       extra=st.integers(0, 40), dim=st.sampled_from([2, 3]))
+def test_bucket_padding_bound_holds_for_any_ratio_and_depth(sizes, ratio, stages, extra, dim):
+    """pad_to_bucket at (or above) N + bucket_padding(B): the totals are bucket_totals(bucket, B)
+    for any cloud sizes, the real clouds keep sample_offsets' counts at every level, and the filler
+    keeps between 1 and all of its points of the level above (the bound's derivation, for ratios
+    p/q with p > 1 too)."""
+    from grt.nn.model import bucket_padding, bucket_totals, pad_to_bucket
+
+    n, b = sum(sizes), len(sizes)
+    offset = torch.tensor(sizes, dtype=torch.int64).cumsum(0)
+    bucket = n + bucket_padding(b, ratio, stages) + extra
+    points, features = torch.rand(n, dim, dtype=torch.float64), torch.zeros(n, 4)
+    pad = pad_to_bucket(points, features, offset, bucket, ratio=ratio, stages=stages)
+    assert pad["num_samples"] == bucket_totals(bucket, b, ratio, stages)
+    assert pad["points"].shape == (bucket, dim) and pad["offset"].tolist() == offset.tolist() + [bucket]
+    real, above = offset, pad["offset"]
+    for level, o in enumerate(pad["level_offsets"]):
+        real = ref.sample_offsets(real, ratio)
+        assert o[:-1].tolist() == real.tolist() and int(o[-1]) == pad["num_samples"][level]
+        kept, had = torch.diff(o, prepend=o.new_zeros(1)), torch.diff(above, prepend=above.new_zeros(1))
+        assert bool((kept <= had).all()) and bool(((kept == 0) == (had == 0)).all()), (kept, had)
+        assert int(kept[-1]) >= 1  # the filler is never empty
+        above = o
