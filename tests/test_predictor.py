@@ -99,8 +99,24 @@ def test_bucket_padding_keeps_real_outputs(sizes):
     clear = top2[:, 1] - top2[:, 0] > 1e-4  # labels may only differ at near-ties
     np.testing.assert_array_equal(l1[clear], l0[clear])
     assert clear.mean() > 0.9
-    (key,) = padded._static  # one bucket key: padded rows, clouds + the padding cloud, sample counts
-    assert key[0] == bucket_size(sum(sizes)) and key[1] == len(sizes) + 1
+    (key,) = padded._static  # one bucket key: padded rows (with room for the filler), clouds + the filler
+    assert key == (bucket_size(sum(sizes) + model.bucket_padding(len(sizes))), len(sizes) + 1)
+
+
+def test_one_static_batch_per_bucket_whatever_the_sample_counts():
+    """Clouds of 500, 509, 511 and 700 points fall in one bucket (768 rows) and keep different
+    per-level counts (ceil(n / 2^l)); the filler takes the rest of the bucket's fixed totals, so they
+    share one static batch (one CUDA graph on a GPU) and keep their own outputs."""
+    model, norm = _model(2), _normalizer()
+    eager = Predictor(model, norm, device="cpu", static_shapes=False)
+    padded = Predictor(model, norm, device="cpu", static_shapes=True)
+    counts = set()
+    for n in (500, 509, 511, 700):
+        points, features = _cloud(n, seed=n)
+        counts.add(tuple(model.sample_counts(torch.tensor([n]))))
+        np.testing.assert_allclose(padded.predict(points, features, return_probs=True)[1],
+                                   eager.predict(points, features, return_probs=True)[1], rtol=0, atol=2e-5)
+    assert len(counts) == 4 and list(padded._static) == [(768, 2)]
 
 
 def test_bad_input_names_the_argument():

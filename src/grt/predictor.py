@@ -37,19 +37,21 @@ How it runs
   bucket.  On the CPU the compiled logits equal the eager ones up to
   floating-point reassociation (about 1e-6 relative).
 * CUDA (``static_shapes=True``, the default there): every batch is padded to a
-  *bucket* of rows (the next size of the series 64, 96, 128, 192, 256, 384, ...)
-  by appending one padding cloud, so the tensors have a static shape.  The
-  per-level sample counts (``num_samples=`` of the model's forward) are
-  computed on the host from the host offsets, so the forward never reads a
-  device value.  The first batch of a (bucket, clouds, sample counts) key runs
-  the forward directly (a key seen once, like most batches of a split, is not
-  worth a capture); the second is captured as a CUDA graph of the (compiled or
-  eager) forward, after a warm-up on a side stream; later batches with that key
-  only copy their rows into the static buffers and replay the graph.  Clouds never exchange information in the network, so the padding
-  cloud does not change any real point's logits (up to floating-point
-  reassociation in batched matrix products).  For one cloud, with the
-  paper's ratio 1/2 and 4 stages, a bucket has at most 5 sample-count
-  patterns (by the cloud's size modulo 16), so at most 5 graphs;
+  *bucket* of rows (the next size of the series 64, 96, 128, 192, 256, 384, ...
+  that holds the batch and the filler's minimum, ``model.bucket_padding(B)``:
+  32 rows for one cloud) by appending one filler cloud, so the tensors have a
+  static shape.  The filler also takes the rest of the bucket's fixed per-level
+  totals (``grt.nn.model.bucket_plan``: the real clouds keep ``ceil(n/2)`` per
+  level as always), and those totals and the per-level offsets are computed on
+  the host from the host offsets, so the forward never reads a device value.
+  The first batch of a (bucket, clouds) key runs the forward directly (a key
+  seen once, like most batches of a split, is not worth a capture); the second
+  is captured as a CUDA graph of the (compiled or eager) forward, after a
+  warm-up on a side stream; later batches with that key only copy their rows
+  and offsets into the static buffers and replay the graph, whatever their
+  clouds' sizes within the bucket.  Clouds never exchange information in the
+  network, so the filler does not change any real point's logits (up to
+  floating-point reassociation in batched matrix products).
   :meth:`Predictor.warmup` captures graphs ahead of time.  At most :attr:`Predictor.max_graphs`
   graphs are kept (oldest dropped first); graphs share one memory pool, so a
   predictor must be used from one thread (one CUDA stream) at a time.
@@ -81,6 +83,7 @@ import torch
 from .data.labels import CLASS_NAMES, FEATURE_NAMES
 from .data.radarscenes import SENSOR_IDS, build_clouds
 from .ops._checks import check_offset_values
+from .nn.model import bucket_plan
 from .packed import filler_points
 
 __all__ = ["Predictor", "Frame", "bucket_size", "CompiledForward"]
@@ -206,16 +209,19 @@ class CompiledForward:
         """Whether calls run the compiled step (``False`` after a failed compilation)."""
         return self._compiled is not None
 
-    def _eager(self, points, features, offset, num_samples):
+    def _eager(self, points, features, offset, num_samples, level_offsets=None):
         if self._mean is not None:
             features = (features - self._mean) / self._std
-        logits = self.model(points, features, offset, num_samples=num_samples)
+        levels = {} if level_offsets is None else dict(level_offsets=list(level_offsets.unbind(0)))
+        logits = self.model(points, features, offset, num_samples=num_samples, **levels)
         return logits, logits.argmax(dim=1)
 
-    def __call__(self, points, features, offset, num_samples):
+    def __call__(self, points, features, offset, num_samples, level_offsets=None):
+        """``(logits, labels)``; ``level_offsets`` (optional) is an ``(L, B)`` tensor of the
+        network's per-level offsets (``GaussianRadarTransformer.forward``'s, stacked)."""
         if self._compiled is not None:
             try:
-                return self._compiled(points, features, offset, num_samples)
+                return self._compiled(points, features, offset, num_samples, level_offsets)
             except torch._dynamo.exc.TorchDynamoException as exc:
                 self.compile_error = "".join(traceback.format_exception(exc))
                 warnings.warn(f"torch.compile of the forward failed, running it eagerly: "
@@ -223,7 +229,7 @@ class CompiledForward:
                               f"(the traceback is in CompiledForward.compile_error)",
                               RuntimeWarning, stacklevel=2)
                 self._compiled = None
-        return self._eager(points, features, offset, num_samples)
+        return self._eager(points, features, offset, num_samples, level_offsets)
 
 
 class _StaticBatch:
@@ -236,20 +242,24 @@ class _StaticBatch:
         self.points = self._pad.clone()
         self.features = torch.zeros(size, channels, device=device)
         self.offset = torch.zeros(batch, dtype=torch.int64, device=device)
+        self.level_offsets = torch.zeros(len(num_samples), batch, dtype=torch.int64, device=device)
         self._graph = None
         self._calls = 0
         self._outputs = None
 
-    def _load(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor) -> None:
+    def _load(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor,
+              level_offsets: torch.Tensor) -> None:
         n = points.shape[0]
         self.points[:n].copy_(points)
         self.points[n:].copy_(self._pad[n:])
         self.features[:n].copy_(features)
         self.features[n:].zero_()
         self.offset.copy_(offset)
+        self.level_offsets.copy_(level_offsets)
 
     def _forward(self):
-        return self._infer(self.points, self.features, self.offset, self._num_samples)
+        return self._infer(self.points, self.features, self.offset, self._num_samples,
+                           self.level_offsets if self._num_samples else None)
 
     def _capture(self) -> None:
         side = torch.cuda.Stream(self.points.device)
@@ -262,9 +272,9 @@ class _StaticBatch:
         with torch.cuda.graph(self._graph, pool=self._pool):
             self._outputs = self._forward()
 
-    def __call__(self, points, features, offset):
+    def __call__(self, points, features, offset, level_offsets):
         """``(logits, labels)`` of all ``size`` rows (static buffers on CUDA: read before the next call)."""
-        self._load(points, features, offset)
+        self._load(points, features, offset, level_offsets)
         if self.points.device.type != "cuda":
             return self._forward()
         if self._graph is None:
@@ -366,9 +376,8 @@ class Predictor:
         """The traceback of a failed compilation (``compile=True``), else ``None``."""
         return self._forward.compile_error
 
-    def _static_batch(self, size: int, offset: torch.Tensor) -> _StaticBatch:
-        counts = self.model.sample_counts(offset)  # host offsets: no device read
-        key = (size, offset.numel(), tuple(counts))
+    def _static_batch(self, size: int, offset: torch.Tensor, counts: list) -> _StaticBatch:
+        key = (size, offset.numel())
         runner = self._static.pop(key, None)
         if runner is None:
             while len(self._static) >= self.max_graphs:
@@ -388,9 +397,14 @@ class Predictor:
         if not self.static_shapes:
             counts = self.model.sample_counts(offset)
             return self._forward(points.to(self.device), features.to(self.device), offset.to(self.device), counts)
-        size = bucket_size(n)
-        padded = torch.cat([offset, offset.new_full((1,), size)])
-        logits, labels = self._static_batch(size, padded)(points, features, padded)
+        # the filler cloud takes the rest of the bucket's fixed per-level totals (host offsets: no
+        # device read), so every batch of a bucket and cloud count replays one graph
+        size = bucket_size(n + self.model.bucket_padding(offset.numel()))
+        padded, levels, totals = bucket_plan(offset, size, ratio=self.model.ratio,
+                                             stages=len(self.model.widths) - 1)
+        runner = self._static_batch(size, padded, totals)
+        logits, labels = runner(points, features, padded,
+                                torch.stack(levels) if levels else padded.new_zeros(0, padded.numel()))
         return logits[:n], labels[:n]
 
     @staticmethod

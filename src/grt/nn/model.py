@@ -20,7 +20,7 @@ from .attention import GaussianTransformerBlock, norm_gelu
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
 
 __all__ = ["GaussianRadarTransformer", "ModelConfig", "InputNormalizer", "TABLE_II", "bucket_padding", "bucket_totals",
-           "pad_to_bucket"]
+           "pad_to_bucket", "bucket_plan"]
 
 #: ``ModelConfig`` switches of the paper's Table II (component ablation on the
 #: RadarScenes validation set; paper mIoU A 61.0, B 64.7, C 65.5, D 66.8, E 68.3):
@@ -228,6 +228,34 @@ def bucket_totals(bucket_points: int, num_clouds: int, ratio: float, stages: int
     return totals
 
 
+def bucket_plan(offset: torch.Tensor, bucket_points: int, *, ratio: float, stages: int, n: int | None = None):
+    """The offsets of a batch padded to ``bucket_points`` rows by one filler cloud (see
+    :func:`pad_to_bucket`, which also makes the rows): ``(offset with the filler's end appended,
+    [level_offsets of levels 1..stages], num_samples)``.  ``offset`` (host-readable) ends at
+    ``n = offset[-1]`` real points (0 for no clouds)."""
+    name = "pad_to_bucket"
+    if not host_readable(offset):
+        raise ValueError(f"{name}: offset must be on the CPU (the padding is planned on the host), "
+                         f"got {offset.device}")
+    b = offset.shape[0]
+    n = (int(offset[-1]) if b else 0) if n is None else n
+    bucket_points = operator.index(bucket_points)
+    need = n + bucket_padding(b, ratio, stages)
+    if bucket_points < need:
+        raise ValueError(f"{name}: bucket_points={bucket_points} is too small for {n} points in {b} clouds: "
+                         f"the filler cloud needs at least {need - n} points (bucket_points >= {need})")
+    real = [offset]
+    for _ in range(stages):
+        real.append(ops.sample_offsets(real[-1], ratio))
+    totals = bucket_totals(bucket_points, b, ratio, stages)
+    filler = [bucket_points - n] + [t - (int(o[-1]) if b else 0) for o, t in zip(real[1:], totals)]
+    for l in range(1, len(filler)):  # guaranteed by bucket_padding; checked all the same
+        if not 1 <= filler[l] <= filler[l - 1]:
+            raise AssertionError(f"{name}: filler sizes {filler} are not non-increasing")
+    levels = [torch.cat([o, o.new_tensor([t])]) for o, t in zip(real[1:], totals)]
+    return torch.cat([offset, offset.new_tensor([bucket_points])]), levels, totals
+
+
 def pad_to_bucket(points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, bucket_points: int, *,
                   ratio: float, stages: int, labels: torch.Tensor | None = None, ignore_index: int = -100) -> dict:
     """A packed batch of host tensors padded to ``bucket_points`` rows with one filler cloud, so that
@@ -242,34 +270,18 @@ def pad_to_bucket(points: torch.Tensor, features: torch.Tensor, offset: torch.Te
     them.  The filler is :func:`grt.packed.filler_points` with zero features.  ``offset`` must be on the CPU
     and ``bucket_points`` at least ``N +`` :func:`bucket_padding` ``(B)``, else :class:`ValueError`.
     """
-    name = "pad_to_bucket"
-    if not host_readable(offset):
-        raise ValueError(f"{name}: offset must be on the CPU (the padding is planned on the host), "
-                         f"got {offset.device}")
-    n, b = points.shape[0], offset.shape[0]
-    bucket_points = operator.index(bucket_points)
-    need = n + bucket_padding(b, ratio, stages)
-    if bucket_points < need:
-        raise ValueError(f"{name}: bucket_points={bucket_points} is too small for {n} points in {b} clouds: "
-                         f"the filler cloud needs at least {need - n} points (bucket_points >= {need})")
+    n = points.shape[0]
     if labels is not None and (not isinstance(labels, torch.Tensor) or labels.shape != (n,)):
-        raise ValueError(f"{name}: labels must be a (N,) = ({n},) tensor, got "
+        raise ValueError(f"pad_to_bucket: labels must be a (N,) = ({n},) tensor, got "
                          f"{tuple(labels.shape) if isinstance(labels, torch.Tensor) else type(labels).__name__}")
-    real = [offset]
-    for _ in range(stages):
-        real.append(ops.sample_offsets(real[-1], ratio))
-    totals = bucket_totals(bucket_points, b, ratio, stages)
-    filler = [bucket_points - n] + [t - (int(o[-1]) if b else 0) for o, t in zip(real[1:], totals)]
-    for l in range(1, len(filler)):  # guaranteed by bucket_padding; checked all the same
-        if not 1 <= filler[l] <= filler[l - 1]:
-            raise AssertionError(f"{name}: filler sizes {filler} are not non-increasing")
-    d0 = filler[0]
+    padded, levels, totals = bucket_plan(offset, bucket_points, ratio=ratio, stages=stages, n=n)
+    d0 = operator.index(bucket_points) - n
     fill_points = filler_points(d0, points.shape[1], dtype=points.dtype, device=points.device)
     out = {
         "points": torch.cat([points, fill_points]),
         "features": torch.cat([features, features.new_zeros(d0, features.shape[1])]),
-        "offset": torch.cat([offset, offset.new_tensor([bucket_points])]),
-        "level_offsets": [torch.cat([o, o.new_tensor([t])]) for o, t in zip(real[1:], totals)],
+        "offset": padded,
+        "level_offsets": levels,
         "num_samples": totals,
     }
     if labels is not None:
