@@ -212,8 +212,7 @@ class CompiledForward:
     def _eager(self, points, features, offset, num_samples, level_offsets=None):
         if self._mean is not None:
             features = (features - self._mean) / self._std
-        levels = {} if level_offsets is None else dict(level_offsets=list(level_offsets.unbind(0)))
-        logits = self.model(points, features, offset, num_samples=num_samples, **levels)
+        logits = self.model(points, features, offset, num_samples=num_samples, level_offsets=level_offsets)
         return logits, logits.argmax(dim=1)
 
     def __call__(self, points, features, offset, num_samples, level_offsets=None):
@@ -258,8 +257,7 @@ class _StaticBatch:
         self.level_offsets.copy_(level_offsets)
 
     def _forward(self):
-        return self._infer(self.points, self.features, self.offset, self._num_samples,
-                           self.level_offsets if self._num_samples else None)
+        return self._infer(self.points, self.features, self.offset, self._num_samples, self.level_offsets)
 
     def _capture(self) -> None:
         side = torch.cuda.Stream(self.points.device)
@@ -403,8 +401,7 @@ class Predictor:
         padded, levels, totals = bucket_plan(offset, size, ratio=self.model.ratio,
                                              stages=len(self.model.widths) - 1)
         runner = self._static_batch(size, padded, totals)
-        logits, labels = runner(points, features, padded,
-                                torch.stack(levels) if levels else padded.new_zeros(0, padded.numel()))
+        logits, labels = runner(points, features, padded, levels)
         return logits[:n], labels[:n]
 
     @staticmethod

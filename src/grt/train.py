@@ -205,11 +205,11 @@ class StopSignals:
         return False
 
 
-def _mark_dynamic(*tensors: torch.Tensor) -> None:
-    """Mark dim 0 dynamic for torch.compile (sizes 0/1 stay specialised, as dynamo requires)."""
+def _mark_dynamic(*tensors: torch.Tensor, dim: int = 0) -> None:
+    """Mark ``dim`` dynamic for torch.compile (sizes 0/1 stay specialised, as dynamo requires)."""
     for t in tensors:
-        if t.shape[0] >= 2:
-            torch._dynamo.mark_dynamic(t, 0)
+        if t.shape[dim] >= 2:
+            torch._dynamo.mark_dynamic(t, dim)
 
 
 # --------------------------------------------------------------------------- entry point
@@ -582,11 +582,13 @@ class Trainer:
         levels = {}
         if "level_offsets" in on_device:
             num_samples = batch["num_samples"]
-            levels = dict(level_offsets=list(on_device["level_offsets"].unbind(0)))
+            levels = dict(level_offsets=on_device["level_offsets"])
         else:
             num_samples = self.model.sample_counts(batch["offset"])
         if self.cfg.compile:
-            _mark_dynamic(points, feats, offset, *levels.get("level_offsets", ()))
+            _mark_dynamic(points, feats, offset)
+            if levels:  # (L, B + 1): the cloud count is dim 1
+                _mark_dynamic(levels["level_offsets"], dim=1)
         with amp_context(dev, self.amp_dtype if self.use_amp else None):
             logits = self.run_model(points, feats, offset, num_samples=num_samples, **levels)
         loss, parts = self.criterion(logits, labels)

@@ -145,8 +145,7 @@ class BucketCollate:
         pad = pad_to_bucket(batch["points"], batch["features"], batch["offset"], bucket, ratio=self.ratio,
                             stages=self.stages, labels=batch.get("labels"), ignore_index=self.ignore_index)
         out = {k: pad[k] for k in ("points", "features", "offset", "labels") if k in pad}
-        out["level_offsets"] = torch.stack(pad["level_offsets"]) if self.stages else \
-            torch.empty(0, b + 1, dtype=torch.int64)
+        out["level_offsets"] = pad["level_offsets"]
         out.update(num_samples=pad["num_samples"], real_points=n, real_clouds=b)
         out.update({k: v for k, v in batch.items() if k not in out and k not in _PACKED and k != "offset"})
         return PackedBatch.of(out)

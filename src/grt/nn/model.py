@@ -165,15 +165,19 @@ def stacked_level_offsets(offset: torch.Tensor, q: int, stages: int) -> torch.Te
 
 
 def _check_level_offsets(level_offsets, offset: torch.Tensor, stages: int) -> list[torch.Tensor]:
-    """The caller's ``level_offsets``: ``stages`` int tensors ``(B,)`` on ``offset``'s device, each
-    level's clouds keeping ``1 <= m_b <= n_b`` points of the level above (0 of an empty cloud);
-    values checked where host-readable, trusted on CUDA (like ``num_samples``)."""
+    """The caller's ``level_offsets`` as ``stages`` int tensors ``(B,)`` on ``offset``'s device (from
+    a ``(stages, B)`` tensor or a sequence of rows), each level's clouds keeping ``1 <= m_b <= n_b``
+    points of the level above (0 of an empty cloud); values checked where host-readable, trusted
+    on CUDA (like ``num_samples``)."""
     name = "GaussianRadarTransformer: level_offsets"
+    if isinstance(level_offsets, torch.Tensor) and level_offsets.dim() == 2:
+        level_offsets = level_offsets.unbind(0)
     if isinstance(level_offsets, torch.Tensor) or not hasattr(level_offsets, "__len__") \
             or len(level_offsets) != stages:
         got = len(level_offsets) if hasattr(level_offsets, "__len__") and not isinstance(
             level_offsets, torch.Tensor) else type(level_offsets).__name__
-        raise ValueError(f"{name} must be a sequence of {stages} offset tensors (levels 1..{stages}), got {got}")
+        raise ValueError(f"{name} must be a sequence of {stages} offset tensors (levels 1..{stages}) or one "
+                         f"({stages}, B) tensor, got {got}")
     out = []
     sizes_above = torch.diff(offset.long(), prepend=offset.new_zeros(1, dtype=torch.long)) \
         if host_readable(offset) else None
@@ -231,7 +235,7 @@ def bucket_totals(bucket_points: int, num_clouds: int, ratio: float, stages: int
 def bucket_plan(offset: torch.Tensor, bucket_points: int, *, ratio: float, stages: int, n: int | None = None):
     """The offsets of a batch padded to ``bucket_points`` rows by one filler cloud (see
     :func:`pad_to_bucket`, which also makes the rows): ``(offset with the filler's end appended,
-    [level_offsets of levels 1..stages], num_samples)``.  ``offset`` (host-readable) ends at
+    level_offsets (stages, B + 1) of levels 1..stages, num_samples)``.  ``offset`` (host-readable) ends at
     ``n = offset[-1]`` real points (0 for no clouds)."""
     name = "pad_to_bucket"
     if not host_readable(offset):
@@ -253,6 +257,7 @@ def bucket_plan(offset: torch.Tensor, bucket_points: int, *, ratio: float, stage
         if not 1 <= filler[l] <= filler[l - 1]:
             raise AssertionError(f"{name}: filler sizes {filler} are not non-increasing")
     levels = [torch.cat([o, o.new_tensor([t])]) for o, t in zip(real[1:], totals)]
+    levels = torch.stack(levels) if levels else offset.new_zeros(0, b + 1)
     return torch.cat([offset, offset.new_tensor([bucket_points])]), levels, totals
 
 
@@ -262,7 +267,7 @@ def pad_to_bucket(points: torch.Tensor, features: torch.Tensor, offset: torch.Te
     every batch of the same bucket and cloud count has the same shapes at every level.
 
     Returns a dict with ``points``, ``features``, ``offset`` (``B + 1`` clouds), ``labels``
-    (filler rows ``ignore_index``; only if ``labels`` is given), ``level_offsets`` (the real clouds
+    (filler rows ``ignore_index``; only if ``labels`` is given), ``level_offsets`` (``(stages, B + 1)``: the real clouds
     keep what the network's rule gives them, ``ceil(n r)`` per level; the filler the rest of
     :func:`bucket_totals`) and ``num_samples`` (those totals).  Passed to
     :meth:`GaussianRadarTransformer.forward`, the real clouds' logits are those of the unpadded
@@ -333,11 +338,11 @@ class GaussianRadarTransformer(nn.Module):
     the kernels stay memory safe but the result would be wrong).
 
     ``level_offsets`` (optional) replaces the rule ``ceil(n * ratio)`` per cloud and level: a
-    sequence of ``len(widths) - 1`` int tensors ``(B,)`` like ``offset``, the cumulative points
+    ``(len(widths) - 1, B)`` int tensor (or a sequence of its ``(B,)`` rows) like ``offset``, the cumulative points
     each cloud keeps at levels ``1, 2, ...`` (between 1 and all of the level above; 0 only of an
     empty cloud), checked where host-readable, trusted on CUDA.  ``num_samples`` are then their
     totals.  A filler cloud appended to a batch takes the points the real clouds leave, so every
-    batch of a size bucket has the same per-level totals (:func:`grt.data.collate.pad_to_bucket`:
+    batch of a size bucket has the same per-level totals (:func:`pad_to_bucket`:
     static shapes for CUDA graphs); the real clouds' logits do not depend on it.
     """
 
@@ -418,7 +423,7 @@ class GaussianRadarTransformer(nn.Module):
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
                 num_samples: Sequence[int] | None = None,
-                level_offsets: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
+                level_offsets: torch.Tensor | Sequence[torch.Tensor] | None = None) -> torch.Tensor:
         offset = check_packed("GaussianRadarTransformer", points, features, offset, self.point_dim, self.in_channels)
         stages = len(self.widths) - 1
         if level_offsets is None:

@@ -29,12 +29,6 @@ from typing import Iterable, Optional, Sequence
 
 import torch
 
-
-def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
-    """The kernels' accumulation type (float64 for float64, else float32): the dtype of the attention's
-    lse, segment_softmax's weights and layer_norm_gelu's statistics (the fake kernels' outputs)."""
-    return torch.float64 if dtype == torch.float64 else torch.float32
-
 from grt import _C
 
 __all__ = [
@@ -48,6 +42,13 @@ __all__ = [
     "set_check_device_values",
     "is_tracing",
 ]
+
+
+def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The kernels' accumulation type (float64 for float64, else float32): the dtype of the attention's
+    lse, segment_softmax's weights and layer_norm_gelu's statistics (the fake kernels' outputs)."""
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
 
 INDEX_DTYPES = (torch.int32, torch.int64)
 
