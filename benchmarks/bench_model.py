@@ -55,6 +55,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import grt  # noqa: E402
 from grt import ops  # noqa: E402
+from grt.graphs import capture  # noqa: E402
 from grt.nn import TABLE_II, GaussianRadarTransformer  # noqa: E402
 from grt.predictor import CompiledForward  # noqa: E402
 
@@ -173,15 +174,7 @@ def cuda_graph(fn):
     """Replay of a CUDA graph of ``fn`` (a sync-free eval forward or training step), captured after a
     warm-up on a side stream.  A training step's ``zero_grad(set_to_none=True)`` runs at capture, so
     its backward allocates the gradients in the graph's pool and every replay overwrites them."""
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        for _ in range(3):
-            fn()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        fn()
+    graph, _ = capture(fn, warmup=3)
     return graph.replay
 
 

@@ -56,7 +56,8 @@ def make_trainer(args, out: Path, epochs: int = 1000, val_limit: int | None = No
     cfg = TrainConfig(data="", out=str(out), epochs=epochs, batch_size=args.batch_size, device=args.device,
                       workers=args.workers, cache=args.cache, compile=args.compile, tf32=args.tf32,
                       compile_mode=args.compile_mode, bucket_points=args.bucket_points,
-                      amp=args.amp, overwrite=True, progress=False, quiet=True, log_every=args.log_every,
+                      cuda_graphs=args.cuda_graphs, amp=args.amp, overwrite=True, progress=False, quiet=True,
+                      log_every=args.log_every,
                       model=ModelConfig(widths=args.widths))
     device = resolve_device(cfg.device)
     train_set = open_split(args.data, "train", cfg.features, limit=args.limit)
@@ -139,7 +140,8 @@ def step_alone(tr: Trainer, steps: int) -> tuple[float, float]:
         b = batches[k % len(batches)]
         t_step = time.perf_counter()
         tr.train_step(b, meter)
-        clouds += int(b.unpack()["offset"].numel())
+        u = b.unpack()
+        clouds += int(u.get("real_clouds", u["offset"].numel()))  # a size bucket's filler is not counted
         if len(meter.pending) >= tr.cfg.log_every:
             meter.flush()
         if tr.device.type != "cuda":
@@ -212,6 +214,8 @@ def main(argv=None) -> int:
     ap.add_argument("--compile-mode", default="default", help="torch.compile mode of --compile (grt train's)")
     ap.add_argument("--bucket-points", type=int, default=0,
                     help="grt train --bucket-points: pad batches to size buckets (0: off)")
+    ap.add_argument("--cuda-graphs", action="store_true",
+                    help="grt train --cuda-graphs: each bucket's step replayed as a CUDA graph (needs --bucket-points)")
     ap.add_argument("--tf32", action="store_true")
     ap.add_argument("--amp", action="store_true", help="bf16 autocast")
     ap.add_argument("--log-every", type=int, default=50)
@@ -244,10 +248,10 @@ def main(argv=None) -> int:
           f"threads {torch.get_num_threads()}; load average {load_avg()}")
     print(f"data: {len(tr.train_set)} training clouds, batch {args.batch_size}, widths {args.widths}; workers "
           f"{tr.workers}, cache {args.cache}, compile {args.compile} ({args.compile_mode}), buckets "
-          f"{args.bucket_points}, tf32 {args.tf32}, amp {args.amp}")
+          f"{args.bucket_points}, CUDA graphs {args.cuda_graphs}, tf32 {args.tf32}, amp {args.amp}")
     row = {"device": device_name(dev), "batch_size": args.batch_size, "workers": tr.workers, "cache": args.cache,
            "compile": args.compile, "compile_mode": args.compile_mode, "bucket_points": args.bucket_points,
-           "tf32": args.tf32, "amp": args.amp, "num_train": len(tr.train_set)}
+           "cuda_graphs": args.cuda_graphs, "tf32": args.tf32, "amp": args.amp, "num_train": len(tr.train_set)}
     try:
         rate, step_ms = step_alone(tr, steps)
         row["step_clouds_per_s"], row["step_ms_median"] = rate, step_ms

@@ -646,6 +646,139 @@ def test_cuda_training_step_does_not_sync(tmp_path):
         tr.close()
 
 
+# --------------------------------------------------------------------------- CUDA graphs of the training step
+
+
+class _Rerun:
+    """A CPU stand-in for a CUDA graph: ``replay`` runs the step again and writes its results into
+    the tensors of the recorded call, as a graph's replay overwrites its static outputs."""
+
+    def __init__(self, fn):
+        self.fn, self.outputs = fn, fn()
+
+    def replay(self):
+        loss, parts = self.fn()
+        self.outputs[0].copy_(loss)
+        for k, v in parts.items():
+            self.outputs[1][k].copy_(v)
+
+
+def _rerun_capture(fn, pool=None, device=None):
+    graph = _Rerun(fn)
+    return graph, graph.outputs
+
+
+def _bucket_batches(items, sizes, bucket=64):
+    from grt.data.collate import BucketCollate
+
+    collate, pool = BucketCollate(bucket, 0.5, len(TINY) - 1, IGN), itertools.cycle(items)
+    return [collate([next(pool) for _ in range(n)]) for n in sizes]
+
+
+def test_graphed_train_step_trains_the_eager_weights():
+    """grt.graphs.GraphedTrainStep (``grt train --cuda-graphs``), with a stand-in for the CUDA graph:
+    the batch goes through its layout's static buffer, the gradients are zeroed and accumulated in
+    the same tensors by every graph, one graph per layout is recorded; the losses and the weights of
+    5 SGD steps are those of the eager step, bit for bit; a zero_grad(set_to_none) elsewhere is
+    undone; the least recently used graph is dropped beyond max_graphs."""
+    import copy
+
+    from grt.data.collate import collate_packed
+    from grt.graphs import GraphedTrainStep
+    from grt.nn.model import GaussianRadarTransformer, ModelConfig
+
+    torch.manual_seed(0)
+    eager = GaussianRadarTransformer(ModelConfig(in_channels=4, num_classes=6, widths=TINY, num_neighbors=8))
+    graphed = copy.deepcopy(eager)
+    crit = GRTLoss(class_weights(6, 5))
+    opt_e, opt_g = (torch.optim.SGD(m.parameters(), lr=0.02, momentum=0.9) for m in (eager, graphed))
+    items = _Clouds(12, seed=1).items
+    batches = _bucket_batches(items, [4, 4, 2, 4, 2])
+    keys = [(b.layout, tuple(b.rest["num_samples"])) for b in batches]
+    assert len(set(keys)) >= 2 and len(set(keys)) < len(keys)  # layouts repeat: replays
+    step = GraphedTrainStep(graphed, crit, capture_fn=_rerun_capture)
+    for i, packed in enumerate(batches):
+        b = packed.unpack()
+        logits = eager(b["points"], b["features"], b["offset"], num_samples=b["num_samples"],
+                       level_offsets=b["level_offsets"])
+        loss_e, parts_e = crit(logits, b["labels"])
+        opt_e.zero_grad(set_to_none=True)
+        loss_e.backward()
+        opt_e.step()
+        if i == 2:
+            graphed.zero_grad(set_to_none=True)  # undone by the next call
+        loss_g, parts_g = step(packed, b["num_samples"])
+        assert all(p.grad is g for p, g in zip(graphed.parameters(), step.grads))
+        opt_g.step()
+        assert torch.equal(loss_g, loss_e.detach()), i
+        assert torch.equal(parts_g["ce"], parts_e["ce"]), i
+    assert step.captures == len(set(keys)) == len(step.entries)
+    for (k, v), w in zip(eager.state_dict().items(), graphed.state_dict().values()):
+        assert torch.equal(v, w), k
+    small = GraphedTrainStep(copy.deepcopy(eager), crit, max_graphs=1, capture_fn=_rerun_capture)
+    for packed in batches:
+        small(packed, packed.rest["num_samples"])
+    assert len(small.entries) == 1
+    assert small.captures == 1 + sum(a != b for a, b in zip(keys, keys[1:]))
+    with pytest.raises(ValueError, match="--bucket-points"):  # no level offsets: not a bucketed batch
+        step(collate_packed(items[:4]), b["num_samples"])
+
+
+def test_cuda_graphs_flag_is_checked(tmp_path):
+    from grt import distributed as gdist
+    from grt.train import Trainer
+
+    with pytest.raises(ValueError, match="--bucket-points must be > 0 with --cuda-graphs"):
+        _cfg(tmp_path, "g", cuda_graphs=True)
+    with pytest.raises(ValueError, match="--compile must be off with --cuda-graphs"):
+        _cfg(tmp_path, "g", cuda_graphs=True, bucket_points=64, compile=True)
+    with pytest.raises(ValueError, match="--amp-dtype must be bf16"):
+        _cfg(tmp_path, "g", cuda_graphs=True, bucket_points=64, amp=True, amp_dtype="fp16")
+    with pytest.raises(ValueError, match="--cuda-graphs needs a CUDA device"):
+        Trainer(_cfg(tmp_path, "g", cuda_graphs=True, bucket_points=64), gdist.DistInfo(), torch.device("cpu"),
+                _Clouds(4, seed=1), None)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("amp", [False, True])
+def test_cuda_graphs_train_the_eager_weights_without_syncs(tmp_path, amp):
+    """``--cuda-graphs`` on the GPU: 8 steps over batches of 3 layouts train the weights of the
+    eager bucketed run (atomics in the attention backward: not bit for bit), with the same losses;
+    once each layout is recorded, the steps make no device->host sync; bf16 autocast too."""
+    from grt import distributed as gdist
+    from grt.train import Trainer, _EpochMeter
+
+    def trainer(name, **kw):
+        return Trainer(_cfg(tmp_path, name, device="cuda", log_every=100, bucket_points=64, amp=amp, **kw),
+                       gdist.DistInfo(), torch.device("cuda"), _Clouds(12, seed=1), None)
+
+    eager, graphed = trainer("e"), trainer("g", cuda_graphs=True)
+    try:
+        batches = [p.pin_memory() for p in _bucket_batches(_Clouds(12, seed=1).items, [4, 2, 3, 4, 2, 3, 4, 3])]
+        keys = [(b.layout, tuple(b.rest["num_samples"])) for b in batches]
+        recorded = max(keys.index(k) for k in keys) + 1  # every layout recorded: replays from here
+        assert recorded < len(keys) - 1
+        meters = [_EpochMeter(t.device, 0) for t in (eager, graphed)]
+        for i, packed in enumerate(batches):
+            eager.train_step(packed, meters[0])
+            if i == recorded:
+                torch.cuda.synchronize()
+                torch.cuda.set_sync_debug_mode("error")
+            try:
+                graphed.train_step(packed, meters[1])
+            finally:
+                torch.cuda.set_sync_debug_mode("default")
+        assert graphed.graphed.captures == len(set(keys)) >= 3
+        rows = [torch.stack(m.pending).cpu() for m in meters]
+        tol = dict(rtol=2e-2, atol=2e-3) if amp else dict(rtol=1e-4, atol=2e-5)
+        torch.testing.assert_close(rows[1], rows[0], **tol)
+        for (k, v), w in zip(eager.model.state_dict().items(), graphed.model.state_dict().values()):
+            torch.testing.assert_close(w, v, msg=k, **tol)
+    finally:
+        eager.close()
+        graphed.close()
+
+
 @pytest.mark.parametrize("bucket_points", [0, 64])  # ~3 s each on 2 cores: dynamo with the eager backend
 def test_compile_does_not_recompile_every_batch(tmp_path, monkeypatch, bucket_points):
     """--compile with batches of 4, 4 and 2 clouds (different point counts and sample counts):

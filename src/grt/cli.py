@@ -148,6 +148,11 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
                         "this many points, so that batches of a bucket have the same shapes at every level "
                         "(static shapes: few compiled graphs or CUDA graphs); costs >= 16 (B + 1) filler points "
                         f"at the paper's ratio and depth; 0 = off (default: {d.bucket_points})")
+    p.add_argument("--cuda-graphs", action="store_true", default=S,
+                   help="CUDA: record each size bucket's forward, loss and backward as one CUDA graph and replay "
+                        "it (the step costs about its GPU time instead of its Python and launch time); needs "
+                        "--bucket-points, one process, no --compile, and bf16 for --amp; the first batch of "
+                        "each bucket costs about three steps")
     p.add_argument("--tf32", action="store_true", default=S,
                    help="TF32 matmuls on CUDA (torch.set_float32_matmul_precision('high')): faster GEMMs with a "
                         "10-bit mantissa, about 1e-3 relative error per product (default: off, full fp32)")

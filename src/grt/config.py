@@ -82,6 +82,7 @@ class TrainConfig:
     compile: bool = False
     compile_mode: str = "default"
     bucket_points: int = 0
+    cuda_graphs: bool = False
     tf32: bool = False
     workers: Union[int, str] = "auto"
     cache: bool = False
@@ -124,6 +125,14 @@ class TrainConfig:
         _check(self.compile_mode in COMPILE_MODES, "--compile-mode", self.compile_mode, " or ".join(COMPILE_MODES))
         _check(_is_int(self.bucket_points) and self.bucket_points >= 0, "--bucket-points", self.bucket_points,
                "an int >= 0 (0: no size buckets)")
+        _check(isinstance(self.cuda_graphs, bool), "--cuda-graphs", self.cuda_graphs, "true or false")
+        if self.cuda_graphs:
+            _check(self.bucket_points > 0, "--bucket-points", self.bucket_points,
+                   "> 0 with --cuda-graphs (a graph needs the static shapes of size buckets; e.g. 1024)")
+            _check(not self.compile, "--compile", self.compile,
+                   "off with --cuda-graphs (for compiled graphs use --compile --compile-mode reduce-overhead)")
+            _check(not (self.amp and self.amp_dtype == "fp16"), "--amp-dtype", self.amp_dtype,
+                   "bf16 with --cuda-graphs --amp (fp16's gradient scaler reads the device every step)")
         _check(self.on_nonfinite in ON_NONFINITE, "--on-nonfinite", self.on_nonfinite, " or ".join(ON_NONFINITE))
         _check(isinstance(self.model, ModelConfig), "model", self.model, "a grt.nn.model.ModelConfig")
         self.model = dataclasses.replace(self.model, in_channels=len(self.features), num_classes=len(CLASS_NAMES))

@@ -291,11 +291,12 @@ def amp_enabled(device, amp_dtype: Optional[torch.dtype]) -> bool:
     return amp_dtype is not None and (kind == "cuda" or (kind == "cpu" and amp_dtype == torch.bfloat16))
 
 
-def amp_context(device, amp_dtype: Optional[torch.dtype]):
-    """``torch.autocast`` to ``amp_dtype`` on ``device`` where :func:`amp_enabled`, else a no-op context."""
+def amp_context(device, amp_dtype: Optional[torch.dtype], *, cache_enabled: bool = True):
+    """``torch.autocast`` to ``amp_dtype`` on ``device`` where :func:`amp_enabled`, else a no-op context.
+    ``cache_enabled=False`` (inside a CUDA graph capture) casts the weights anew at every use."""
     kind = torch.device(device).type
     return torch.autocast(kind if kind in ("cuda", "cpu") else "cpu", dtype=amp_dtype,
-                          enabled=amp_enabled(device, amp_dtype))
+                          enabled=amp_enabled(device, amp_dtype), cache_enabled=cache_enabled)
 
 
 def _forward(model: torch.nn.Module, compile: bool):

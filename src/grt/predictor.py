@@ -81,6 +81,7 @@ import numpy as np
 import torch
 
 from .data.labels import CLASS_NAMES, FEATURE_NAMES
+from .graphs import capture
 from .data.radarscenes import SENSOR_IDS, build_clouds
 from .ops._checks import check_offset_values
 from .nn.model import bucket_plan
@@ -260,15 +261,7 @@ class _StaticBatch:
         return self._infer(self.points, self.features, self.offset, self._num_samples, self.level_offsets)
 
     def _capture(self) -> None:
-        side = torch.cuda.Stream(self.points.device)
-        side.wait_stream(torch.cuda.current_stream(self.points.device))
-        with torch.cuda.stream(side):  # warm-up: lazy initialisation stays out of the graph
-            for _ in range(2):
-                self._forward()
-        torch.cuda.current_stream(self.points.device).wait_stream(side)
-        self._graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self._graph, pool=self._pool):
-            self._outputs = self._forward()
+        self._graph, self._outputs = capture(self._forward, pool=self._pool, device=self.points.device)
 
     def __call__(self, points, features, offset, level_offsets):
         """``(logits, labels)`` of all ``size`` rows (static buffers on CUDA: read before the next call)."""

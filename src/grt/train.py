@@ -55,7 +55,9 @@ matmuls for the run.  ``bucket_points`` pads each batch with one filler cloud (l
 the loss) to a multiple of that many points, with per-level totals that depend on the bucket only
 (:func:`grt.nn.model.pad_to_bucket`): the real clouds' logits and the loss are those of the unpadded
 batch, and batches repeat a few shapes, which ``compile_mode="reduce-overhead"`` (CUDA graphs of the
-compiled step) needs.  On the CPU, subnormal floats are flushed to zero for the
+compiled step) needs.  ``cuda_graphs`` (CUDA, with ``bucket_points``) records each bucket's
+forward, loss and backward as one CUDA graph and replays it (:class:`grt.graphs.GraphedTrainStep`;
+the optimiser step runs after the replay, outside the graph).  On the CPU, subnormal floats are flushed to zero for the
 run (:mod:`grt.denormals`; ``GRT_FLUSH_DENORMALS=0`` keeps them).  The
 loader's workers (``workers="auto"``: a share of the cores) return only the
 fields a step uses, each batch as one :class:`grt.data.collate.PackedBatch`
@@ -96,6 +98,7 @@ from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
 from .denormals import auto_flush_denormals, denormals_flushed, flush_denormals
 from .evaluate import amp_context, amp_enabled, evaluate_model
 from .losses import GRTLoss, class_weights
+from .graphs import GraphedTrainStep
 from .nn.model import GaussianRadarTransformer
 from .host_memory import tune_cpu_allocator
 from .runs import DataError, EpochSampler, InMemory, Limited, TrainingFields, TrainItems, auto_workers, cache_fits, \
@@ -410,6 +413,14 @@ class Trainer:
             _log("[grt] --amp --amp-dtype fp16 ignored on CPU (fp16 has no fast CPU path; --amp-dtype bf16 has): "
                  "training in float32", cfg.quiet)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.amp_dtype == torch.float16)
+        self.graphed = None
+        if cfg.cuda_graphs:
+            if self.device.type != "cuda":
+                raise ValueError(f"--cuda-graphs needs a CUDA device, got --device {cfg.device} ({self.device})")
+            if self.info.distributed:
+                raise ValueError("--cuda-graphs runs in one process; it is not supported under DDP (torchrun)")
+            amp = (lambda: amp_context(self.device, self.amp_dtype, cache_enabled=False)) if self.use_amp else None
+            self.graphed = GraphedTrainStep(self.model, self.criterion, autocast=amp)
 
     def _restore(self, ck: Dict[str, Any]) -> None:
         st = self.state = RunState(
@@ -576,6 +587,10 @@ class Trainer:
         advances), and the loss and flag wait in ``meter`` for the next :meth:`_log_interval`."""
         dev = self.device
         batch = packed.unpack()  # host views
+        if self.graphed is not None:  # the batch copied into its bucket's static buffer, the graph replayed
+            loss, parts = self.graphed(packed, batch["num_samples"])
+            self._optimizer_step(loss, parts, batch, meter)
+            return
         on_device = packed.to(dev, non_blocking=True)  # one copy of one buffer
         points, feats, offset, labels = (on_device[k] for k in ("points", "features", "offset", "labels"))
         # from the CPU offsets (no device sync), or a size bucket's fixed totals and level offsets
@@ -594,7 +609,10 @@ class Trainer:
         loss, parts = self.criterion(logits, labels)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
-        loss = loss.detach()
+        self._optimizer_step(loss.detach(), parts, batch, meter)
+
+    def _optimizer_step(self, loss: torch.Tensor, parts: dict, batch: dict, meter: "_EpochMeter") -> None:
+        """The update from the gradients in ``.grad``, skipped on the device if ``loss`` is not finite."""
         bad = (~torch.isfinite(loss)).float()
         if gdist.is_initialized() and gdist.world_size() > 1:
             torch.distributed.all_reduce(bad, op=torch.distributed.ReduceOp.MAX)  # all ranks skip alike
@@ -740,7 +758,7 @@ class Trainer:
     def close(self) -> None:
         """Release the loaders' workers, the DDP wrapper (it holds the process group) and the log writer."""
         self.train_loader = self.val_loader = None
-        self.ddp = self.run_model = None
+        self.ddp = self.run_model = self.graphed = None
         torch.set_float32_matmul_precision(self.matmul_precision)
         if self.denormals_flushed is not None:
             flush_denormals(self.denormals_flushed)
