@@ -723,6 +723,14 @@ def test_graphed_train_step_trains_the_eager_weights():
     with pytest.raises(ValueError, match="--bucket-points"):  # no level offsets: not a bucketed batch
         step(collate_packed(items[:4]), b["num_samples"])
 
+    def failing_capture(fn, pool=None, device=None):
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+    bad = GraphedTrainStep(copy.deepcopy(eager), crit, capture_fn=failing_capture)
+    with pytest.raises(RuntimeError, match="--cuda-graphs: recording .* failed .*not permitted"):
+        bad(batches[0], batches[0].rest["num_samples"])
+    assert not bad.entries and bad.captures == 0
+
 
 def test_cuda_graphs_flag_is_checked(tmp_path):
     from grt import distributed as gdist

@@ -134,8 +134,14 @@ class GraphedTrainStep:
         if self.params and self.params[0].grad is not self.grads[0]:
             self._set_grads()
         if entry.graph is None:
-            entry.graph, entry.outputs = self._capture(lambda: self._body(entry.views, num_samples), pool=self.pool,
-                                                       device=self.device)
+            try:
+                entry.graph, entry.outputs = self._capture(lambda: self._body(entry.views, num_samples),
+                                                           pool=self.pool, device=self.device)
+            except RuntimeError as exc:
+                del self.entries[key]
+                raise RuntimeError(f"--cuda-graphs: recording the training step as a CUDA graph failed "
+                                   f"({str(exc).splitlines()[0]}); the step must make no host sync and keep "
+                                   f"its shapes. Train without --cuda-graphs") from exc
             self.captures += 1
         entry.graph.replay()
         return entry.outputs
