@@ -785,6 +785,12 @@ def test_cuda_graphs_train_the_eager_weights_without_syncs(tmp_path, amp):
     finally:
         eager.close()
         graphed.close()
+    from grt.train import train
+
+    res = train(_cfg(tmp_path, "run", device="cuda", bucket_points=64, amp=amp, cuda_graphs=True),
+                train_set=_Clouds(10, seed=1), val_set=_Clouds(3, seed=2))  # whole epochs, validation, saves
+    assert all(math.isfinite(r["loss"]) for r in res.history)
+    assert 1 <= res.history[0]["cuda_graphs"] <= res.history[-1]["cuda_graphs"] <= 3 * len(res.history)
 
 
 @pytest.mark.parametrize("bucket_points", [0, 64])  # ~3 s each on 2 cores: dynamo with the eager backend

@@ -660,6 +660,8 @@ class Trainer:
         cfg, st = self.cfg, self.state
         record = {"epoch": st.epoch + 1, "global_step": st.global_step, **meter.summary(),
                   "lr": self.scheduler.get_last_lr()[0], "skipped_nonfinite": st.skipped_nonfinite}
+        if self.graphed is not None:  # graphs recorded so far (one per batch layout; the first batches' cost)
+            record["cuda_graphs"] = self.graphed.captures
         self._check_weights(f"after epoch {st.epoch + 1}")
         improved = self._validate(record)
         st.epoch, st.step_in_epoch = st.epoch + 1, 0
