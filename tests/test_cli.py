@@ -79,6 +79,10 @@ def test_loader_and_speed_flags_reach_the_config():
     cfg = train_config_from_args(args)
     assert (cfg.workers, cfg.cache, cfg.tf32, cfg.patience, cfg.log_every) == ("auto", True, True, 3, 20)
     assert train_config_from_args(build_parser().parse_args(["train", "--workers", "5"])).workers == 5
+    cfg = train_config_from_args(build_parser().parse_args(["train", "--cuda-graphs", "--bucket-points", "1024"]))
+    assert (cfg.cuda_graphs, cfg.bucket_points, cfg.compile) == (True, 1024, False)
+    with pytest.raises(ValueError, match="--bucket-points must be > 0 with --cuda-graphs"):
+        train_config_from_args(build_parser().parse_args(["train", "--cuda-graphs"]))
 
 
 def test_bad_workers_value_names_the_flag(capsys):

@@ -81,8 +81,8 @@ import numpy as np
 import torch
 
 from .data.labels import CLASS_NAMES, FEATURE_NAMES
-from .graphs import capture
 from .data.radarscenes import SENSOR_IDS, build_clouds
+from .graphs import capture
 from .ops._checks import check_offset_values
 from .nn.model import bucket_plan
 from .packed import filler_points

@@ -57,8 +57,8 @@ the loss) to a multiple of that many points, with per-level totals that depend o
 batch, and batches repeat a few shapes, which ``compile_mode="reduce-overhead"`` (CUDA graphs of the
 compiled step) needs.  ``cuda_graphs`` (CUDA, with ``bucket_points``) records each bucket's
 forward, loss and backward as one CUDA graph and replays it (:class:`grt.graphs.GraphedTrainStep`;
-the optimiser step runs after the replay, outside the graph).  On the CPU, subnormal floats are flushed to zero for the
-run (:mod:`grt.denormals`; ``GRT_FLUSH_DENORMALS=0`` keeps them).  The
+the optimiser step runs after the replay, outside the graph).  On the CPU, subnormal floats are
+flushed to zero for the run (:mod:`grt.denormals`; ``GRT_FLUSH_DENORMALS=0`` keeps them).  The
 loader's workers (``workers="auto"``: a share of the cores) return only the
 fields a step uses, each batch as one :class:`grt.data.collate.PackedBatch`
 (one shared-memory hand-over, one pinned buffer, one host-to-device copy);
@@ -97,8 +97,8 @@ from .data.collate import BucketCollate, PackedBatch, collate_packed
 from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
 from .denormals import auto_flush_denormals, denormals_flushed, flush_denormals
 from .evaluate import amp_context, amp_enabled, evaluate_model
-from .losses import GRTLoss, class_weights
 from .graphs import GraphedTrainStep
+from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
 from .host_memory import tune_cpu_allocator
 from .runs import DataError, EpochSampler, InMemory, Limited, TrainingFields, TrainItems, auto_workers, cache_fits, \
@@ -256,6 +256,10 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, info: gdist.DistInfo, device: torch.device, train_set=None, val_set=None):
         self.cfg, self.info, self.device = cfg, info, device
+        if cfg.cuda_graphs and device.type != "cuda":
+            raise ValueError(f"--cuda-graphs needs a CUDA device, got --device {cfg.device} ({device})")
+        if cfg.cuda_graphs and info.distributed:
+            raise ValueError("--cuda-graphs runs in one process; it is not supported under DDP (torchrun)")
         if device.type == "cpu":  # keep freed host memory: CPU steps otherwise page-fault ~1 GB/s
             tune_cpu_allocator()
         self.rank, self.world = info.rank, info.world_size
@@ -414,11 +418,7 @@ class Trainer:
                  "training in float32", cfg.quiet)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.amp_dtype == torch.float16)
         self.graphed = None
-        if cfg.cuda_graphs:
-            if self.device.type != "cuda":
-                raise ValueError(f"--cuda-graphs needs a CUDA device, got --device {cfg.device} ({self.device})")
-            if self.info.distributed:
-                raise ValueError("--cuda-graphs runs in one process; it is not supported under DDP (torchrun)")
+        if cfg.cuda_graphs:  # (the device and process count were checked first thing)
             amp = (lambda: amp_context(self.device, self.amp_dtype, cache_enabled=False)) if self.use_amp else None
             self.graphed = GraphedTrainStep(self.model, self.criterion, autocast=amp)
 
