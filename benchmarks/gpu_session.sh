@@ -12,6 +12,7 @@
 #                and keep that site as $OUT/site-KEY.tar.gz (KEY: hash of torch, arch, csrc/ and the
 #                build files).  Copied into .devcarry/ and carried, a later call on a fresh machine
 #                reuses it instead of compiling (its Python files are refreshed from the checkout).
+#                benchmarks/build_site_cpu.sh builds the same site on a machine without a GPU.
 #   tests        pytest -x -k cuda over tests/          tests-all   the whole suite
 #   tests-new    the CUDA cases of the ops whose kernels have not yet run on a GPU (layer_norm_gelu,
 #                segment_softmax) and of the network, predictor and trainer that call them, and the
