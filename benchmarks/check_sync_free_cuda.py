@@ -1,17 +1,18 @@
-"""Is the bucketed training forward free of host reads on CUDA?  Checked on a machine WITHOUT a GPU.
+"""Are the bucketed training and eval forwards free of host reads on CUDA?  Checked on a machine WITHOUT a GPU.
 
 A development check, not a benchmark.  ``grt train --cuda-graphs`` records the training step as a
-CUDA graph, which fails on any read of a device value by the host (``.item()``, ``.tolist()``, a
-boolean mask, ``nonzero``, a copy to the CPU) and on any host tensor copied in.  This script runs
-the forward and the loss of one size-bucketed batch (``grt.data.collate.BucketCollate``: the
-``num_samples`` and ``level_offsets`` of a bucket) on *fake* CUDA tensors (``FakeTensorMode``, no
-real tensor allowed once the model is moved): a value read raises there, and so does a real tensor
-(a constant made on the host) entering an op.  What it cannot see: reads inside grt's C++ ops
-(``csrc/checks.h`` reads offsets only when they are on the host) and the backward, whose autograd
-engine needs a real CUDA device, and autocast (off without a device).
+CUDA graph, and ``grt.Predictor`` the eval forward; a recording fails on any read of a device value
+by the host (``.item()``, ``.tolist()``, a boolean mask, ``nonzero``, a copy to the CPU) and on
+any host tensor copied in.  This script runs the training forward and the loss of one size-bucketed
+batch (``grt.data.collate.BucketCollate``: the ``num_samples`` and ``level_offsets`` of a bucket),
+and its eval forward, on *fake* CUDA tensors (``FakeTensorMode``, no real tensor allowed once the
+model is moved): a value read raises there, and so does a real tensor (a constant made on the host)
+entering an op.  What it cannot see: reads inside grt's C++ ops (``csrc/checks.h`` reads offsets
+only when they are on the host), the backward (the autograd engine needs a real CUDA device) and
+autocast (off without a device).
 
 It needs a CUDA build of torch (e.g. the GPU machine's 2.11.0+cu130, which installs without a GPU)
-and grt built against it (``docs/install.md``):
+and grt built against it (``benchmarks/build_site_cpu.sh``):
 
     PYTHONPATH=SITE python benchmarks/check_sync_free_cuda.py [--widths 8,16,16,16,16] [--clouds 4]
 """
@@ -63,11 +64,15 @@ def main(argv=None) -> int:
             logits = model(t["points"], t["features"], t["offset"], num_samples=batch["num_samples"],
                            level_offsets=t["level_offsets"])
             loss, _ = crit(logits, t["labels"])
+            with torch.no_grad():  # the eval forward that grt.Predictor records per bucket
+                model.eval()
+                labels = model(t["points"], t["features"], t["offset"], num_samples=batch["num_samples"],
+                               level_offsets=t["level_offsets"]).argmax(1)
     except Exception as exc:  # noqa: BLE001 - the report is the point
         print(f"FAILED: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
         print("\n".join(traceback.format_exc().splitlines()[-30:]))
         return 1
-    print(f"ok: forward and loss of a bucketed batch ({batch['points'].shape[0]} points, {args.clouds} clouds + "
+    print(f"ok: training forward and loss, and eval forward ({tuple(labels.shape)} labels), of a bucketed batch ({batch['points'].shape[0]} points, {args.clouds} clouds + "
           f"the filler, levels {batch['num_samples']}) on fake CUDA tensors read no device value and took no "
           f"host tensor; logits {tuple(logits.shape)}, loss "
           f"{tuple(loss.shape)} on {loss.device}; torch {torch.__version__}")
