@@ -111,7 +111,7 @@ def loader_alone(tr: Trainer) -> float:
     tr.sampler.set_epoch(1)
     t, clouds = time.perf_counter(), 0
     for packed in tr.train_loader:
-        clouds += int(packed.unpack()["offset"].numel())
+        clouds += _EpochMeter.real_counts(packed.unpack())[0]
     return clouds / (time.perf_counter() - t)
 
 
@@ -135,13 +135,11 @@ def step_alone(tr: Trainer, steps: int) -> tuple[float, float]:
         tr.train_step(b, meter)
     meter.flush()
     sync(tr.device)
-    t, clouds, each = time.perf_counter(), 0, []
+    t, clouds0, each = time.perf_counter(), meter.clouds, []
     for k in range(steps):
         b = batches[k % len(batches)]
         t_step = time.perf_counter()
         tr.train_step(b, meter)
-        u = b.unpack()
-        clouds += int(u.get("real_clouds", u["offset"].numel()))  # a size bucket's filler is not counted
         if len(meter.pending) >= tr.cfg.log_every:
             meter.flush()
         if tr.device.type != "cuda":
@@ -149,6 +147,7 @@ def step_alone(tr: Trainer, steps: int) -> tuple[float, float]:
     meter.flush()
     sync(tr.device)
     total = time.perf_counter() - t
+    clouds = meter.clouds - clouds0  # the real clouds (a size bucket's filler is not counted)
     return clouds / total, 1e3 * (statistics.median(each) if each else total / steps)
 
 

@@ -55,9 +55,9 @@ def capture(fn: Callable[[], object], *, pool=None, warmup: int = 2, device=None
 class _Entry:
     """The static device buffer of one batch layout, its tensor views and the recorded step."""
 
-    def __init__(self, nbytes: int, layout: tuple, device: torch.device):
-        self.buffer = torch.zeros(nbytes, dtype=torch.uint8, device=device)
-        self.views = {key: self.buffer[a:a + n].view(dtype).view(shape) for key, dtype, shape, a, n in layout}
+    def __init__(self, packed, device: torch.device):
+        self.buffer = torch.zeros_like(packed.buffer, device=device)
+        self.views = packed.views(self.buffer)
         self.graph = None
         self.outputs = None
 
@@ -116,18 +116,18 @@ class GraphedTrainStep:
         return loss.detach(), parts
 
     def __call__(self, packed, num_samples: Sequence[int]):
-        missing = [k for k in ("points", "features", "offset", "labels", "level_offsets")
-                   if k not in {row[0] for row in packed.layout}]
-        if missing:
-            raise ValueError(f"GraphedTrainStep: the batch lacks {missing} (graphed training needs the size "
-                             f"buckets of --bucket-points)")
         num_samples = [int(s) for s in num_samples]
         key = (packed.layout, tuple(num_samples))
         entry = self.entries.get(key)
         if entry is None:
+            missing = [k for k in ("points", "features", "offset", "labels", "level_offsets")
+                       if k not in {row[0] for row in packed.layout}]
+            if missing:
+                raise ValueError(f"GraphedTrainStep: the batch lacks {missing} (graphed training needs the size "
+                                 f"buckets of --bucket-points)")
             while len(self.entries) >= self.max_graphs:
                 self.entries.popitem(last=False)
-            entry = self.entries[key] = _Entry(packed.buffer.numel(), packed.layout, self.device)
+            entry = self.entries[key] = _Entry(packed, self.device)
         else:
             self.entries.move_to_end(key)
         entry.buffer.copy_(packed.buffer, non_blocking=True)

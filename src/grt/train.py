@@ -785,9 +785,15 @@ class _EpochMeter:
     def add(self, loss: torch.Tensor, parts: dict, bad: torch.Tensor, batch: dict) -> None:
         self.pending.append(torch.stack([loss.float(), parts["lovasz"].detach().float(),
                                          parts["ce"].detach().float(), bad]))
-        # a size bucket's filler cloud is not counted
-        self.clouds += int(batch.get("real_clouds", batch["offset"].numel()))
-        self.points += int(batch.get("real_points", batch["points"].shape[0]))
+        clouds, points = self.real_counts(batch)
+        self.clouds += clouds
+        self.points += points
+
+    @staticmethod
+    def real_counts(batch: dict) -> tuple:
+        """``(clouds, points)`` of a host batch dict, a size bucket's filler cloud not counted."""
+        return (int(batch.get("real_clouds", batch["offset"].numel())),
+                int(batch.get("real_points", batch["points"].shape[0])))
 
     def flush(self) -> Optional[tuple]:
         """Sum the pending steps with a finite loss; ``(global step, loss)`` of the first one

@@ -102,11 +102,13 @@ class PackedBatch:
     def pin_memory(self) -> "PackedBatch":
         return PackedBatch(self.buffer.pin_memory(), self.layout, self.rest)
 
+    def views(self, buffer: torch.Tensor) -> dict:
+        """The batch's tensors as views of ``buffer``, a copy of :attr:`buffer` (on any device)."""
+        return {key: buffer[a:a + nbytes].view(dtype).view(shape) for key, dtype, shape, a, nbytes in self.layout}
+
     def to(self, device, non_blocking: bool = False) -> dict:
         """The batch dict on ``device`` (its tensors views of one copy of the buffer)."""
-        buf = self.buffer.to(device, non_blocking=non_blocking)
-        out = {key: buf[a:a + nbytes].view(dtype).view(shape) for key, dtype, shape, a, nbytes in self.layout}
-        return {**out, **self.rest}
+        return {**self.views(self.buffer.to(device, non_blocking=non_blocking)), **self.rest}
 
     def unpack(self) -> dict:
         """The batch dict on the host (views of the buffer)."""

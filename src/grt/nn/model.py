@@ -164,6 +164,21 @@ def stacked_level_offsets(offset: torch.Tensor, q: int, stages: int) -> torch.Te
     return kept.cumsum(1).to(offset.dtype)
 
 
+def cloud_level_offsets(offset: torch.Tensor, ratio: float, stages: int) -> list[torch.Tensor]:
+    """``offset`` of every level, finest first: ``stages + 1`` tensors ``(B,)``, each cloud keeping
+    ``ceil(n * ratio)`` of the level above (``grt.ops.sample_offsets``), with no host sync.
+
+    Host offsets are computed on the host; device offsets with a ratio ``1/q`` in one broadcast
+    over all levels (a handful of kernels instead of a dozen per level), others level by level."""
+    p, q = ratio_fraction(ratio)
+    if stages and p == 1 and q ** stages < 2 ** 62 and offset.numel() and not host_readable(offset):
+        return [offset, *stacked_level_offsets(offset, q, stages).unbind(0)]
+    offsets = [offset]
+    for _ in range(stages):
+        offsets.append(ops.sample_offsets(offsets[-1], ratio))
+    return offsets
+
+
 def _check_level_offsets(level_offsets, offset: torch.Tensor, stages: int) -> list[torch.Tensor]:
     """The caller's ``level_offsets`` as ``stages`` int tensors ``(B,)`` on ``offset``'s device (from
     a ``(stages, B)`` tensor or a sequence of rows), each level's clouds keeping ``1 <= m_b <= n_b``
@@ -248,9 +263,7 @@ def bucket_plan(offset: torch.Tensor, bucket_points: int, *, ratio: float, stage
     if bucket_points < need:
         raise ValueError(f"{name}: bucket_points={bucket_points} is too small for {n} points in {b} clouds: "
                          f"the filler cloud needs at least {need - n} points (bucket_points >= {need})")
-    real = [offset]
-    for _ in range(stages):
-        real.append(ops.sample_offsets(real[-1], ratio))
+    real = cloud_level_offsets(offset, ratio, stages)
     totals = bucket_totals(bucket_points, b, ratio, stages)
     filler = [bucket_points - n] + [t - (int(o[-1]) if b else 0) for o, t in zip(real[1:], totals)]
     for l in range(1, len(filler)):  # guaranteed by bucket_padding; checked all the same
@@ -382,18 +395,9 @@ class GaussianRadarTransformer(nn.Module):
         return self.model_config.to_dict()
 
     def level_offsets(self, offset: torch.Tensor) -> list[torch.Tensor]:
-        """``offset`` of every level, finest first: ``len(widths)`` tensors ``(B,)`` (no host sync).
-
-        Host offsets are computed on the host; device offsets with a ratio ``1/q`` in one broadcast
-        over all levels (a handful of kernels instead of a dozen per level), others level by level."""
-        stages = len(self.widths) - 1
-        p, q = ratio_fraction(self.ratio)
-        if stages and p == 1 and q ** stages < 2 ** 62 and offset.numel() and not host_readable(offset):
-            return [offset, *stacked_level_offsets(offset, q, stages).unbind(0)]
-        offsets = [offset]
-        for _ in range(stages):
-            offsets.append(ops.sample_offsets(offsets[-1], self.ratio))
-        return offsets
+        """``offset`` of every level, finest first: ``len(widths)`` tensors ``(B,)`` (no host sync);
+        :func:`cloud_level_offsets` with this model's ratio and number of stages."""
+        return cloud_level_offsets(offset, self.ratio, len(self.widths) - 1)
 
     def bucket_padding(self, num_clouds: int) -> int:
         """:func:`bucket_padding` with this model's ratio and number of stages."""
