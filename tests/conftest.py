@@ -69,6 +69,21 @@ def device(request) -> str:
     return request.param
 
 
+def same_up_to_summation_order(got: torch.Tensor, want: torch.Tensor, rel: float = 1e-5,
+                               atol: float = 1e-7) -> bool:
+    """Equal up to the rounding of sums taken in another order (CUDA atomics, other block splits).
+
+    Such differences scale with the magnitude of the summed terms, not with each element's own
+    value, so the bound is relative to the largest entry of ``want`` (an element-wise ``rtol``
+    fails on entries near zero of a tensor whose other entries are large), plus ``atol`` for
+    tensors that are zero up to rounding (a softmax is blind to a constant shift, so the bias of
+    its scores gets a gradient of pure rounding noise)."""
+    if got.shape != want.shape:
+        return False
+    scale = want.detach().abs().max().item() if want.numel() else 0.0
+    return bool(((got.detach() - want.detach()).abs() <= rel * scale + atol).all())
+
+
 def make_offset(sizes: Sequence[int], dtype: torch.dtype = torch.int64, device="cpu") -> torch.Tensor:
     """``(B,)`` cumulative end index of clouds with ``sizes`` points (no leading zero)."""
     return torch.tensor(list(sizes), dtype=torch.int64).cumsum(0).to(dtype=dtype, device=device)

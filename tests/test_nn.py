@@ -28,7 +28,7 @@ from grt.nn import (
 )
 from grt.packed import batch_from_offsets as cloud_ids
 
-from conftest import DEVICES, requires_cuda
+from conftest import DEVICES, requires_cuda, same_up_to_summation_order
 
 SMALL = (8, 16, 16, 24, 32)  # narrow widths: same topology, faster tests
 
@@ -354,10 +354,10 @@ def test_model_reuses_the_level_knn_and_fps_for_downsampling(ads, device, monkey
     want_grads = torch.autograd.grad(want.square().sum(), list(model.parameters()))
     stages = len(SMALL) - 1
     assert reusing == {"knn": 2 * stages + 1, "fps": 1} and calls == {"knn": 3 * stages + 1, "fps": stages}
-    # bit for bit on the CPU; on CUDA, sums with atomics (backwards, the softmax twin's index_add)
-    # are equal up to their order
+    # bit for bit on the CPU; on CUDA, sums with atomics (the backwards' index_add and attention
+    # gradients) are equal up to their order
     for g, w in zip([logits, *grads], [want, *want_grads]):
-        assert torch.equal(g, w) if device == "cpu" else torch.allclose(g, w, rtol=1e-5, atol=1e-6)
+        assert torch.equal(g, w) if device == "cpu" else same_up_to_summation_order(g, w)
     # GTBs with fewer neighbours than the ADS: each ADS runs its own kNN
     monkeypatch.setattr(AttentiveDownsampling, "forward", forward)
     narrow = seeded(lambda: GaussianRadarTransformer(widths=SMALL, ads=ads, num_neighbors=4)).to(device)
@@ -388,12 +388,14 @@ def test_padded_bucket_keeps_the_real_clouds_logits_and_gradients(ads, device):
     want = model(points, features, offset)
     got = model(dev["points"], dev["features"], dev["offset"], num_samples=pad["num_samples"],
                 level_offsets=levels)
-    assert torch.equal(got[:n], want) if device == "cpu" else torch.allclose(got[:n], want, rtol=1e-5, atol=1e-6)
+    assert torch.equal(got[:n], want) if device == "cpu" else same_up_to_summation_order(got[:n], want)
     params = list(model.parameters())
     want_grads = torch.autograd.grad(F.cross_entropy(want, labels), params)
     grads = torch.autograd.grad(F.cross_entropy(got, dev["labels"], ignore_index=-100), params)
+    # the filler cloud changes how sums split into blocks (segment_softmax's blocks per cloud follow
+    # the mean cloud size) and, on CUDA, the order of atomic adds: equal up to that rounding
     for g, w in zip(grads, want_grads):
-        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-7)
+        assert same_up_to_summation_order(g, w), (g - w).abs().max() / w.abs().max()
 
 
 def test_bucket_totals_depend_on_the_bucket_only():

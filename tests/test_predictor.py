@@ -306,8 +306,10 @@ def test_cuda_graph_predictor_agrees_with_cpu(compiled):
         np.testing.assert_array_equal(l1[clear], l0[clear])
         t = gpu.predict(torch.from_numpy(points).cuda(), torch.from_numpy(features).cuda())
         assert t.device.type == "cuda" and np.array_equal(t.cpu().numpy(), l1)
-    # bucket 768 in 3 sample-count patterns (600: n % 16 == 8, 601 and 599: odd, 640: n % 16 == 0), 33 -> 64
-    assert len(gpu._static) == 4
+    # one graph per (bucket, cloud count): the filler cloud takes the rest of the bucket's per-level
+    # totals, so 599, 600, 601 and 640 points (other sample-count patterns) share one graph
+    buckets = {grt.predictor.bucket_size(n + gpu.model.bucket_padding(1)) for n in (600, 601, 640, 599, 33)}
+    assert set(gpu._static) == {(b, 2) for b in buckets} and len(buckets) == 2
     sizes = (300, 0, 250, 7)
     points, features = _cloud(sum(sizes), seed=9)
     l0 = cpu.predict_batch(points, features, make_offset(sizes))

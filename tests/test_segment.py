@@ -162,6 +162,24 @@ def test_bitwise_repeatable(device):
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("k, channels", [(None, 64), (9, 32)])
+def test_float32_sums_of_a_large_cloud_stay_accurate(device, k, channels):
+    # 20,000 points x 9 entries: a float32 sum in one running total drifts by ~2e-4 relative
+    # (the CPU kernel did, before its sums were blocked); the float64 twin is the yardstick
+    gen = torch.Generator().manual_seed(7)
+    x, offset, mask = _case(gen, (20000, 700), k, channels, torch.float32, device, masked=True)
+    x.requires_grad_()
+    w = fused(x, offset, mask, True)
+    g = torch.randn(w.shape, generator=gen).to(device)
+    (gx,) = torch.autograd.grad((w * g).sum(), x)
+    x64 = x.detach().double().requires_grad_()
+    w64 = reference.segment_softmax(x64, offset, mask, True)
+    (gx64,) = torch.autograd.grad((w64 * g.double()).sum(), x64)
+    assert _rel_err(w, w64) < 1e-5
+    assert _rel_err(gx, gx64) < 1e-5
+
+
 @requires_cuda
 @pytest.mark.parametrize("k, channels", [(None, 512), (9, 32), (9, 45), (1, 3)])
 def test_cuda_matches_cpu_on_large_clouds(k, channels):

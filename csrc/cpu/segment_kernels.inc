@@ -2,13 +2,18 @@
 // csrc/cpu/segment.cpp (inside a namespace isa_<name>); the formula is stated there.
 
 constexpr int64_t kChunk = 16;  // channels per CPU task (one AVX-512 vector of float)
+// Sums over a cloud's entries are blocked: kBlock entries into a partial, the partials into the
+// total.  A float32 sum of n terms in one running total has a rounding error growing like n (a
+// 20,000-point cloud with 9 entries per point: 2e-4 relative); blocked, like kBlock + n / kBlock
+// (about 1e-6 there), which is what the CUDA kernels' per-block partials reach too.
+constexpr int64_t kBlock = 256;
 
 template <typename scalar_t, typename acc_t>
 void forward(const scalar_t* x, const bool* mask, const int64_t* off, acc_t* w, int64_t B, int64_t N, int64_t K,
              int64_t C, bool mean_one) {
   const int64_t chunks = (C + kChunk - 1) / kChunk;
   at::parallel_for(0, B * chunks, 1, [&](int64_t t0, int64_t t1) {
-    acc_t m[kChunk], s[kChunk];
+    acc_t m[kChunk], s[kChunk], p[kChunk];
     for (int64_t t = t0; t < t1; ++t) {
       const int64_t b = t / chunks, c0 = (t % chunks) * kChunk, cw = std::min(kChunk, C - c0);
       int64_t start, end;
@@ -28,10 +33,14 @@ void forward(const scalar_t* x, const bool* mask, const int64_t* off, acc_t* w, 
           m[c] = v > m[c] ? v : m[c];  // NaN never becomes the maximum; its exp makes S NaN below
         }
       }
-      for (int64_t e = e0; e < e1; ++e) {
-        if (mask && !mask[e]) continue;
-        const scalar_t* xe = x + e * C + c0;
-        for (int64_t c = 0; c < cw; ++c) s[c] += gexp(static_cast<acc_t>(xe[c]) - m[c]);
+      for (int64_t b0 = e0; b0 < e1; b0 += kBlock) {
+        for (int64_t c = 0; c < cw; ++c) p[c] = acc_t(0);
+        for (int64_t e = b0, b1 = std::min(b0 + kBlock, e1); e < b1; ++e) {
+          if (mask && !mask[e]) continue;
+          const scalar_t* xe = x + e * C + c0;
+          for (int64_t c = 0; c < cw; ++c) p[c] += gexp(static_cast<acc_t>(xe[c]) - m[c]);
+        }
+        for (int64_t c = 0; c < cw; ++c) s[c] += p[c];
       }
       for (int64_t c = 0; c < cw; ++c) {
         const acc_t sum = s[c] < std::numeric_limits<acc_t>::min() ? std::numeric_limits<acc_t>::min() : s[c];
@@ -55,7 +64,7 @@ void backward(const acc_t* g, const acc_t* w, const bool* mask, const int64_t* o
               int64_t K, int64_t C, bool mean_one) {
   const int64_t chunks = (C + kChunk - 1) / kChunk;
   at::parallel_for(0, B * chunks, 1, [&](int64_t t0, int64_t t1) {
-    acc_t dot[kChunk];
+    acc_t dot[kChunk], p[kChunk];
     for (int64_t t = t0; t < t1; ++t) {
       const int64_t b = t / chunks, c0 = (t % chunks) * kChunk, cw = std::min(kChunk, C - c0);
       int64_t start, end;
@@ -63,11 +72,15 @@ void backward(const acc_t* g, const acc_t* w, const bool* mask, const int64_t* o
       const int64_t e0 = start * K, e1 = end * K;
       for (int64_t c = 0; c < cw; ++c) dot[c] = acc_t(0);
       int64_t n = 0;
-      for (int64_t e = e0; e < e1; ++e) {
-        if (mask && !mask[e]) continue;
-        ++n;
-        const acc_t *ge = g + e * C + c0, *we = w + e * C + c0;
-        for (int64_t c = 0; c < cw; ++c) dot[c] += ge[c] * we[c];
+      for (int64_t b0 = e0; b0 < e1; b0 += kBlock) {
+        for (int64_t c = 0; c < cw; ++c) p[c] = acc_t(0);
+        for (int64_t e = b0, b1 = std::min(b0 + kBlock, e1); e < b1; ++e) {
+          if (mask && !mask[e]) continue;
+          ++n;
+          const acc_t *ge = g + e * C + c0, *we = w + e * C + c0;
+          for (int64_t c = 0; c < cw; ++c) p[c] += ge[c] * we[c];
+        }
+        for (int64_t c = 0; c < cw; ++c) dot[c] += p[c];
       }
       const acc_t scale = mean_one ? static_cast<acc_t>(n) : acc_t(1);
       for (int64_t c = 0; c < cw; ++c) dot[c] = n > 0 ? dot[c] / scale : acc_t(0);
