@@ -188,15 +188,20 @@ def profile_steps(tr: Trainer, steps: int) -> None:
     tr.sampler.set_epoch(4)
     batches = [b for _, b in zip(range(steps), tr.train_loader)]
     meter = _EpochMeter(tr.device, 0)
-    tr.train_step(batches[0], meter)
+    for b in batches:  # warm-up on every batch: no first-call work (CUDA graph recording) profiled
+        tr.train_step(b, meter)
+    meter.flush()
+    sync(tr.device)
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if tr.device.type == "cuda" else [])
     with profile(activities=acts) as prof:
         for b in batches:
             tr.train_step(b, meter)
         meter.flush()
         sync(tr.device)
-    key = "self_cuda_time_total" if tr.device.type == "cuda" else "self_cpu_time_total"
-    print(prof.key_averages().table(sort_by=key, row_limit=20))
+    keys = ["self_cuda_time_total", "self_cpu_time_total"] if tr.device.type == "cuda" else ["self_cpu_time_total"]
+    for key in keys:  # on the GPU also the host side, where a graph-replayed step spends its time
+        print(f"top operators of {len(batches)} steps by {key}:")
+        print(prof.key_averages().table(sort_by=key, row_limit=20))
 
 
 def main(argv=None) -> int:
