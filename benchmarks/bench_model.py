@@ -255,9 +255,7 @@ def parse_args(argv=None):
     ap.add_argument("--twin-ops", default="",
                     help="comma list of fused ops (segment_softmax, layer_norm_gelu): also time grt eager (and its "
                          "CUDA graphs) with that one op on its pure-PyTorch twin (the network before the op: scatters "
-                         "for segment_softmax, PyTorch's layer_norm, GELU and add for layer_norm_gelu); on CUDA the "
-                         "ops' kernels run only under GRT_SEGMENT_SOFTMAX_CUDA=1 / GRT_LAYER_NORM_GELU_CUDA=1, as "
-                         "gpu_session.sh sets")
+                         "for segment_softmax, PyTorch's layer_norm, GELU and add for layer_norm_gelu)")
     ap.add_argument("--scatter-softmax", action="store_true", help="the same as --twin-ops segment_softmax")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
     ap.add_argument("--quick", action="store_true", help="10 repetitions; no compiled TF32 step")

@@ -42,10 +42,11 @@
 # Everything comes back in two files: $OUT/session.log (every stage's output and a summary at
 # the end) and $OUT/results.json (each benchmark's JSON, keyed by stage).
 set -uo pipefail
-# The CUDA kernels of grt.ops.segment_softmax and grt.ops.layer_norm_gelu await their first GPU
-# run: grt sends CUDA tensors to the twins unless these are set (CUDA_KERNELS in
-# src/grt/ops/segment.py and norm.py).  The tests and the benchmarks of a GPU session run the
-# kernels; bench_model.py --twin-ops segment_softmax,layer_norm_gelu times the twins beside them.
+# The CUDA kernels of grt.ops.segment_softmax and grt.ops.layer_norm_gelu run by default (set
+# GRT_SEGMENT_SOFTMAX_CUDA=0 / GRT_LAYER_NORM_GELU_CUDA=0 to send CUDA tensors to the twins;
+# CUDA_KERNELS in src/grt/ops/segment.py and norm.py); bench_model.py --twin-ops
+# segment_softmax,layer_norm_gelu times the twins beside them.  The H100 machine sets
+# TORCH_CUDA_ARCH_LIST=9.0a: export TORCH_CUDA_ARCH_LIST=9.0 to reuse a site carried in .devcarry/.
 export GRT_SEGMENT_SOFTMAX_CUDA=${GRT_SEGMENT_SOFTMAX_CUDA:-1}
 export GRT_LAYER_NORM_GELU_CUDA=${GRT_LAYER_NORM_GELU_CUDA:-1}
 

@@ -18,7 +18,7 @@ from grt.ops import reference
 from conftest import DEVICES, requires_cuda
 
 # The op itself (with its C++ autograd): grt.ops.layer_norm_gelu sends CUDA tensors to the twin
-# unless GRT_LAYER_NORM_GELU_CUDA=1 (grt.ops.norm.CUDA_KERNELS); these tests check the kernels.
+# under GRT_LAYER_NORM_GELU_CUDA=0 (grt.ops.norm.CUDA_KERNELS); these tests check the kernels.
 fused = torch.ops.grt.layer_norm_gelu.default
 
 TOL = {torch.float64: 1e-10, torch.float32: 2e-5, torch.float16: 1e-2, torch.bfloat16: 2e-2}

@@ -19,7 +19,7 @@ from conftest import DEVICES, make_offset, requires_cuda
 SIZES = (5, 0, 17, 1, 300, 2)
 
 # The op itself (with its C++ autograd): grt.ops.segment_softmax sends CUDA tensors to the twin
-# unless GRT_SEGMENT_SOFTMAX_CUDA=1 (grt.ops.segment.CUDA_KERNELS), and these tests check the kernels.
+# under GRT_SEGMENT_SOFTMAX_CUDA=0 (grt.ops.segment.CUDA_KERNELS), and these tests check the kernels.
 fused = torch.ops.grt.segment_softmax.default
 
 

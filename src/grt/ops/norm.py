@@ -37,11 +37,10 @@ def _bwd_fake(grad, x, weight, bias, mean, rstd):
 
 _FWD = torch.ops.grt.layer_norm_gelu.default
 
-#: Whether CUDA tensors run the fused CUDA kernels.  Not yet by default: they were written and
-#: compiled (sm_90) in a session in which no GPU could be started, so they have not passed the
-#: CUDA tests (tests/test_norm.py) on a GPU; until they have, CUDA tensors take the twin.
-#: ``GRT_LAYER_NORM_GELU_CUDA=1`` (read at import; ``benchmarks/gpu_session.sh`` sets it) runs them.
-CUDA_KERNELS = os.environ.get("GRT_LAYER_NORM_GELU_CUDA") == "1"
+#: Whether CUDA tensors run the fused CUDA kernels: yes, unless ``GRT_LAYER_NORM_GELU_CUDA=0``
+#: (read at import), which sends them to the twin.  The kernels passed their CUDA tests on an
+#: H100 (``benchmarks/RESULTS.md``, thirteenth session); the switch stays as a way back.
+CUDA_KERNELS = os.environ.get("GRT_LAYER_NORM_GELU_CUDA", "1") != "0"
 
 
 def layer_norm_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float = 1e-5,
@@ -63,10 +62,9 @@ def layer_norm_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, e
 
     On CUDA, rows of up to 512 channels take one fused kernel forward and two backward
     (no atomics: bitwise repeatable), instead of PyTorch's layer_norm, GELU and add kernels
-    and their backwards; wider rows, and the CPU, run PyTorch's kernels in sequence.  Until
-    the CUDA kernels have passed their tests on a GPU they run only under
-    ``GRT_LAYER_NORM_GELU_CUDA=1`` (:data:`CUDA_KERNELS`); otherwise CUDA tensors take the
-    twin.  Differentiable once (in ``x``, ``weight``, ``bias`` and ``residual``); the twin
+    and their backwards; wider rows, and the CPU, run PyTorch's kernels in sequence.
+    ``GRT_LAYER_NORM_GELU_CUDA=0`` (:data:`CUDA_KERNELS`) sends CUDA tensors to the twin
+    instead.  Differentiable once (in ``x``, ``weight``, ``bias`` and ``residual``); the twin
     (:func:`grt.ops.use_reference`) is twice differentiable.  Inputs the op does not take
     (mixed dtypes, ``eps`` not a number) follow the twin, which behaves as PyTorch does.
     """

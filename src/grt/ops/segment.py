@@ -35,12 +35,10 @@ def _bwd_fake(grad, weights, offset, mask, mean_one):
 
 _FWD = torch.ops.grt.segment_softmax.default
 
-#: Whether CUDA tensors run the CUDA kernels.  Not yet by default: those kernels were written
-#: and compiled (sm_90) in a session in which no GPU could be started, so they have not passed
-#: the CUDA tests (tests/test_segment.py, the network's CUDA-vs-CPU tests) on a GPU; until they
-#: have, CUDA tensors take the twin, as before the op existed.  ``GRT_SEGMENT_SOFTMAX_CUDA=1``
-#: (read at import; ``benchmarks/gpu_session.sh`` sets it) runs the kernels.
-CUDA_KERNELS = os.environ.get("GRT_SEGMENT_SOFTMAX_CUDA") == "1"
+#: Whether CUDA tensors run the CUDA kernels: yes, unless ``GRT_SEGMENT_SOFTMAX_CUDA=0`` (read at
+#: import), which sends them to the twin.  The kernels passed their CUDA tests on an H100
+#: (``benchmarks/RESULTS.md``, thirteenth session); the switch stays as a way back.
+CUDA_KERNELS = os.environ.get("GRT_SEGMENT_SOFTMAX_CUDA", "1") != "0"
 
 
 def segment_softmax(scores: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor | None = None,
@@ -68,9 +66,8 @@ def segment_softmax(scores: torch.Tensor, offset: torch.Tensor, mask: torch.Tens
 
     One kernel pass per step on CUDA (three kernels forward, three backward,
     whatever ``B``), no atomics (bitwise repeatable on both devices), no host
-    sync.  CUDA tensors run these kernels only under ``GRT_SEGMENT_SOFTMAX_CUDA=1``
-    until they have passed the CUDA tests on a GPU (:data:`CUDA_KERNELS`);
-    otherwise they take the twin.  Differentiable once in ``scores`` through a fused backward; the
+    sync.  ``GRT_SEGMENT_SOFTMAX_CUDA=0`` (:data:`CUDA_KERNELS`) sends CUDA
+    tensors to the twin instead.  Differentiable once in ``scores`` through a fused backward; the
     twin (:func:`grt.ops.use_reference`) is twice differentiable.
     """
     if reference_enabled() or (scores.is_cuda and not CUDA_KERNELS):
