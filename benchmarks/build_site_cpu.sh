@@ -11,8 +11,9 @@
 # runs; it also brings CUDA's headers and libraries), one with NVIDIA's compiler wheels, every one
 # pinned to $CUDA.* (an unpinned nvidia-nvvm is newer, and its PTX is refused by the older ptxas).
 # CUDA_HOME is the compiler's nvidia/cu13 folder, with torch's CUDA headers and libraries copied
-# in and a libcudart.so link.  The key is gpu_session.sh's (torch version, arch, csrc/ and the build
-# files): a site built from other sources or for another torch is not reused there.
+# in and a libcudart.so link.  The key is gpu_session.sh's (benchmarks/site_key.sh: torch version,
+# arch, csrc/ and the build files): a site built from other sources or for another torch is not
+# reused there.
 set -euo pipefail
 TORCH=${TORCH:-2.11.0}
 CUDA=${CUDA:-13.0}
@@ -44,9 +45,7 @@ git clone -q "$REPO" "$src"  # the committed tree: what the key hashes
 (cd "$src" && CUDA_HOME=$C PATH=$C/bin:$PATH TORCH_CUDA_ARCH_LIST=$ARCH MAX_JOBS=${MAX_JOBS:-2} \
     "$WORK/torch/bin/python" -m pip install -q --no-build-isolation --no-deps --target "$site" .)
 find "$site/grt" -maxdepth 1 -name '_C*.so' -exec strip --strip-debug {} +
-key=$(cd "$src" && { "$WORK/torch/bin/python" -c "import torch; print(torch.__version__)"; echo "$ARCH";
-                     cat setup.py build_backend.py pyproject.toml $(find csrc -type f | LC_ALL=C sort); } \
-      | sha256sum | cut -c1-16)
+key=$(bash "$REPO/benchmarks/site_key.sh" "$WORK/torch/bin/python" "$ARCH" "$src")
 mkdir -p "$REPO/.devcarry"
 tar -czf "$REPO/.devcarry/site-$key.tar.gz" --exclude=__pycache__ -C "$site" .
 echo "built $REPO/.devcarry/site-$key.tar.gz ($(du -h "$REPO/.devcarry/site-$key.tar.gz" | cut -f1)) for torch" \

@@ -47,8 +47,6 @@ set -uo pipefail
 # CUDA_KERNELS in src/grt/ops/segment.py and norm.py); bench_model.py --twin-ops
 # segment_softmax,layer_norm_gelu times the twins beside them.  The H100 machine sets
 # TORCH_CUDA_ARCH_LIST=9.0a: export TORCH_CUDA_ARCH_LIST=9.0 to reuse a site carried in .devcarry/.
-export GRT_SEGMENT_SOFTMAX_CUDA=${GRT_SEGMENT_SOFTMAX_CUDA:-1}
-export GRT_LAYER_NORM_GELU_CUDA=${GRT_LAYER_NORM_GELU_CUDA:-1}
 
 REPO=$(pwd)
 OUT=${OUT:-$REPO/gpu_out}
@@ -119,10 +117,7 @@ keep_tc_build() {
 
 # The compiled extension depends only on these inputs; hash them to name a reusable build.
 kernel_key() {
-    local arch=${TORCH_CUDA_ARCH_LIST:-9.0}
-    (cd "$REPO" && { python3 -c "import torch; print(torch.__version__)"; echo "$arch";
-                     cat setup.py build_backend.py pyproject.toml $(find csrc -type f | LC_ALL=C sort); } \
-        | sha256sum | cut -c1-16)
+    bash "$REPO/benchmarks/site_key.sh" python3 "${TORCH_CUDA_ARCH_LIST:-9.0}" "$REPO"
 }
 
 # build: reuse .devcarry/site-KEY.tar.gz when a call carries one of the same key (the compile of
