@@ -66,7 +66,8 @@ from bench_attention import plain as plain_attention  # noqa: E402
 CASES = ("train_b32", "train_b32_tf32", "train_b32_bf16", "forward_b32", "infer_1")
 STACKS = ("grt eager", "grt compiled", "grt compiled + CUDA graph", "grt CUDA graph", "anchor", "reference",
           "grt eager, twin segment_softmax", "grt CUDA graph, twin segment_softmax",
-          "grt eager, twin layer_norm_gelu", "grt CUDA graph, twin layer_norm_gelu")
+          "grt eager, twin layer_norm_gelu", "grt CUDA graph, twin layer_norm_gelu",
+          "grt eager, one stream", "grt CUDA graph, one stream")
 
 
 # --------------------------------------------------------------------------- the anchor stack
@@ -257,6 +258,9 @@ def parse_args(argv=None):
                          "CUDA graphs) with that one op on its pure-PyTorch twin (the network before the op: scatters "
                          "for segment_softmax, PyTorch's layer_norm, GELU and add for layer_norm_gelu)")
     ap.add_argument("--scatter-softmax", action="store_true", help="the same as --twin-ops segment_softmax")
+    ap.add_argument("--one-stream", action="store_true",
+                    help="also time the CUDA eval forwards (eager and graphed) with the positions-only work on the "
+                         "caller's stream (model.geometry_stream = False) instead of its side stream")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
     ap.add_argument("--quick", action="store_true", help="10 repetitions; no compiled TF32 step")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
@@ -337,6 +341,15 @@ def main(argv=None):
                                  size.get(case, n_points))
         finally:
             setattr(ops, op_name, fused)
+    if args.one_stream and cuda:
+        # the eval forward before the side stream (grt.nn.streams): one chain of kernels
+        model.geometry_stream = False
+        try:
+            for case in ("forward_b32", "infer_1"):
+                bench.record(case, "grt eager, one stream", eager[case], size.get(case, n_points))
+                bench.record(case, "grt CUDA graph, one stream", cuda_graph(given[case]), size.get(case, n_points))
+        finally:
+            model.geometry_stream = True
     if args.reference:
         with ops.use_reference():
             for case in cases:

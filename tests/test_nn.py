@@ -346,9 +346,10 @@ def test_model_reuses_the_level_knn_and_fps_for_downsampling(ads, device, monkey
     logits = model(points, features, offset)
     grads = torch.autograd.grad(logits.square().sum(), list(model.parameters()))
     reusing = dict(calls)
-    forward = AttentiveDownsampling.forward
-    monkeypatch.setattr(AttentiveDownsampling, "forward",
-                        lambda self, *a, neighbors=None, sample_idx=None, **kw: forward(self, *a, **kw))
+    areas = AttentiveDownsampling._areas  # the local areas of the network's ADS: without the reused rows
+    monkeypatch.setattr(AttentiveDownsampling, "_areas",
+                        lambda self, p, o, new_o, m, sample_idx, neighbors, check: areas(self, p, o, new_o, m, None,
+                                                                                         None, check))
     calls.update(knn=0, fps=0)
     want = model(points, features, offset)
     want_grads = torch.autograd.grad(want.square().sum(), list(model.parameters()))
@@ -359,7 +360,7 @@ def test_model_reuses_the_level_knn_and_fps_for_downsampling(ads, device, monkey
     for g, w in zip([logits, *grads], [want, *want_grads]):
         assert torch.equal(g, w) if device == "cpu" else same_up_to_summation_order(g, w)
     # GTBs with fewer neighbours than the ADS: each ADS runs its own kNN
-    monkeypatch.setattr(AttentiveDownsampling, "forward", forward)
+    monkeypatch.setattr(AttentiveDownsampling, "_areas", areas)
     narrow = seeded(lambda: GaussianRadarTransformer(widths=SMALL, ads=ads, num_neighbors=4)).to(device)
     calls.update(knn=0, fps=0)
     narrow(points, features, offset)
@@ -805,6 +806,98 @@ def test_cuda_graph_capture_matches_eager():
         expected = model(points, features, offset)
     torch.testing.assert_close(static, expected, rtol=1e-4, atol=1e-4)
     assert not torch.allclose(static, eager)
+
+
+@pytest.mark.parametrize("config", ["A", "E"])
+def test_geometry_computed_first_gives_the_lazy_logits_bit_for_bit(config, monkeypatch):
+    """The side-stream schedule (grt.nn.streams) computes every positions-only item before the
+    feature pass. Its CPU stand-in (no streams, the same order) gives the lazy schedule's logits
+    bit for bit, with the sample counts read or given."""
+    from grt.nn import streams
+
+    model = seeded(lambda: GaussianRadarTransformer(widths=SMALL, **TABLE_II[config])).eval()
+    points, features, offset = make_batch([300, 12, 0, 90, 1], seed=21)
+    counts = model.sample_counts(offset)
+    with torch.no_grad():
+        lazy = model(points, features, offset)
+        calls = []
+        monkeypatch.setattr(streams, "runs_ahead", lambda device, enabled: calls.append(device) or True)
+        ahead = model(points, features, offset)
+        given = model(points, features, offset, num_samples=counts)
+    assert len(calls) == 2 and torch.equal(ahead, lazy) and torch.equal(given, lazy)
+
+
+def test_geometry_runs_ahead_only_in_cuda_inference(monkeypatch):
+    """The side stream is for CUDA tensors without autograd, and can be switched off."""
+    from grt.nn.streams import geometry_stream_default, runs_ahead
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    with torch.no_grad():
+        assert not runs_ahead(cpu, True)
+        assert not runs_ahead(cuda, False)
+        assert runs_ahead(cuda, True) == torch.cuda.is_available()
+    with torch.inference_mode():
+        assert runs_ahead(cuda, True) == torch.cuda.is_available()
+    with torch.enable_grad():
+        assert not runs_ahead(cuda, True)  # training: one stream
+    monkeypatch.setenv("GRT_GEOMETRY_STREAM", "0")
+    assert not geometry_stream_default()
+    assert not GaussianRadarTransformer(widths=(8, 16)).geometry_stream
+    monkeypatch.delenv("GRT_GEOMETRY_STREAM")
+    assert GaussianRadarTransformer(widths=(8, 16)).geometry_stream
+
+
+def test_precomputed_geometry_is_checked():
+    """pe given to a GTL, areas given to an ADS or AUS: a wrong shape raises an error naming it."""
+    points, features, offset = make_batch([30, 9], seed=22)
+    gtb = seeded(lambda: GaussianTransformerBlock(4, 8))
+    idx = gtb.neighbors(points, offset)
+    with pytest.raises(ValueError, match="pe must be"):
+        gtb(points, features, offset, idx, pe=torch.zeros(39, 8, 5))
+    with pytest.raises(ValueError, match="pe must be"):
+        gtb(points, features, offset, None, pe=torch.zeros(39, 8, 4))
+    rel = grt.packed.relative_positions(points, points, idx)
+    pe = gtb.attn.position_encoding(rel, torch.float32)
+    assert torch.equal(gtb(points, features, offset, idx, pe=pe), gtb(points, features, offset, idx))
+    ads = seeded(lambda: AttentiveDownsampling(4, 8, num_neighbors=5))
+    areas = ads.local_areas(points, offset)
+    assert all(torch.equal(a, b) for a, b in zip(ads(points, features, offset, areas=areas),
+                                                  ads(points, features, offset)))
+    with pytest.raises(ValueError, match="areas must be"):
+        ads(points, features, offset, areas=ads.local_areas(points, offset)._replace(idx=idx))
+    coarse_p, coarse_x, coarse_o = ads(points, features, offset)
+    aus = seeded(lambda: AttentiveUpsampling(8, 4, 4, num_neighbors=3))
+    up = aus.local_areas(coarse_p, coarse_o, points, offset)
+    assert torch.equal(aus(coarse_p, coarse_x, coarse_o, points, features, offset, areas=up),
+                       aus(coarse_p, coarse_x, coarse_o, points, features, offset))
+    with pytest.raises(ValueError, match="areas must be"):
+        aus(coarse_p, coarse_x, coarse_o, points, features, offset, areas=up._replace(pos=None))
+
+
+@requires_cuda
+@pytest.mark.parametrize("config", ["A", "E"])
+def test_cuda_geometry_stream_gives_the_one_stream_logits(config):
+    """On CUDA in inference the positions-only work runs on a side stream (grt.nn.streams): the
+    logits are those of the one-stream forward bit for bit, eagerly and replayed from a CUDA graph
+    (whose capture records the two chains and their joins), run after run."""
+    model = seeded(lambda: GaussianRadarTransformer(**TABLE_II[config])).cuda().eval()
+    points, features, offset = [t.cuda() for t in make_batch([300, 12, 0, 90, 900, 1], seed=23)]
+    counts = model.sample_counts(offset)
+    with torch.inference_mode():
+        model.geometry_stream = False
+        want = model(points, features, offset, num_samples=counts)
+        model.geometry_stream = True
+        for _ in range(3):
+            assert torch.equal(model(points, features, offset), want)
+        graph, static = grt.graphs.capture(lambda: model(points, features, offset, num_samples=counts))
+        for _ in range(3):
+            static.zero_()
+            graph.replay()
+            assert torch.equal(static, want)
+        model.geometry_stream = False
+        graph1, static1 = grt.graphs.capture(lambda: model(points, features, offset, num_samples=counts))
+        graph1.replay()
+    assert torch.equal(static1, want)
 
 
 @requires_cuda

@@ -259,16 +259,18 @@ def _check_offset_values(name: str, vals: list, n: int) -> None:
         raise ValueError(f"{name}[-1] must equal the number of points N={n}, got {vals[-1]}{hint}")
 
 
-def check_packed(name: str, points: torch.Tensor, features: torch.Tensor, offset, point_dim: int | None = None,
-                 channels: int | None = None, *, offset_name: str = "offset") -> torch.Tensor:
+def check_packed(name: str, points: torch.Tensor, features: torch.Tensor | None, offset,
+                 point_dim: int | None = None, channels: int | None = None, *,
+                 offset_name: str = "offset") -> torch.Tensor:
     """Check a packed input at a module boundary; returns ``offset`` as a tensor on the points' device.
+    ``features=None``: the points and offset only (a module's geometry step).
 
     Shapes, dtypes and devices always; the offset values (non-negative,
     non-decreasing, ``offset[-1] == N``) where host-readable (CPU tensors,
     lists, numpy arrays; never a CUDA sync).  Messages start with ``name``
     (the module) and name the user's argument (``offset_name``).
     """
-    if not isinstance(points, torch.Tensor) or not isinstance(features, torch.Tensor):
+    if not isinstance(points, torch.Tensor) or not isinstance(features, (torch.Tensor, type(None))):
         raise TypeError(f"{name}: points and features must be torch.Tensors, got "
                         f"{type(points).__name__} and {type(features).__name__}")
     if points.dim() != 2 or points.shape[1] < 2:
@@ -278,6 +280,15 @@ def check_packed(name: str, points: torch.Tensor, features: torch.Tensor, offset
                          f"with point_dim={point_dim}")
     if not points.is_floating_point():
         raise TypeError(f"{name}: points must be a float tensor, got {points.dtype}")
+    if features is not None:
+        _check_packed_features(name, points, features, channels)
+    try:
+        return _check_offset_arg(offset_name, offset, points.shape[0], points.device)
+    except (TypeError, ValueError) as e:
+        raise type(e)(f"{name}: {e}") from None
+
+
+def _check_packed_features(name: str, points: torch.Tensor, features: torch.Tensor, channels: int | None) -> None:
     if features.dim() != 2 or features.shape[0] != points.shape[0]:
         raise ValueError(f"{name}: features must be (N, C) with N={points.shape[0]} rows like points, "
                          f"got shape {tuple(features.shape)}")
@@ -287,10 +298,6 @@ def check_packed(name: str, points: torch.Tensor, features: torch.Tensor, offset
         raise TypeError(f"{name}: features must be a float tensor, got {features.dtype}")
     if features.device != points.device:
         raise ValueError(f"{name}: points ({points.device}) and features ({features.device}) must be on one device")
-    try:
-        return _check_offset_arg(offset_name, offset, points.shape[0], points.device)
-    except (TypeError, ValueError) as e:
-        raise type(e)(f"{name}: {e}") from None
 
 
 def check_neighbors(name: str, neighbors, offset: torch.Tensor, num_rows: int, *, check_values: bool = True) -> None:

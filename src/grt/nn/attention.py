@@ -71,11 +71,15 @@ class GaussianTransformerLayer(nn.Module):
         point_dim: ``D``, coordinates per point (2 for radar, 3 for 3-D clouds).
 
     ``forward(points (N, D), features (N, C), offset (B,), neighbors=None, *, check_neighbors=True,
-    relative=None) -> (N, C)``; ``neighbors`` is an optional precomputed ``(N, k')`` int64 kNN
+    relative=None, pe=None) -> (N, C)``; ``neighbors`` is an optional precomputed ``(N, k')`` int64 kNN
     index of the same clouds (see :meth:`neighbors`) so blocks on one point
     set share it, and ``relative`` the ``(N, k', D)`` relative positions
     ``grt.packed.relative_positions(points, points, neighbors)`` of that index
-    (shared the same way; its shape is checked, its values are trusted).  On the CPU it is checked (``-1`` or a row of the query's
+    (shared the same way; its shape is checked, its values are trusted).
+    ``pe``: the layer's own positional encoding of that index,
+    :meth:`position_encoding` ``(relative, dtype)`` with the dtype of the layer's weights, computed ahead (the network
+    does, on a side stream, see ``docs/model.md``); needs ``neighbors``, replaces
+    ``relative``; its shape and dtype are checked, its values trusted.  On the CPU it is checked (``-1`` or a row of the query's
     own cloud) unless ``check_neighbors=False`` (for indices straight from
     ``grt.ops.knn``); on CUDA it is trusted, like every device index
     (``docs/ops.md``, "Validation"): the kernel skips an out-of-range row, a
@@ -103,12 +107,20 @@ class GaussianTransformerLayer(nn.Module):
         idx, _ = ops.knn(points, offset, points, offset, self.num_neighbors)
         return idx
 
+    def position_encoding(self, relative: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """``pe = FC(GELU(FC(relative)))`` ``(N, k, C)`` of relative positions ``(N, k, D)`` cast to ``dtype``
+        first: :meth:`forward` casts to its queries' dtype (the weights', or autocast's, whose Linear
+        casts its input anyway), to be passed back as ``pe``."""
+        return self.pos_enc(relative.to(dtype))
+
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor,
                 neighbors: torch.Tensor | None = None, *, check_neighbors: bool = True,
-                relative: torch.Tensor | None = None) -> torch.Tensor:
+                relative: torch.Tensor | None = None, pe: torch.Tensor | None = None) -> torch.Tensor:
         name = type(self).__name__
         offset = check_packed(name, points, features, offset, self.point_dim, self.dim)
-        if relative is not None:
+        if pe is not None:
+            _check_pe(name, pe, neighbors, features)
+        elif relative is not None:
             _check_relative(name, relative, neighbors, points)
         # local areas: kNN within each cloud (N_l = k), or the caller's index of the same clouds
         if neighbors is None:
@@ -120,8 +132,9 @@ class GaussianTransformerLayer(nn.Module):
         q, k, v = self.to_qkv(features).split(self.dim, dim=1)
         # relative positional encoding of r_ij = p_i - p_j (at padding neighbours finite and unused:
         # the attention skips idx = -1 entries and gives their pe a zero gradient)
-        rel = relative_positions(points, points, idx) if relative is None else relative
-        pe = self.pos_enc(rel.to(q.dtype))
+        if pe is None:
+            rel = relative_positions(points, points, idx) if relative is None else relative
+            pe = self.position_encoding(rel, q.dtype)
         # Gaussian (or softmax) vector attention, aggregated over the neighbours; indices from knn or
         # checked above are not checked again, a caller's CUDA index follows the ops' policy
         checked = neighbors is None or not check_neighbors or packed.host_readable(neighbors)
@@ -139,6 +152,17 @@ def _check_relative(name: str, relative, neighbors, points: torch.Tensor) -> Non
                          f"(grt.packed.relative_positions) on {points.device}, and needs neighbors; got {got}")
 
 
+def _check_pe(name: str, pe, neighbors, features: torch.Tensor) -> None:
+    """``pe`` given with ``neighbors``: a float ``(N, k, C)`` tensor on the features' device."""
+    want = None if neighbors is None else (*neighbors.shape, features.shape[1])
+    if want is None or not isinstance(pe, torch.Tensor) or tuple(pe.shape) != want \
+            or not pe.is_floating_point() or pe.device != features.device:
+        got = (f"shape {tuple(pe.shape)}, dtype {pe.dtype} on {pe.device}" if isinstance(pe, torch.Tensor)
+               else type(pe).__name__)
+        raise ValueError(f"{name}: pe must be the float (N, k, C) = {want} positional encoding of neighbors "
+                         f"(position_encoding) on {features.device}, and needs neighbors; got {got}")
+
+
 class GaussianTransformerBlock(nn.Module):
     """Gaussian transformer block: ``x + GELU(LN(FC(GTL(GELU(LN(FC(x)))))))``.
 
@@ -151,7 +175,7 @@ class GaussianTransformerBlock(nn.Module):
     ``mode``, ``point_dim``).
 
     ``forward(points (N, D), features (N, C), offset (B,), neighbors=None, *, check_neighbors=True,
-    relative=None) -> (N, C)``.
+    relative=None, pe=None) -> (N, C)`` (``pe``: the layer's, ``block.attn.position_encoding``).
     """
 
     def __init__(self, dim: int, num_neighbors: int = 16, mode: str = "gaussian", *, point_dim: int = 2):
@@ -168,10 +192,10 @@ class GaussianTransformerBlock(nn.Module):
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor,
                 neighbors: torch.Tensor | None = None, *, check_neighbors: bool = True,
-                relative: torch.Tensor | None = None) -> torch.Tensor:
+                relative: torch.Tensor | None = None, pe: torch.Tensor | None = None) -> torch.Tensor:
         # FC - Norm - GELU on the way in (the norm and GELU as one op: grt.ops.layer_norm_gelu)
         h = norm_gelu(self.norm_in, self.fc_in(features))
         # Gaussian transformer layer
-        h = self.attn(points, h, offset, neighbors, check_neighbors=check_neighbors, relative=relative)
+        h = self.attn(points, h, offset, neighbors, check_neighbors=check_neighbors, relative=relative, pe=pe)
         # FC - Norm - GELU on the way out, and the residual connection, in the same op
         return norm_gelu(self.norm_out, self.fc_out(h), residual=features)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import operator
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import torch
 from torch import nn
@@ -18,6 +18,7 @@ from ..ops._ref_sampling import ratio_fraction
 from ..packed import check_packed, cloud_prefix_rows, filler_points, host_readable, relative_positions
 from .attention import GaussianTransformerBlock, norm_gelu
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
+from .streams import geometry_ahead, geometry_stream_default
 
 __all__ = ["GaussianRadarTransformer", "ModelConfig", "InputNormalizer", "TABLE_II", "bucket_padding", "bucket_totals",
            "pad_to_bucket", "bucket_plan"]
@@ -389,6 +390,8 @@ class GaussianRadarTransformer(nn.Module):
         self.decoder = nn.ModuleList(GaussianTransformerBlock(widths[l - 1], **block)
                                      for l in range(len(widths) - 1, 0, -1))
         self.head = _Head(widths[0], cfg.num_classes)
+        #: run the positions-only work ahead on a side CUDA stream in inference (grt.nn.streams)
+        self.geometry_stream = geometry_stream_default()
 
     def config(self) -> dict:
         """The config's fields: ``GaussianRadarTransformer(**model.config())`` rebuilds the architecture."""
@@ -425,6 +428,42 @@ class GaussianRadarTransformer(nn.Module):
             return [0] * (len(level_offsets) - 1)
         return [int(m) for m in torch.stack([o[-1] for o in level_offsets[1:]]).tolist()]
 
+    def _geometry(self, points: torch.Tensor, offset: torch.Tensor, offsets: list[torch.Tensor],
+                  num_samples: Sequence[int | None]) -> Iterator[tuple]:
+        """Everything of the forward that reads positions only, level by level in the order the
+        feature pass takes it: ``(neighbors, pe)`` of the stem, ``(areas, neighbors, pe)`` per
+        encoder stage, ``(points, offset, neighbors, areas, pe)`` per decoder stage (``pe``: each
+        block's own positional encoding; ``dtype`` that of the weights, autocast's Linear casts)."""
+        dtype = self.stem.weight.dtype
+        stages = len(self.widths) - 1
+        neighbors = self.stem_block.neighbors(points, offset)
+        rel = relative_positions(points, points, neighbors)
+        yield neighbors, self.stem_block.attn.position_encoding(rel, dtype)
+        levels = [(points, offset, neighbors, rel)]
+        p, o = points, offset
+        for l in range(stages):
+            # the centres' kNN among the level's points: the first rows of that level's own kNN
+            # (sorted by distance, so exact) when it has at least as many neighbours; else a kNN
+            reuse = neighbors if neighbors.shape[1] >= self.down[l].num_neighbors else None
+            # from the second level on the points are an FPS sample in FPS order, which is its own
+            # FPS: the centres are the first rows of every cloud (grt.packed.cloud_prefix_rows)
+            rows = None
+            if l > 0 and num_samples[l] is not None:
+                rows = cloud_prefix_rows(o, offsets[l + 1], num_samples[l])
+            areas = self.down[l]._areas(p, o, offsets[l + 1], num_samples[l], rows, reuse, False)
+            p, o = areas.centres, areas.new_offset
+            neighbors = self.encoder[l].neighbors(p, o)
+            rel = relative_positions(p, p, neighbors)
+            yield areas, neighbors, self.encoder[l].attn.position_encoding(rel, dtype)
+            levels.append((p, o, neighbors, rel))
+        # decoder stage i: coarse level stages - i to fine level stages - 1 - i, whose kNN and
+        # relative positions the encoder computed
+        for i in range(stages):
+            fine_p, fine_o, neighbors, rel = levels[stages - 1 - i]
+            areas = self.up[i]._areas(p, o, fine_p, fine_o, dtype)
+            yield fine_p, fine_o, neighbors, areas, self.decoder[i].attn.position_encoding(rel, dtype)
+            p, o = fine_p, fine_o
+
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
                 num_samples: Sequence[int] | None = None,
                 level_offsets: torch.Tensor | Sequence[torch.Tensor] | None = None) -> torch.Tensor:
@@ -448,38 +487,28 @@ class GaussianRadarTransformer(nn.Module):
         x = self.stem(self.input_norm(features))
         if points.shape[0] == 0:  # nothing to segment (every cloud empty)
             return self.head(x)
-
-        # stem: FC to w0 and a GTB on all points
-        neighbors = self.stem_block.neighbors(points, offset)
-        rel = relative_positions(points, points, neighbors)
-        x = self.stem_block(points, x, offset, neighbors, check_neighbors=False, relative=rel)
-        levels = [(points, x, offset, neighbors, rel)]
-
-        # encoder: downsampling (FPS + ADS / max pooling) then a GTB per level
-        p, o = points, offset
-        for l in range(stages):
-            # the centres' kNN among the level's points: the first rows of that level's own kNN
-            # (sorted by distance, so exact) when it has at least as many neighbours; else a kNN
-            reuse = neighbors if neighbors.shape[1] >= self.down[l].num_neighbors else None
-            # from the second level on the points are an FPS sample in FPS order, which is its own
-            # FPS: the centres are the first rows of every cloud (grt.packed.cloud_prefix_rows)
-            rows = None
-            if l > 0 and num_samples[l] is not None:
-                rows = cloud_prefix_rows(o, offsets[l + 1], num_samples[l])
-            p, x, o = self.down[l](p, x, o, new_offset=offsets[l + 1], num_samples=num_samples[l],
-                                   sample_idx=rows, neighbors=reuse, check_neighbors=False)
-            neighbors = self.encoder[l].neighbors(p, o)
-            rel = relative_positions(p, p, neighbors)
-            x = self.encoder[l](p, x, o, neighbors, check_neighbors=False, relative=rel)
-            levels.append((p, x, o, neighbors, rel))
-
-        # decoder: upsampling (AUS / interpolation) with skip features then a GTB,
-        # reusing the encoder's kNN and relative positions of the same point set
-        for i in range(stages):
-            fine_p, fine_x, fine_o, neighbors, rel = levels[stages - 1 - i]
-            x = self.up[i](p, x, o, fine_p, fine_x, fine_o)
-            p, o = fine_p, fine_o
-            x = self.decoder[i](p, x, o, neighbors, check_neighbors=False, relative=rel)
+        # the positions-only work (kNN, FPS, relative positions, positional encodings), in the order the
+        # feature pass below takes it: on CUDA without autograd it runs ahead on a side stream
+        with geometry_ahead(self._geometry(points, offset, offsets, num_samples), points.device,
+                            self.geometry_stream) as geometry:
+            # stem: FC to w0 and a GTB on all points
+            neighbors, pe = next(geometry)
+            x = self.stem_block(points, x, offset, neighbors, check_neighbors=False, pe=pe)
+            skips = [x]
+            # encoder: downsampling (FPS + ADS / max pooling) then a GTB per level
+            p, o = points, offset
+            for l in range(stages):
+                areas, neighbors, pe = next(geometry)
+                p, x, o = self.down[l](p, x, o, areas=areas)
+                x = self.encoder[l](p, x, o, neighbors, check_neighbors=False, pe=pe)
+                skips.append(x)
+            # decoder: upsampling (AUS / interpolation) with skip features then a GTB, on the encoder's
+            # kNN of the same point set
+            for i in range(stages):
+                fine_p, fine_o, neighbors, areas, pe = next(geometry)
+                x = self.up[i](p, x, o, fine_p, skips[stages - 1 - i], fine_o, areas=areas)
+                p, o = fine_p, fine_o
+                x = self.decoder[i](p, x, o, neighbors, check_neighbors=False, pe=pe)
 
         # head: two fully connected layers -> per-point logits
         return self.head(x)

@@ -11,15 +11,38 @@ part in any sum, softmax or maximum.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 from torch import nn
 
 from .. import ops
-from ..packed import check_neighbors as check_neighbors_index, check_packed, gather_rows, host_readable
+from ..packed import (check_neighbors as check_neighbors_index, check_packed, gather_rows, host_readable,
+                      relative_positions)
 from .attention import FCNormGELU, check_neighbor_count
 
-__all__ = ["AttentiveDownsampling", "AttentiveUpsampling"]
+__all__ = ["AttentiveDownsampling", "AttentiveUpsampling", "LocalAreas", "UpAreas"]
+
+
+class LocalAreas(NamedTuple):
+    """What :meth:`AttentiveDownsampling.local_areas` computes from positions alone: the ``(M, D)``
+    centres, their ``(M, k)`` kNN rows among the input points (``-1`` padding) and the ``(B,)``
+    offset of the centres."""
+
+    centres: torch.Tensor
+    idx: torch.Tensor
+    new_offset: torch.Tensor
+
+
+class UpAreas(NamedTuple):
+    """What :meth:`AttentiveUpsampling.local_areas` computes from positions alone: the ``(N, k)`` kNN
+    rows of the fine points among the coarse ones (``-1`` padding), their squared distances and, in
+    ``"attentive"`` mode, the scores' position term ``(N, k, out_dim)`` (else ``None``)."""
+
+    idx: torch.Tensor
+    dist2: torch.Tensor
+    pos: torch.Tensor | None
 
 
 def _fc_norm_gelu(in_dim: int, out_dim: int) -> FCNormGELU:
@@ -106,12 +129,17 @@ class AttentiveDownsampling(nn.Module):
         return (f"in_dim={self.in_dim}, out_dim={self.out_dim}, num_neighbors={self.num_neighbors}, "
                 f"ratio={self.ratio}, mode={self.mode!r}, point_dim={self.point_dim}")
 
-    def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
-                new_offset: torch.Tensor | None = None, num_samples: int | None = None,
-                sample_idx: torch.Tensor | None = None, neighbors: torch.Tensor | None = None,
-                check_neighbors: bool = True):
+    def local_areas(self, points: torch.Tensor, offset: torch.Tensor, *, new_offset: torch.Tensor | None = None,
+                    num_samples: int | None = None, sample_idx: torch.Tensor | None = None,
+                    neighbors: torch.Tensor | None = None, check_neighbors: bool = True) -> LocalAreas:
+        """The geometry of :meth:`forward` (arguments as there, no features): the FPS centres and
+        their kNN among ``points``, as a :class:`LocalAreas` to pass to ``forward(..., areas=)``.
+        It reads positions only, so the network computes it ahead, beside the features' work."""
+        offset = check_packed("AttentiveDownsampling", points, None, offset, self.point_dim, None)
+        return self._areas(points, offset, new_offset, num_samples, sample_idx, neighbors, check_neighbors)
+
+    def _areas(self, points, offset, new_offset, num_samples, sample_idx, neighbors, check_neighbors) -> LocalAreas:
         name = "AttentiveDownsampling"
-        offset = check_packed(name, points, features, offset, self.point_dim, self.in_dim)
         if neighbors is not None:
             check_neighbors_index(name, neighbors, offset, points.shape[0], check_values=check_neighbors)
             if neighbors.shape[1] < self.num_neighbors:
@@ -138,6 +166,20 @@ class AttentiveDownsampling(nn.Module):
             idx, _ = ops.knn(centres, new_offset, points, offset, self.num_neighbors)
         else:
             idx = neighbors.index_select(0, centre_idx)[:, :self.num_neighbors]
+        return LocalAreas(centres, idx, new_offset)
+
+    def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
+                new_offset: torch.Tensor | None = None, num_samples: int | None = None,
+                sample_idx: torch.Tensor | None = None, neighbors: torch.Tensor | None = None,
+                check_neighbors: bool = True, areas: LocalAreas | None = None):
+        name = "AttentiveDownsampling"
+        offset = check_packed(name, points, features, offset, self.point_dim, self.in_dim)
+        if areas is None:
+            areas = self._areas(points, offset, new_offset, num_samples, sample_idx, neighbors, check_neighbors)
+        elif not isinstance(areas, LocalAreas) or areas.idx.shape[1:] != (self.num_neighbors,):
+            raise ValueError(f"{name}: areas must be this module's local_areas(...) of the same points "
+                             f"(a LocalAreas with {self.num_neighbors} neighbours), got {type(areas).__name__}")
+        centres, idx, new_offset = areas
         valid = (idx >= 0).unsqueeze(-1)
 
         if self.mode == "attentive":
@@ -212,8 +254,7 @@ class AttentiveUpsampling(nn.Module):
         return (f"coarse_dim={self.coarse_dim}, skip_dim={self.skip_dim}, out_dim={self.out_dim}, "
                 f"num_neighbors={self.num_neighbors}, mode={self.mode!r}, point_dim={self.point_dim}")
 
-    def forward(self, coarse_points: torch.Tensor, coarse_features: torch.Tensor, coarse_offset: torch.Tensor,
-                fine_points: torch.Tensor, fine_features: torch.Tensor, fine_offset: torch.Tensor) -> torch.Tensor:
+    def _check_sets(self, coarse_points, coarse_features, coarse_offset, fine_points, fine_features, fine_offset):
         name = type(self).__name__
         if np.shape(coarse_offset)[:1] != np.shape(fine_offset)[:1]:
             raise ValueError(f"{name}: coarse_offset {tuple(np.shape(coarse_offset))} and fine_offset "
@@ -223,20 +264,57 @@ class AttentiveUpsampling(nn.Module):
         fine_offset = check_packed(name, fine_points, fine_features, fine_offset, self.point_dim,
                                    self.skip_dim, offset_name="fine_offset")
         _check_coarse_covers_fine(name, coarse_offset, fine_offset)
+        return coarse_offset, fine_offset
+
+    def local_areas(self, coarse_points: torch.Tensor, coarse_offset: torch.Tensor, fine_points: torch.Tensor,
+                    fine_offset: torch.Tensor, dtype: torch.dtype | None = None) -> UpAreas:
+        """The geometry of :meth:`forward` (no features): every fine point's ``k`` nearest coarse
+        points and, in ``"attentive"`` mode, the position term ``W_r (p_i - p_j)`` of their scores,
+        computed in ``dtype`` (the features' dtype; default the module's weights'), as an
+        :class:`UpAreas` to pass to ``forward(..., areas=)``.  The network computes it ahead."""
+        coarse_offset, fine_offset = self._check_sets(coarse_points, None, coarse_offset, fine_points, None,
+                                                      fine_offset)
+        return self._areas(coarse_points, coarse_offset, fine_points, fine_offset, dtype)
+
+    def _areas(self, coarse_points, coarse_offset, fine_points, fine_offset, dtype) -> UpAreas:
+        idx, dist2 = ops.knn(fine_points, fine_offset, coarse_points, coarse_offset, self.num_neighbors)
+        pos = None
+        if self.mode == "attentive":
+            dtype = self.score_pos.weight.dtype if dtype is None else dtype
+            # p_i - p_j in the wider of the point and feature dtypes, as the scores' other term
+            wide = dtype if dtype == coarse_points.dtype else torch.promote_types(dtype, coarse_points.dtype)
+            rel = relative_positions(fine_points.to(wide), coarse_points.to(wide), idx)
+            pos = self.score_pos(rel.to(dtype))
+        return UpAreas(idx, dist2, pos)
+
+    def forward(self, coarse_points: torch.Tensor, coarse_features: torch.Tensor, coarse_offset: torch.Tensor,
+                fine_points: torch.Tensor, fine_features: torch.Tensor, fine_offset: torch.Tensor, *,
+                areas: UpAreas | None = None) -> torch.Tensor:
+        name = type(self).__name__
+        coarse_offset, fine_offset = self._check_sets(coarse_points, coarse_features, coarse_offset, fine_points,
+                                                      fine_features, fine_offset)
         # separate FC - Norm - GELU for the skip connection and the coarse features
         skip = self.skip_proj(fine_features)
         f = self.coarse_proj(coarse_features)
-        # the k nearest coarse points of every fine point, same cloud
-        idx, dist2 = ops.knn(fine_points, fine_offset, coarse_points, coarse_offset, self.num_neighbors)
+        # the k nearest coarse points of every fine point, same cloud (and the scores' position term)
+        if areas is None:
+            areas = self._areas(coarse_points, coarse_offset, fine_points, fine_offset, f.dtype)
+        elif not isinstance(areas, UpAreas) or areas.idx.shape != (fine_points.shape[0], self.num_neighbors) \
+                or (self.mode == "attentive") != (areas.pos is not None):
+            raise ValueError(f"{name}: areas must be this module's local_areas(...) of the same points, got "
+                             f"{type(areas).__name__}")
+        idx, dist2, pos = areas
 
         if self.mode == "attentive":
-            # one gather of [f_j, W_f f_j, p_j] for all pairs (in the wider of the feature and point
-            # dtypes; padding neighbours are masked below)
+            # one gather of [f_j, W_f f_j] for all pairs, in the wider of the feature and point dtypes
+            # (padding neighbours are masked below)
             d = f.shape[1]
-            pairs = gather_rows(torch.cat([f, self.score_feat(f), coarse_points], dim=-1), idx)
-            f_j, score_j, p_j = pairs.split([d, d, coarse_points.shape[1]], dim=-1)  # backward: one cat
+            both = torch.cat([f, self.score_feat(f)], dim=-1)
+            if both.dtype != coarse_points.dtype:
+                both = both.to(torch.promote_types(both.dtype, coarse_points.dtype))
+            f_j, score_j = gather_rows(both, idx).split([d, d], dim=-1)  # backward: one cat
             # attention weights from W [f_j, p_i - p_j], normalised over all pairs of the cloud
-            scores = score_j + self.score_pos((fine_points.unsqueeze(1) - p_j).to(f.dtype))
+            scores = score_j + pos
             weights = ops.segment_softmax(scores, fine_offset, mask=idx >= 0, mean_one=True)
             # y_i = sum_j a_ij * f_j, then FC - Norm - GELU, added to the skip features
             y = (weights * f_j).sum(dim=1).to(f.dtype)
