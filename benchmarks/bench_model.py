@@ -309,7 +309,8 @@ def main(argv=None):
         report_compile_error(forward)
     if cuda:
         given = case_fns(model, model, batch, single, given=True)
-        for case in [c for c in ("train_b32", "train_b32_bf16") if c in cases] + ["forward_b32", "infer_1"]:
+        for case in [c for c in ("train_b32", "train_b32_tf32", "train_b32_bf16") if c in cases] + ["forward_b32",
+                                                                                                    "infer_1"]:
             bench.record(case, "grt CUDA graph", cuda_graph(given[case]), size.get(case, n_points))
 
     anchor_state = "skipped (--no-anchor)"
