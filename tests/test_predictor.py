@@ -409,15 +409,15 @@ def _check_inductor_cuda():
 def test_count_ops_launch_budget(capsys):
     """benchmarks/count_ops.py: the paper's network dispatches 9 kNN calls and 1 FPS per forward,
     no zero fill for LayerNorm statistics in the backward, and no more operators than when this
-    budget was set (247 / 262 / 264 / 313: each AUS gathers its coarse points apart from the
-    features since the positions-only work moved to its own chain, 2 operators more in the
+    budget was set (243 / 258 / 260 / 313: each AUS gathers its coarse points apart from the
+    features since the positions-only work moved to its own chain, 1 operator more in the
     forward and 2 fewer in the backward, where those positions now need no gradient); the twins'
     count is larger, and grt.ops is restored."""
     count_ops = _benchmark_script("count_ops")
     fused_norm = grt.ops.layer_norm_gelu
     rows = {r["case"]: r for r in count_ops.main(["--top", "3"])}
     assert {c: rows[c]["ops"] <= b for c, b in
-            {"infer_1": 247, "infer_b4": 262, "train_b4_forward": 264, "train_b4_backward": 313}.items()} \
+            {"infer_1": 243, "infer_b4": 258, "train_b4_forward": 260, "train_b4_backward": 313}.items()} \
         == dict.fromkeys(rows, True), {c: r["ops"] for c, r in rows.items()}
     for case in ("infer_1", "infer_b4", "train_b4_forward"):
         assert rows[case]["by_op"]["knn"] == 9 and rows[case]["by_op"]["fps"] == 1

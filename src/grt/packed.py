@@ -209,10 +209,17 @@ def packed_from_padded(x: torch.Tensor, lengths):
 # --------------------------------------------------------------------------- gathers
 
 
-def gather_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+def flat_rows(idx: torch.Tensor) -> torch.Tensor:
+    """An ``(M, K)`` index with ``-1`` padding as the flat ``(M K,)`` rows that :func:`gather_rows`
+    reads (padding at row 0)."""
+    return idx.clamp_min(0).reshape(-1)
+
+
+def gather_rows(x: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
     """``x[idx]`` for an ``(M, K)`` index with ``-1`` padding: ``(M, K, ...)``; padded entries hold ``x[0]``
-    (callers mask them or pass them to an op that skips them).  ``x`` needs a row when ``idx`` is non-empty."""
-    return x.index_select(0, idx.clamp_min(0).reshape(-1)).view(idx.shape + x.shape[1:])
+    (callers mask them or pass them to an op that skips them).  ``x`` needs a row when ``idx`` is non-empty.
+    ``rows``: ``flat_rows(idx)``, when computed once for several gathers."""
+    return x.index_select(0, flat_rows(idx) if rows is None else rows).view(idx.shape + x.shape[1:])
 
 
 def relative_positions(query_points: torch.Tensor, ref_points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

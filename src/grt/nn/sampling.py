@@ -18,8 +18,7 @@ import torch
 from torch import nn
 
 from .. import ops
-from ..packed import (check_neighbors as check_neighbors_index, check_packed, gather_rows, host_readable,
-                      relative_positions)
+from ..packed import check_neighbors as check_neighbors_index, check_packed, flat_rows, gather_rows, host_readable
 from .attention import FCNormGELU, check_neighbor_count
 
 __all__ = ["AttentiveDownsampling", "AttentiveUpsampling", "LocalAreas", "UpAreas"]
@@ -27,22 +26,28 @@ __all__ = ["AttentiveDownsampling", "AttentiveUpsampling", "LocalAreas", "UpArea
 
 class LocalAreas(NamedTuple):
     """What :meth:`AttentiveDownsampling.local_areas` computes from positions alone: the ``(M, D)``
-    centres, their ``(M, k)`` kNN rows among the input points (``-1`` padding) and the ``(B,)``
-    offset of the centres."""
+    centres, their ``(M, k)`` kNN rows among the input points (``-1`` padding), the ``(B,)``
+    offset of the centres, and for the gathers: ``rows``, the index flattened with padding at row
+    0 ``(M k,)``, and ``valid``, ``idx >= 0`` ``(M, k)``."""
 
     centres: torch.Tensor
     idx: torch.Tensor
     new_offset: torch.Tensor
+    rows: torch.Tensor
+    valid: torch.Tensor
 
 
 class UpAreas(NamedTuple):
     """What :meth:`AttentiveUpsampling.local_areas` computes from positions alone: the ``(N, k)`` kNN
-    rows of the fine points among the coarse ones (``-1`` padding), their squared distances and, in
-    ``"attentive"`` mode, the scores' position term ``(N, k, out_dim)`` (else ``None``)."""
+    rows of the fine points among the coarse ones (``-1`` padding), their squared distances, in
+    ``"attentive"`` mode the scores' position term ``(N, k, out_dim)`` (else ``None``), and
+    ``rows`` and ``valid`` as :class:`LocalAreas` has them."""
 
     idx: torch.Tensor
     dist2: torch.Tensor
     pos: torch.Tensor | None
+    rows: torch.Tensor
+    valid: torch.Tensor
 
 
 def _fc_norm_gelu(in_dim: int, out_dim: int) -> FCNormGELU:
@@ -166,7 +171,7 @@ class AttentiveDownsampling(nn.Module):
             idx, _ = ops.knn(centres, new_offset, points, offset, self.num_neighbors)
         else:
             idx = neighbors.index_select(0, centre_idx)[:, :self.num_neighbors]
-        return LocalAreas(centres, idx, new_offset)
+        return LocalAreas(centres, idx, new_offset, flat_rows(idx), idx >= 0)
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
                 new_offset: torch.Tensor | None = None, num_samples: int | None = None,
@@ -179,8 +184,8 @@ class AttentiveDownsampling(nn.Module):
         elif not isinstance(areas, LocalAreas) or areas.idx.shape[1:] != (self.num_neighbors,):
             raise ValueError(f"{name}: areas must be this module's local_areas(...) of the same points "
                              f"(a LocalAreas with {self.num_neighbors} neighbours), got {type(areas).__name__}")
-        centres, idx, new_offset = areas
-        valid = (idx >= 0).unsqueeze(-1)
+        centres, idx, new_offset, rows, valid = areas
+        valid = valid.unsqueeze(-1)
 
         if self.mode == "attentive":
             # attention weights from [x_j, p_j], one FC layer, normalised over the whole cloud
@@ -188,12 +193,12 @@ class AttentiveDownsampling(nn.Module):
             weights = ops.segment_softmax(scores, offset, mean_one=True)
             weighted = (weights * features).to(features.dtype)
             # y_i = sum over the centre's kNN of a_j * x_j (padding neighbours: 0)
-            y = torch.where(valid, gather_rows(weighted, idx), 0.0).sum(dim=1)
+            y = torch.where(valid, gather_rows(weighted, idx, rows), 0.0).sum(dim=1)
             out = self.proj(y)
         else:
             # grouped [p_j - p_i, x_j] -> FC - Norm - GELU, max over the kNN (padding neighbours: -inf)
-            rel = gather_rows(points, idx) - centres.unsqueeze(1)
-            grouped = torch.cat([rel.to(features.dtype), gather_rows(features, idx)], dim=-1)
+            rel = gather_rows(points, idx, rows) - centres.unsqueeze(1)
+            grouped = torch.cat([rel.to(features.dtype), gather_rows(features, idx, rows)], dim=-1)
             out = torch.where(valid, self.proj(grouped), float("-inf")).amax(dim=1)
         return centres, out, new_offset
 
@@ -278,14 +283,14 @@ class AttentiveUpsampling(nn.Module):
 
     def _areas(self, coarse_points, coarse_offset, fine_points, fine_offset, dtype) -> UpAreas:
         idx, dist2 = ops.knn(fine_points, fine_offset, coarse_points, coarse_offset, self.num_neighbors)
-        pos = None
+        rows, pos = flat_rows(idx), None
         if self.mode == "attentive":
             dtype = self.score_pos.weight.dtype if dtype is None else dtype
             # p_i - p_j in the wider of the point and feature dtypes, as the scores' other term
             wide = dtype if dtype == coarse_points.dtype else torch.promote_types(dtype, coarse_points.dtype)
-            rel = relative_positions(fine_points.to(wide), coarse_points.to(wide), idx)
+            rel = fine_points.to(wide).unsqueeze(1) - gather_rows(coarse_points.to(wide), idx, rows)
             pos = self.score_pos(rel.to(dtype))
-        return UpAreas(idx, dist2, pos)
+        return UpAreas(idx, dist2, pos, rows, idx >= 0)
 
     def forward(self, coarse_points: torch.Tensor, coarse_features: torch.Tensor, coarse_offset: torch.Tensor,
                 fine_points: torch.Tensor, fine_features: torch.Tensor, fine_offset: torch.Tensor, *,
@@ -303,7 +308,7 @@ class AttentiveUpsampling(nn.Module):
                 or (self.mode == "attentive") != (areas.pos is not None):
             raise ValueError(f"{name}: areas must be this module's local_areas(...) of the same points, got "
                              f"{type(areas).__name__}")
-        idx, dist2, pos = areas
+        idx, dist2, pos, rows, valid = areas
 
         if self.mode == "attentive":
             # one gather of [f_j, W_f f_j] for all pairs, in the wider of the feature and point dtypes
@@ -312,10 +317,10 @@ class AttentiveUpsampling(nn.Module):
             both = torch.cat([f, self.score_feat(f)], dim=-1)
             if both.dtype != coarse_points.dtype:
                 both = both.to(torch.promote_types(both.dtype, coarse_points.dtype))
-            f_j, score_j = gather_rows(both, idx).split([d, d], dim=-1)  # backward: one cat
+            f_j, score_j = gather_rows(both, idx, rows).split([d, d], dim=-1)  # backward: one cat
             # attention weights from W [f_j, p_i - p_j], normalised over all pairs of the cloud
             scores = score_j + pos
-            weights = ops.segment_softmax(scores, fine_offset, mask=idx >= 0, mean_one=True)
+            weights = ops.segment_softmax(scores, fine_offset, mask=valid, mean_one=True)
             # y_i = sum_j a_ij * f_j, then FC - Norm - GELU, added to the skip features
             y = (weights * f_j).sum(dim=1).to(f.dtype)
             return self.out_proj(y, residual=skip)
@@ -324,7 +329,7 @@ class AttentiveUpsampling(nn.Module):
         # (padding neighbours: dist2 = +inf, so their weight 1 / (inf + 1e-8) is 0)
         inv = (dist2.sqrt() + 1e-8).reciprocal()
         w = inv / inv.sum(dim=1, keepdim=True).clamp_min(torch.finfo(inv.dtype).tiny)
-        return skip + (w.unsqueeze(-1).to(f.dtype) * gather_rows(f, idx)).sum(dim=1)
+        return skip + (w.unsqueeze(-1).to(f.dtype) * gather_rows(f, idx, rows)).sum(dim=1)
 
 
 def _check_coarse_covers_fine(name: str, coarse_offset: torch.Tensor, fine_offset: torch.Tensor) -> None:
