@@ -431,9 +431,12 @@ class GaussianRadarTransformer(nn.Module):
     def _geometry(self, points: torch.Tensor, offset: torch.Tensor, offsets: list[torch.Tensor],
                   num_samples: Sequence[int | None]) -> Iterator[tuple]:
         """Everything of the forward that reads positions only, level by level in the order the
-        feature pass takes it: ``(neighbors, pe)`` of the stem, ``(areas, neighbors, pe)`` per
-        encoder stage, ``(points, offset, neighbors, areas, pe)`` per decoder stage (``pe``: each
-        block's own positional encoding; ``dtype`` that of the weights, autocast's Linear casts)."""
+        feature pass takes it: ``(neighbors, pe)`` of the stem; per encoder stage the ADS's
+        ``areas``, then the block's ``(neighbors, pe)``; per decoder stage ``(points, offset,
+        areas)`` of the AUS, then the block's ``(neighbors, pe)`` (``pe``: each block's own
+        positional encoding, in the weights' dtype: autocast's Linear casts it anyway).  An item
+        is handed over as soon as it is ready (a side stream records an event after each), so
+        a downsampling need not wait for the next level's kNN."""
         dtype = self.stem.weight.dtype
         stages = len(self.widths) - 1
         neighbors = self.stem_block.neighbors(points, offset)
@@ -451,17 +454,18 @@ class GaussianRadarTransformer(nn.Module):
             if l > 0 and num_samples[l] is not None:
                 rows = cloud_prefix_rows(o, offsets[l + 1], num_samples[l])
             areas = self.down[l]._areas(p, o, offsets[l + 1], num_samples[l], rows, reuse, False)
+            yield areas
             p, o = areas.centres, areas.new_offset
             neighbors = self.encoder[l].neighbors(p, o)
             rel = relative_positions(p, p, neighbors)
-            yield areas, neighbors, self.encoder[l].attn.position_encoding(rel, dtype)
+            yield neighbors, self.encoder[l].attn.position_encoding(rel, dtype)
             levels.append((p, o, neighbors, rel))
         # decoder stage i: coarse level stages - i to fine level stages - 1 - i, whose kNN and
         # relative positions the encoder computed
         for i in range(stages):
             fine_p, fine_o, neighbors, rel = levels[stages - 1 - i]
-            areas = self.up[i]._areas(p, o, fine_p, fine_o, dtype)
-            yield fine_p, fine_o, neighbors, areas, self.decoder[i].attn.position_encoding(rel, dtype)
+            yield fine_p, fine_o, self.up[i]._areas(p, o, fine_p, fine_o, dtype)
+            yield neighbors, self.decoder[i].attn.position_encoding(rel, dtype)
             p, o = fine_p, fine_o
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
@@ -498,16 +502,17 @@ class GaussianRadarTransformer(nn.Module):
             # encoder: downsampling (FPS + ADS / max pooling) then a GTB per level
             p, o = points, offset
             for l in range(stages):
-                areas, neighbors, pe = next(geometry)
-                p, x, o = self.down[l](p, x, o, areas=areas)
+                p, x, o = self.down[l](p, x, o, areas=next(geometry))
+                neighbors, pe = next(geometry)
                 x = self.encoder[l](p, x, o, neighbors, check_neighbors=False, pe=pe)
                 skips.append(x)
             # decoder: upsampling (AUS / interpolation) with skip features then a GTB, on the encoder's
             # kNN of the same point set
             for i in range(stages):
-                fine_p, fine_o, neighbors, areas, pe = next(geometry)
+                fine_p, fine_o, areas = next(geometry)
                 x = self.up[i](p, x, o, fine_p, skips[stages - 1 - i], fine_o, areas=areas)
                 p, o = fine_p, fine_o
+                neighbors, pe = next(geometry)
                 x = self.decoder[i](p, x, o, neighbors, check_neighbors=False, pe=pe)
 
         # head: two fully connected layers -> per-point logits

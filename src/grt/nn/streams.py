@@ -67,10 +67,11 @@ def _side_stream(device: torch.device) -> "torch.cuda.Stream":
 
 
 def _tensors(item) -> Iterator[torch.Tensor]:
-    for x in item if isinstance(item, tuple) else (item,):
-        if isinstance(x, torch.Tensor):
-            yield x
-        elif isinstance(x, tuple):
+    """The tensors of an item: a tensor, or a tuple (named tuples too) of items or ``None``."""
+    if isinstance(item, torch.Tensor):
+        yield item
+    elif isinstance(item, tuple):
+        for x in item:
             yield from _tensors(x)
 
 
