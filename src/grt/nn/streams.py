@@ -61,8 +61,8 @@ def _side_stream(device: torch.device) -> "torch.cuda.Stream":
     if stream is None:
         # high priority: the geometry chain holds farthest point sampling, the longest serial
         # kernel of the forward, which the feature chain waits for at the first downsampling
-        low, high = torch.cuda.Stream.priority_range()
-        stream = _SIDE_STREAMS[index] = torch.cuda.Stream(device=index, priority=high)
+        # (lower numbers are higher priorities; torch maps -1 into the device's range)
+        stream = _SIDE_STREAMS[index] = torch.cuda.Stream(device=index, priority=-1)
     return stream
 
 
