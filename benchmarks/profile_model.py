@@ -16,7 +16,11 @@ given; inference: ``grt.predictor.CompiledForward``, the fullgraph-compiled
 eval forward of ``grt eval`` and ``grt.Predictor``) and, on CUDA, ``graph``
 (inference only: that compiled forward captured in a CUDA graph and replayed,
 as ``grt.Predictor`` runs it).  Compilation happens in the warm-up and is
-printed, not profiled.
+printed, not profiled.  ``--graphs`` adds ``eager-graph`` on CUDA: the eager cases with the
+counts given, each captured in a CUDA graph and replayed (the eval forward as ``grt.Predictor``
+replays it, the training step as ``grt train --cuda-graphs`` does, without the optimiser);
+inside a replay the GPU-busy time is the figure that counts, and the two streams of the eval
+forward (``grt.nn.streams``) can overlap, so the summed kernel time may exceed it.
 
 Per case and step it reports: the wall time without the profiler and inside
 it, the GPU-busy time (union of kernel / memcpy / memset intervals on the
@@ -30,6 +34,7 @@ device time and the top CPU-side ops by self time.  Works on the CPU too
     python benchmarks/profile_model.py --json profile.json
     python benchmarks/profile_model.py --device cpu --steps 1 --cases infer_1
     python benchmarks/profile_model.py --quick --compiled --num-samples given
+    python benchmarks/profile_model.py --quick --graphs --num-samples given --cases train_b32 infer_b32 infer_1
 """
 
 from __future__ import annotations
@@ -53,6 +58,7 @@ from torch.profiler import ProfilerActivity, profile
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import grt  # noqa: E402
+from grt.graphs import capture  # noqa: E402
 from grt.nn import TABLE_II, GaussianRadarTransformer  # noqa: E402
 from grt.predictor import CompiledForward  # noqa: E402
 
@@ -216,21 +222,9 @@ def compiled_fns(model, batch, single, optimizer, amp, device) -> dict:
 
 
 def graphed_fns(fns: dict, cases: list[str]) -> dict:
-    """The ``graph`` variant: each of the inference ``cases`` of ``fns`` captured in a CUDA graph
-    (after a warm-up), replayed per call."""
-    out = {}
-    for case in cases:
-        side = torch.cuda.Stream()
-        side.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(side):
-            for _ in range(3):
-                fns[case]()
-        torch.cuda.current_stream().wait_stream(side)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            fns[case]()
-        out[case] = graph.replay
-    return out
+    """A ``graph`` variant: each of the ``cases`` of ``fns`` captured in a CUDA graph
+    (``grt.graphs.capture``: a warm-up on a side stream, then the recording), replayed per call."""
+    return {case: capture(fns[case], warmup=3)[0].replay for case in cases}
 
 
 def print_details(row: dict) -> None:
@@ -256,6 +250,9 @@ def parse_args(argv=None):
                     help="sync: the model reads its sample counts; given: passed as num_samples")
     ap.add_argument("--compiled", action="store_true",
                     help="add the compiled variant (and, on CUDA, the CUDA graph of the compiled inference)")
+    ap.add_argument("--graphs", action="store_true",
+                    help="on CUDA, add eager-graph: the eager cases (counts given) captured in CUDA graphs and "
+                         "replayed, as grt.Predictor and grt train --cuda-graphs run them")
     ap.add_argument("--steps", type=int, default=5, help="profiled calls per case")
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--top", type=int, default=12, help="kernels and CPU ops listed per case")
@@ -295,6 +292,8 @@ def main(argv=None):
     variants = ["sync", "given"] if args.num_samples == "both" else [args.num_samples]
     if args.compiled:
         variants += ["compiled", "graph"] if device.type == "cuda" else ["compiled"]
+    if args.graphs and device.type == "cuda":
+        variants.append("eager-graph")
     for variant in variants:
         t0 = time.perf_counter()
         if variant == "compiled":
@@ -302,6 +301,10 @@ def main(argv=None):
         elif variant == "graph":  # after "compiled", whose first calls compiled the forward
             fns = graphed_fns(compiled, [c for c in args.cases if c.startswith("infer")])
             print(f"  graph capture {time.perf_counter() - t0:.1f} s", flush=True)
+        elif variant == "eager-graph":
+            given = case_fns(model, batch, single, optimizer, amp, device, given=True)
+            fns = graphed_fns(given, [c for c in args.cases if optimizer is None or c.startswith("infer")])
+            print(f"  eager graph capture {time.perf_counter() - t0:.1f} s", flush=True)
         else:
             fns = case_fns(model, batch, single, optimizer, amp, device, given=variant == "given")
         for case in (c for c in args.cases if c in fns):
