@@ -67,7 +67,8 @@ CASES = ("train_b32", "train_b32_tf32", "train_b32_bf16", "forward_b32", "infer_
 STACKS = ("grt eager", "grt compiled", "grt compiled + CUDA graph", "grt CUDA graph", "anchor", "reference",
           "grt eager, twin segment_softmax", "grt CUDA graph, twin segment_softmax",
           "grt eager, twin layer_norm_gelu", "grt CUDA graph, twin layer_norm_gelu",
-          "grt eager, one stream", "grt CUDA graph, one stream")
+          "grt eager, one stream", "grt CUDA graph, one stream",
+          "grt eager, side stream", "grt CUDA graph, side stream")
 
 
 # --------------------------------------------------------------------------- the anchor stack
@@ -258,9 +259,10 @@ def parse_args(argv=None):
                          "CUDA graphs) with that one op on its pure-PyTorch twin (the network before the op: scatters "
                          "for segment_softmax, PyTorch's layer_norm, GELU and add for layer_norm_gelu)")
     ap.add_argument("--scatter-softmax", action="store_true", help="the same as --twin-ops segment_softmax")
-    ap.add_argument("--one-stream", action="store_true",
-                    help="also time the CUDA eval forwards (eager and graphed) with the positions-only work on the "
-                         "caller's stream (model.geometry_stream = False) instead of its side stream")
+    ap.add_argument("--both-streams", action="store_true",
+                    help="also time the CUDA eval forwards (eager and graphed) with model.geometry_stream flipped "
+                         "from its default (GRT_GEOMETRY_STREAM): the positions-only work on a side stream "
+                         "(grt.nn.streams) or on the caller's stream")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
     ap.add_argument("--quick", action="store_true", help="10 repetitions; no compiled TF32 step")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
@@ -342,15 +344,18 @@ def main(argv=None):
                                  size.get(case, n_points))
         finally:
             setattr(ops, op_name, fused)
-    if args.one_stream and cuda:
-        # the eval forward before the side stream (grt.nn.streams): one chain of kernels
-        model.geometry_stream = False
+    if args.both_streams and cuda:
+        # the eval forward with its positions-only work on the other schedule (grt.nn.streams)
+        default = model.geometry_stream
+        label = "one stream" if default else "side stream"
+        print(f"  geometry stream by default: {default}; also timed: {label}", flush=True)
+        model.geometry_stream = not default
         try:
             for case in ("forward_b32", "infer_1"):
-                bench.record(case, "grt eager, one stream", eager[case], size.get(case, n_points))
-                bench.record(case, "grt CUDA graph, one stream", cuda_graph(given[case]), size.get(case, n_points))
+                bench.record(case, f"grt eager, {label}", eager[case], size.get(case, n_points))
+                bench.record(case, f"grt CUDA graph, {label}", cuda_graph(given[case]), size.get(case, n_points))
         finally:
-            model.geometry_stream = True
+            model.geometry_stream = default
     if args.reference:
         with ops.use_reference():
             for case in cases:

@@ -828,7 +828,7 @@ def test_geometry_computed_first_gives_the_lazy_logits_bit_for_bit(config, monke
 
 
 def test_geometry_runs_ahead_only_in_cuda_inference(monkeypatch):
-    """The side stream is for CUDA tensors without autograd, and can be switched off."""
+    """The side stream is for CUDA tensors without autograd, and is switched on by GRT_GEOMETRY_STREAM=1."""
     from grt.nn.streams import geometry_stream_default, runs_ahead
 
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
@@ -840,11 +840,10 @@ def test_geometry_runs_ahead_only_in_cuda_inference(monkeypatch):
         assert runs_ahead(cuda, True) == torch.cuda.is_available()
     with torch.enable_grad():
         assert not runs_ahead(cuda, True)  # training: one stream
-    monkeypatch.setenv("GRT_GEOMETRY_STREAM", "0")
-    assert not geometry_stream_default()
-    assert not GaussianRadarTransformer(widths=(8, 16)).geometry_stream
+    monkeypatch.setenv("GRT_GEOMETRY_STREAM", "1")
+    assert geometry_stream_default() and GaussianRadarTransformer(widths=(8, 16)).geometry_stream
     monkeypatch.delenv("GRT_GEOMETRY_STREAM")
-    assert GaussianRadarTransformer(widths=(8, 16)).geometry_stream
+    assert not GaussianRadarTransformer(widths=(8, 16)).geometry_stream  # off until tested on a GPU
 
 
 def test_precomputed_geometry_is_checked():

@@ -390,7 +390,8 @@ class GaussianRadarTransformer(nn.Module):
         self.decoder = nn.ModuleList(GaussianTransformerBlock(widths[l - 1], **block)
                                      for l in range(len(widths) - 1, 0, -1))
         self.head = _Head(widths[0], cfg.num_classes)
-        #: run the positions-only work ahead on a side CUDA stream in inference (grt.nn.streams)
+        #: run the positions-only work ahead on a side CUDA stream in inference (grt.nn.streams;
+        #: off unless GRT_GEOMETRY_STREAM=1 until its CUDA tests have run on a GPU)
         self.geometry_stream = geometry_stream_default()
 
     def config(self) -> dict:

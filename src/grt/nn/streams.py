@@ -24,8 +24,9 @@ encoding ``(N, k, C)`` is alive from the start of the forward to its block (the 
 peak grows by about those tensors: ~0.4 GB for 21k points at the paper's widths).
 
 Training keeps one stream (autograd runs each backward on its forward's stream, and the
-graphed training step records forward and backward on one); ``GRT_GEOMETRY_STREAM=0`` or
-``model.geometry_stream = False`` turns the side stream off for inference too.
+graphed training step records forward and backward on one).  The side stream is off by default
+until its CUDA tests have run on a GPU: ``GRT_GEOMETRY_STREAM=1`` or ``model.geometry_stream =
+True`` turns it on.
 """
 
 from __future__ import annotations
@@ -42,8 +43,12 @@ _SIDE_STREAMS: dict[int, "torch.cuda.Stream"] = {}
 
 
 def geometry_stream_default() -> bool:
-    """The default of ``GaussianRadarTransformer.geometry_stream``: ``GRT_GEOMETRY_STREAM`` (on unless ``0``)."""
-    return os.environ.get("GRT_GEOMETRY_STREAM", "1") != "0"
+    """The default of ``GaussianRadarTransformer.geometry_stream``: ``GRT_GEOMETRY_STREAM=1`` turns it on.
+
+    Off by default until its CUDA tests (``tests/test_nn.py``, the ``geometry`` cases) have run on
+    a GPU: a missing wait between two streams would give wrong logits silently, which the CPU
+    tests cannot see."""
+    return os.environ.get("GRT_GEOMETRY_STREAM", "0") == "1"
 
 
 def runs_ahead(device: torch.device, enabled: bool) -> bool:
