@@ -10,6 +10,11 @@ with a ``TorchDispatchMode`` on the CPU (or any device), by operator name:
 * ``train_b4_forward`` / ``train_b4_backward``: the forward with cross-entropy, and the backward,
   of a training step on that batch (``num_samples`` given, as ``grt train`` does).
 
+For the eval forwards it also counts the operators of the positions-only chain
+(``geometry``: kNN, FPS, relative positions, positional encodings, the AUS position terms,
+``GaussianRadarTransformer._geometry``), which ``grt.nn.streams`` can run on a side stream
+beside the rest, the feature chain.
+
 Counted: every operator that reaches the dispatcher below autograd, except views and other
 metadata-only operators (``view``, ``slice``, ``expand``, ``detach``, ``resolve_conj`` ...,
 and a ``to`` that returns its input), which launch nothing on a GPU.  An operator is not a kernel (a GEMM with bias is one operator
@@ -71,6 +76,18 @@ def _batch(sizes, device, seed=0):
     return [t.to(device) for t in (points, features, offset, labels)]
 
 
+def count_geometry(model, device) -> dict:
+    """Operators of the positions-only chain of the eval forward of each inference case."""
+    out = {}
+    for case in ("infer_1", "infer_b4"):
+        points, _, offset, _ = _batch([600] if case == "infer_1" else [300, 500, 700, 900], device)
+        with torch.inference_mode():
+            with _Counter() as c:
+                list(model._geometry(points, offset, model.level_offsets(offset), model.sample_counts(offset.cpu())))
+        out[case] = sum(c.counts.values())
+    return out
+
+
 def count_case(model, case: str, device) -> collections.Counter:
     sizes = [600] if case == "infer_1" else [300, 500, 700, 900]
     points, features, offset, labels = _batch(sizes, device)
@@ -122,10 +139,15 @@ def main(argv=None):
     try:
         for name in args.twin_ops:  # the network calls grt.ops.NAME at every use
             setattr(ops, name, getattr(ops.reference, name))
+        geometry = count_geometry(model, args.device)
         for case in args.cases:
             counts = count_case(model, case, args.device)
-            rows.append({"case": case, "ops": sum(counts.values()), "by_op": dict(counts.most_common())})
-            print(f"{case:18s} {sum(counts.values()):5d} ops   " +
+            row = {"case": case, "ops": sum(counts.values()), "by_op": dict(counts.most_common())}
+            if case in geometry:
+                row["geometry_ops"] = geometry[case]
+            rows.append(row)
+            split = f" ({geometry[case]} geometry)" if case in geometry else ""
+            print(f"{case:18s} {sum(counts.values()):5d} ops{split}   " +
                   ", ".join(f"{k} {v}" for k, v in counts.most_common(args.top)))
     finally:
         for name, op in fused.items():
