@@ -14,9 +14,10 @@
 #                reuses it instead of compiling (its Python files are refreshed from the checkout).
 #                benchmarks/build_site_cpu.sh builds the same site on a machine without a GPU.
 #   tests        pytest -x -k cuda over tests/          tests-all   the whole suite
-#   tests-new    the CUDA cases of the ops whose kernels have not yet run on a GPU (layer_norm_gelu,
-#                segment_softmax) and of the network, predictor and trainer that call them, and the
-#                FPS-prefix property (grt.packed.cloud_prefix_rows) on CUDA
+#   tests-new    the CUDA cases of the ops whose kernels ran on a GPU only lately (layer_norm_gelu,
+#                segment_softmax) and of the network (with its geometry side stream, grt.nn.streams,
+#                not yet run on a GPU), predictor and trainer that call them, and the FPS-prefix
+#                property (grt.packed.cloud_prefix_rows) on CUDA
 #   tests-fps    the CUDA cases of tests/test_fps_small_cuda.py, test_fps.py and test_knn.py
 #   sanitize     compute-sanitizer memcheck over benchmarks/sanitize_ops.py, then racecheck --fast
 #   torch-cluster  JIT-build torch_cluster's fps/knn (also done on first use by sampling/model; minutes
