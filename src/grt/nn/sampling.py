@@ -87,8 +87,10 @@ class AttentiveDownsampling(nn.Module):
         point_dim: ``D``.
 
     ``forward(points (N, D), features (N, in_dim), offset (B,), *, new_offset=None, num_samples=None,
-    sample_idx=None, neighbors=None, check_neighbors=True) -> (points (M, D), features (M, out_dim), offset (B,))``
-    of the sampled centres, ``M = new_offset[-1]``.  ``new_offset`` (from
+    sample_idx=None, neighbors=None, check_neighbors=True, areas=None) -> (points (M, D), features (M, out_dim),
+    offset (B,))`` of the sampled centres, ``M = new_offset[-1]``.  ``areas``: :meth:`local_areas` of the
+    same arguments, computed ahead (the positions-only part: centres and their kNN); given, the
+    sampling arguments are not used.  ``new_offset`` (from
     ``grt.ops.sample_offsets``) and the int ``num_samples`` may be passed in
     when known; otherwise ``M`` is read back from the device once (the one host
     sync of this module).
@@ -229,8 +231,8 @@ class AttentiveUpsampling(nn.Module):
         point_dim: ``D``.
 
     ``forward(coarse_points (M, D), coarse_features (M, coarse_dim), coarse_offset (B,),
-    fine_points (N, D), fine_features (N, skip_dim), fine_offset (B,)) -> (N, out_dim)``.
-    Both sets hold the same ``B`` clouds; a non-empty fine cloud needs a
+    fine_points (N, D), fine_features (N, skip_dim), fine_offset (B,), *, areas=None) -> (N, out_dim)``;
+    ``areas``: :meth:`local_areas` of the same point sets, computed ahead.  Both sets hold the same ``B`` clouds; a non-empty fine cloud needs a
     non-empty coarse cloud (:class:`ValueError` where the offsets are
     host-readable, i.e. on the CPU; on CUDA, trusted: such a fine cloud gets no
     coarse information, ``s_i + GELU(LN(FC(0)))`` or ``s_i``).
