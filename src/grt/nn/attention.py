@@ -79,7 +79,7 @@ class GaussianTransformerLayer(nn.Module):
     ``pe``: the layer's own positional encoding of that index,
     :meth:`position_encoding` ``(relative, dtype)`` with the dtype of the layer's weights, computed ahead (the network
     does, on a side stream, see ``docs/model.md``); needs ``neighbors``, replaces
-    ``relative``; its shape and dtype are checked, its values trusted.  On the CPU it is checked (``-1`` or a row of the query's
+    ``relative``; its shape, float dtype and device are checked, its values trusted.  On the CPU it is checked (``-1`` or a row of the query's
     own cloud) unless ``check_neighbors=False`` (for indices straight from
     ``grt.ops.knn``); on CUDA it is trusted, like every device index
     (``docs/ops.md``, "Validation"): the kernel skips an out-of-range row, a
@@ -119,9 +119,11 @@ class GaussianTransformerLayer(nn.Module):
         name = type(self).__name__
         offset = check_packed(name, points, features, offset, self.point_dim, self.dim)
         if pe is not None:
-            _check_pe(name, pe, neighbors, features)
+            _check_per_neighbour(name, "pe", pe, neighbors, features,
+                                 "positional encoding of neighbors (position_encoding)")
         elif relative is not None:
-            _check_relative(name, relative, neighbors, points)
+            _check_per_neighbour(name, "relative", relative, neighbors, points,
+                                 "relative positions of neighbors (grt.packed.relative_positions)")
         # local areas: kNN within each cloud (N_l = k), or the caller's index of the same clouds
         if neighbors is None:
             idx = self.neighbors(points, offset)
@@ -141,26 +143,16 @@ class GaussianTransformerLayer(nn.Module):
         return ops.gaussian_vector_attention(q, k, v, pe, idx, mode=self.mode, check_idx=False if checked else None)
 
 
-def _check_relative(name: str, relative, neighbors, points: torch.Tensor) -> None:
-    """``relative`` given with ``neighbors``: a float ``(N, k, D)`` tensor on the points' device."""
-    want = None if neighbors is None else (*neighbors.shape, points.shape[1])
-    if want is None or not isinstance(relative, torch.Tensor) or tuple(relative.shape) != want \
-            or not relative.is_floating_point() or relative.device != points.device:
-        got = (f"shape {tuple(relative.shape)}, dtype {relative.dtype} on {relative.device}"
-               if isinstance(relative, torch.Tensor) else type(relative).__name__)
-        raise ValueError(f"{name}: relative must be the float (N, k, D) = {want} relative positions of neighbors "
-                         f"(grt.packed.relative_positions) on {points.device}, and needs neighbors; got {got}")
-
-
-def _check_pe(name: str, pe, neighbors, features: torch.Tensor) -> None:
-    """``pe`` given with ``neighbors``: a float ``(N, k, C)`` tensor on the features' device."""
-    want = None if neighbors is None else (*neighbors.shape, features.shape[1])
-    if want is None or not isinstance(pe, torch.Tensor) or tuple(pe.shape) != want \
-            or not pe.is_floating_point() or pe.device != features.device:
-        got = (f"shape {tuple(pe.shape)}, dtype {pe.dtype} on {pe.device}" if isinstance(pe, torch.Tensor)
-               else type(pe).__name__)
-        raise ValueError(f"{name}: pe must be the float (N, k, C) = {want} positional encoding of neighbors "
-                         f"(position_encoding) on {features.device}, and needs neighbors; got {got}")
+def _check_per_neighbour(name: str, arg: str, value, neighbors, like: torch.Tensor, what: str) -> None:
+    """``value`` (the argument ``arg``) given with ``neighbors``: a float ``(N, k, X)`` tensor, ``X``
+    and the device those of ``like`` (the points or the features), else ValueError naming ``what``."""
+    want = None if neighbors is None else (*neighbors.shape, like.shape[1])
+    if want is None or not isinstance(value, torch.Tensor) or tuple(value.shape) != want \
+            or not value.is_floating_point() or value.device != like.device:
+        got = (f"shape {tuple(value.shape)}, dtype {value.dtype} on {value.device}"
+               if isinstance(value, torch.Tensor) else type(value).__name__)
+        raise ValueError(f"{name}: {arg} must be the float (N, k, {like.shape[1]}) = {want} {what} on "
+                         f"{like.device}, and needs neighbors; got {got}")
 
 
 class GaussianTransformerBlock(nn.Module):
