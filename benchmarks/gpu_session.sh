@@ -39,7 +39,9 @@
 # QUICK=1 (adds --quick to every benchmark); MPS=1 (the grid's runs share the GPU through MPS);
 # STAGE_TIMEOUT (seconds per stage, default 420);
 # GRT_TORCH_CLUSTER_SRC (an unpacked torch_cluster sdist; default: .devcarry/torch_cluster-*.tar.gz
-# unpacked into /tmp/grt_tc, where its JIT build is kept too).
+# unpacked into /tmp/grt_tc, where its JIT build is kept too).  A .devcarry/tc-site-KEY.tar.gz of the
+# same sdist, Python, torch and arch (benchmarks/build_site_cpu.sh with TORCH_CLUSTER=1) is put on
+# PYTHONPATH instead: torch_cluster then imports, with no JIT build.
 # Everything comes back in two files: $OUT/session.log (every stage's output and a summary at
 # the end) and $OUT/results.json (each benchmark's JSON, keyed by stage).
 set -uo pipefail
@@ -185,7 +187,20 @@ bench() {
     run_stage "$name" python3 "$REPO/benchmarks/$script" "${extra[@]}" "$@" --json "$JSON_DIR/$name.json"
 }
 
-export PYTHONPATH=$SITE
+# torch_cluster installed from its sdist on a machine without a GPU (build_site_cpu.sh with
+# TORCH_CLUSTER=1): unpacked and put on PYTHONPATH, so `import torch_cluster` needs no JIT build
+tc_site() {
+    local sdist key
+    sdist=$(ls "$REPO"/.devcarry/torch_cluster-*.tar.gz 2>/dev/null | head -n 1)
+    [ -n "$sdist" ] || return 0
+    key=$(bash "$REPO/benchmarks/site_key.sh" python3 "${TORCH_CUDA_ARCH_LIST:-9.0}" --tc "$sdist")
+    [ -f "$REPO/.devcarry/tc-site-$key.tar.gz" ] || return 0
+    mkdir -p /tmp/grt_tc_site && tar -xzf "$REPO/.devcarry/tc-site-$key.tar.gz" -C /tmp/grt_tc_site 2>> "$LOG" \
+        && echo /tmp/grt_tc_site
+}
+
+TC_SITE=$(tc_site)
+export PYTHONPATH=$SITE${TC_SITE:+:$TC_SITE}
 export PYTHONUNBUFFERED=1
 export GRT_TORCH_CLUSTER_SRC
 GRT_TORCH_CLUSTER_SRC=$(torch_cluster_src)
@@ -194,7 +209,8 @@ log "grt GPU session $(date -u)   repo $REPO   commit $(git -C "$REPO" rev-parse
 log "stages: $*"
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv 2>&1 | tee -a "$LOG"
 python3 -c "import torch, sys; print('python', sys.version.split()[0], 'torch', torch.__version__, 'cuda', torch.version.cuda)" 2>&1 | tee -a "$LOG"
-log "torch_cluster source: ${GRT_TORCH_CLUSTER_SRC:-none}"
+log "torch_cluster source: ${GRT_TORCH_CLUSTER_SRC:-none}; installed site: ${TC_SITE:-none}"
+[ -n "$TC_SITE" ] && python3 -c "import torch_cluster; print('torch_cluster', torch_cluster.__version__, 'imports')" >> "$LOG" 2>&1
 
 for spec in "$@"; do
     stage=${spec%%:*}
