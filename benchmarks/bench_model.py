@@ -28,7 +28,9 @@ Cases (paper configuration E by default, widths 32..512): ``train_b32`` (forward
 (300-900 points, ~19k points) in fp32, the same with TF32 matmuls
 (``train_b32_tf32``, ``torch.set_float32_matmul_precision("high")``) and under
 ``torch.autocast(bfloat16)`` (``train_b32_bf16``) on CUDA, ``forward_b32``
-(eval, ``no_grad``) and ``infer_1`` (one 600-point cloud, eval).  Every row
+(eval, ``no_grad``) and ``infer_1`` (one 600-point cloud, eval), and on CUDA both
+with TF32 matmuls (``forward_b32_tf32``, ``infer_1_tf32``: ``grt.Predictor(tf32=True)``;
+a graph of them is captured inside the TF32 scope).  Every row
 gives the median milliseconds (CUDA events on a GPU, wall clock on the CPU),
 the extra peak memory and the first call's seconds (compilation / capture,
 not in the timing); the summary gives each stack's time per case, the
@@ -36,7 +38,7 @@ anchor's time over grt eager's and over the fastest grt stack's, and
 ``bf16 / fp32`` and ``tf32 / fp32`` step ratios per stack.
 
     python benchmarks/bench_model.py --json model.json
-    python benchmarks/bench_model.py --quick            # 10 reps, no compiled TF32 step
+    python benchmarks/bench_model.py --quick            # 10 reps, no compiled TF32 cases
     python benchmarks/bench_model.py --device cpu --no-compile
 """
 
@@ -63,7 +65,9 @@ from _common import (device_name, load_torch_cluster, median, peak_memory, print
                      report_compile_error, time_cpu, time_cuda, write_json)
 from bench_attention import plain as plain_attention  # noqa: E402
 
-CASES = ("train_b32", "train_b32_tf32", "train_b32_bf16", "forward_b32", "infer_1")
+CASES = ("train_b32", "train_b32_tf32", "train_b32_bf16", "forward_b32", "infer_1", "forward_b32_tf32",
+         "infer_1_tf32")
+CUDA_ONLY = ("train_b32_tf32", "train_b32_bf16", "forward_b32_tf32", "infer_1_tf32")
 STACKS = ("grt eager", "grt compiled", "grt compiled + CUDA graph", "grt CUDA graph", "anchor", "reference",
           "grt eager, twin segment_softmax", "grt CUDA graph, twin segment_softmax",
           "grt eager, twin layer_norm_gelu", "grt CUDA graph, twin layer_norm_gelu",
@@ -168,8 +172,17 @@ def case_fns(model, net, batch, single, given: bool, infer=None) -> dict:
         model.eval()
         return infer(*single[:3], k1.get("num_samples"))
 
+    def forward_batch_tf32():  # what grt.Predictor(tf32=True) runs
+        with tf32_matmuls():
+            return forward_batch()
+
+    def forward_single_tf32():
+        with tf32_matmuls():
+            return forward_single()
+
     return {"train_b32": train_step, "train_b32_tf32": train_step_tf32, "train_b32_bf16": train_step_bf16,
-            "forward_b32": forward_batch, "infer_1": forward_single}
+            "forward_b32": forward_batch, "infer_1": forward_single, "forward_b32_tf32": forward_batch_tf32,
+            "infer_1_tf32": forward_single_tf32}
 
 
 def cuda_graph(fn):
@@ -264,7 +277,7 @@ def parse_args(argv=None):
                          "from its default (GRT_GEOMETRY_STREAM): the positions-only work on a side stream "
                          "(grt.nn.streams) or on the caller's stream")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
-    ap.add_argument("--quick", action="store_true", help="10 repetitions; no compiled TF32 step")
+    ap.add_argument("--quick", action="store_true", help="10 repetitions; no compiled TF32 cases")
     ap.add_argument("--json", default=None, help="write the rows and meta to this file")
     args = ap.parse_args(argv)
     if args.quick:
@@ -290,8 +303,8 @@ def main(argv=None):
     n_points, n_single = int(batch[0].shape[0]), int(single[0].shape[0])
     print(f"parameters: {sum(p.numel() for p in model.parameters()):,}   batch: {args.batch} clouds, {n_points} "
           f"points   single: {n_single} points", flush=True)
-    cases = [c for c in (args.cases or CASES) if cuda or c not in ("train_b32_tf32", "train_b32_bf16")]
-    size = {"infer_1": n_single}
+    cases = [c for c in (args.cases or CASES) if cuda or c not in CUDA_ONLY]
+    size = {"infer_1": n_single, "infer_1_tf32": n_single}
     bench = Bench(device, reps, name)
 
     eager = case_fns(model, model, batch, single, given=False)
@@ -302,7 +315,7 @@ def main(argv=None):
         compiled = case_fns(model, torch.compile(model, mode=args.compile_mode), batch, single, given=True,
                             infer=forward)
         for case in cases:
-            if not (args.quick and case == "train_b32_tf32"):
+            if not (args.quick and case in ("train_b32_tf32", "forward_b32_tf32", "infer_1_tf32")):
                 bench.record(case, "grt compiled", compiled[case], size.get(case, n_points))
         if cuda:
             for case in ("forward_b32", "infer_1"):
@@ -311,8 +324,10 @@ def main(argv=None):
         report_compile_error(forward)
     if cuda:
         given = case_fns(model, model, batch, single, given=True)
-        for case in [c for c in ("train_b32", "train_b32_tf32", "train_b32_bf16") if c in cases] + ["forward_b32",
-                                                                                                    "infer_1"]:
+        graphed = [c for c in ("train_b32", "train_b32_tf32", "train_b32_bf16") if c in cases] + \
+            ["forward_b32", "infer_1"] + [c for c in ("forward_b32_tf32", "infer_1_tf32") if c in cases]
+        for case in graphed:
+            # (a TF32 case is captured inside its TF32 scope: the graph keeps the TF32 GEMMs)
             bench.record(case, "grt CUDA graph", cuda_graph(given[case]), size.get(case, n_points))
 
     anchor_state = "skipped (--no-anchor)"

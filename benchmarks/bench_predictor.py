@@ -4,7 +4,8 @@ Times ``Predictor.predict(points, features)`` for one cloud of ``--points``
 detections (numpy in, numpy labels out: host->device copy, forward, argmax,
 device->host copy included) after warm-up, as the median of ``--reps`` calls,
 for the default predictor (CUDA graphs of the ``torch.compile``'d forward) and
-with ``compile=False`` (CUDA graphs of the eager forward), next to the eager
+with ``compile=False`` (CUDA graphs of the eager forward), on CUDA also with
+``tf32=True`` (the same graphs with TF32 matrix products), next to the eager
 model called on device tensors with ``num_samples`` given.  The warm-up time
 (compilation and capture) is printed, not timed.  The paper's network
 (configuration E, default widths), random weights::
@@ -57,6 +58,8 @@ def main() -> None:
     torch.manual_seed(0)
     model = GaussianRadarTransformer().eval()
     predictors = {"graph": grt.Predictor(model, device=device, compile=False)}
+    if device.type == "cuda":  # TF32 matrix products (grt.Predictor(tf32=True), opt-in)
+        predictors["graph tf32"] = grt.Predictor(model, device=device, compile=False, tf32=True)
     if not args.no_compile:
         predictors["compiled graph"] = grt.Predictor(model, device=device, compile=True)
     rng = np.random.default_rng(0)

@@ -318,6 +318,43 @@ def test_cuda_graph_predictor_agrees_with_cpu(compiled):
     assert gpu.compiled == compiled  # no fallback to eager happened
 
 
+def test_tf32_is_a_cuda_switch_scoped_to_each_call():
+    model, norm = _model(), _normalizer()
+    with pytest.raises(TypeError, match="tf32"):
+        Predictor(model, norm, device="cpu", tf32=1)
+    plain, cpu32 = Predictor(model, norm, device="cpu"), Predictor(_model(), norm, device="cpu", tf32=True)
+    assert not plain.tf32 and not cpu32.tf32  # nothing to switch on the CPU
+    points, features = _cloud(200, seed=3)
+    np.testing.assert_array_equal(cpu32.predict_proba(points, features), plain.predict_proba(points, features))
+    before = torch.backends.cuda.matmul.allow_tf32
+    with grt.predictor._tf32_matmuls(True):
+        assert torch.backends.cuda.matmul.allow_tf32
+    assert torch.backends.cuda.matmul.allow_tf32 == before
+    with pytest.raises(RuntimeError, match="boom"), grt.predictor._tf32_matmuls(True):
+        raise RuntimeError("boom")
+    assert torch.backends.cuda.matmul.allow_tf32 == before
+
+
+@requires_cuda
+def test_cuda_tf32_predictor_stays_close_to_float32_and_restores_the_flag():
+    norm = _normalizer()
+    fp32 = Predictor(GaussianRadarTransformer().eval(), norm, device="cuda")  # paper widths: TF32 GEMMs
+    torch.manual_seed(0)
+    tf32 = Predictor(GaussianRadarTransformer().eval(), norm, device="cuda", tf32=True)
+    tf32.model.load_state_dict(fp32.model.state_dict())
+    assert tf32.tf32
+    before = torch.backends.cuda.matmul.allow_tf32
+    for n in (600, 600, 590):  # direct, captured, replayed
+        points, features = _cloud(n, seed=n)
+        l0, p0 = fp32.predict(points, features, return_probs=True)
+        l1, p1 = tf32.predict(points, features, return_probs=True)
+        assert torch.backends.cuda.matmul.allow_tf32 == before
+        np.testing.assert_allclose(p1, p0, rtol=0, atol=2e-2)
+        top2 = np.sort(p0, axis=1)[:, -2:]
+        clear = top2[:, 1] - top2[:, 0] > 5e-2
+        np.testing.assert_array_equal(l1[clear], l0[clear])
+
+
 # --------------------------------------------------------------------------- the compiled forward
 
 

@@ -992,7 +992,7 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
 
     rc, out, err = _main(capsys, "predict", "--data", str(tiny_data), "--checkpoint", str(run / "best.pt"),
                          "--split", "val", "--out", str(tmp_path / "pr"), "--workers", "0", "--num-plots", "2",
-                         "--limit", "6")
+                         "--limit", "6", "--tf32")  # (a no-op on the CPU)
     assert rc == 0, err[-2000:]
     preds, mapping, names = read_viewer_predictions(tmp_path / "pr" / "predictions_val.json")
     uuids = {str(u) for i in range(len(val)) for u in val[i]["uuids"]}

@@ -244,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "bird's-eye-view PNGs (ground truth beside prediction).")
     _add_eval_args(p, out_required=True, default_split="val")
     p.add_argument("--num-plots", type=_int_in(0), default=6, help="number of BEV PNGs to draw (default: %(default)s)")
+    p.add_argument("--tf32", action="store_true",
+                   help="CUDA: the forward's float32 matrix products as TF32 (grt.Predictor(tf32=True): faster, "
+                        "probabilities within about 1e-3 of float32's); no effect on the CPU")
 
     p = sub.add_parser("demo", help="synthetic data -> train -> eval -> plots, in minutes on a CPU", allow_abbrev=False,
                        description="Generate a small synthetic set, train a small GRT briefly, evaluate it "
@@ -383,17 +386,19 @@ def cmd_predict(args) -> int:
     from .data import IGNORE_INDEX
     from .evaluate import format_table
     from .predict import predict_split, write_viewer_predictions
+    from .predictor import Predictor
     from .runs import check_data_root, make_loader, run_device
 
     check_data_root(args.data)
     device = run_device(args.device)
     model, state = load_model(args.checkpoint, device)
     names = list(state["class_names"])
+    predictor = Predictor(model, feature_names=state["features"], class_names=names, device=device, tf32=args.tf32)
     ds = _open_eval_data(args, state["features"])
     loader = make_loader(ds, args.batch_size, workers=args.workers, pin=device.type == "cuda")
     out = Path(args.out)
     every = max(1, len(ds) // max(1, args.num_plots))
-    preds, cm, pngs = predict_split(model, loader, device=device, num_classes=len(names),
+    preds, cm, pngs = predict_split(predictor, loader, device=device, num_classes=len(names),
                                     ignore_index=IGNORE_INDEX, plot_dir=out / "bev", num_plots=args.num_plots,
                                     plot_every=every, class_names=names, progress=True)
     path = write_viewer_predictions(out / f"predictions_{args.split}.json", preds, names)

@@ -18,6 +18,13 @@ offsets raise ``ValueError``/``TypeError`` naming the argument.
 How it runs
 -----------
 * CPU: eager ``torch.inference_mode`` forward, no padding.
+* ``tf32=True`` (CUDA, opt-in): the forward's float32 matrix products run as TF32 on the tensor
+  cores (``torch.backends.cuda.matmul.allow_tf32`` for the call, restored after it; the graphs
+  are captured so).  At the paper's widths most of the forward's arithmetic is the positional
+  encodings' second layer, ``(N k, C) x (C, C)`` at every block, which float32 runs on the
+  slower SIMT units.  TF32 keeps 10 of float32's 23 mantissa bits in the products (sums stay
+  float32), so probabilities move by about 1e-3: compare the labels with the float32 ones on
+  your data before you deploy it (``docs/model.md`` §9).  No effect on the CPU.
 * ``compile=True`` (opt-in, off by default) runs the forward (normalisation,
   network, argmax) compiled by ``torch.compile`` (inductor, fullgraph; a failed
   compilation warns and falls back to the eager forward, see
@@ -72,6 +79,7 @@ layout (``offset`` = cumulative END row of each cloud).
 
 from __future__ import annotations
 
+import contextlib
 import traceback
 import warnings
 from dataclasses import dataclass
@@ -277,6 +285,20 @@ class _StaticBatch:
         return self._outputs
 
 
+@contextlib.contextmanager
+def _tf32_matmuls(enabled: bool):
+    """CUDA float32 matrix products as TF32 inside the block (if ``enabled``), as they were after it."""
+    if not enabled:
+        yield
+        return
+    previous = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = True
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = previous
+
+
 def _resolve_device(device) -> torch.device:
     if device is None or device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -307,6 +329,7 @@ class Predictor:
         compile: run the forward compiled by ``torch.compile`` (inductor; inside the CUDA graphs on
             CUDA, see :class:`CompiledForward`); default ``False``, the eager forward (see "How it
             runs" for why the compiled one is opt-in).
+        tf32: TF32 matrix products on CUDA (see "How it runs"); default ``False``, float32.
     """
 
     #: CUDA graphs kept at most (the oldest is dropped first).
@@ -314,8 +337,13 @@ class Predictor:
 
     def __init__(self, model: torch.nn.Module, normalizer=None, *, feature_names: Sequence[str] = FEATURE_NAMES,
                  class_names: Sequence[str] = CLASS_NAMES, device=None, static_shapes: Optional[bool] = None,
-                 compile: bool = False):
+                 compile: bool = False, tf32: bool = False):
         self.device = _resolve_device(device)
+        if not isinstance(tf32, bool):
+            raise TypeError(f"tf32 must be True or False, got {tf32!r}")
+        #: whether CUDA forwards run their float32 matrix products as TF32 (fixed at construction:
+        #: the captured graphs keep the kernels chosen at capture)
+        self.tf32 = tf32 and self.device.type == "cuda"
         bad = first_non_finite(model.state_dict().items())
         if bad is not None:
             raise ValueError(f"model: {bad} holds NaN or inf values; a non-finite model cannot predict")
@@ -343,7 +371,7 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path, device=None, *, static_shapes: Optional[bool] = None,
-                        compile: bool = False) -> "Predictor":
+                        compile: bool = False, tf32: bool = False) -> "Predictor":
         """A predictor for a checkpoint written by ``grt train`` (``best.pt`` / ``last.pt``).
 
         Raises ``grt.checkpoint.CheckpointError`` for a missing, corrupt or
@@ -354,7 +382,7 @@ class Predictor:
         model, normalizer, state = load_model(path, device)
         features = state.get("features") or state["train_config"]["features"]
         return cls(model, normalizer, feature_names=features, class_names=state["class_names"], device=device,
-                   static_shapes=static_shapes, compile=compile)
+                   static_shapes=static_shapes, compile=compile, tf32=tf32)
 
     # ------------------------------------------------------------------ forward
     @property
@@ -407,7 +435,8 @@ class Predictor:
         pts = _float_rows("points", points, self.point_dim)
         feats = _float_rows("features", features, len(self.feature_names), rows=pts.shape[0])
         offset = _host_offset([pts.shape[0]] if offset is None else offset, pts.shape[0])
-        logits, labels = self._run(pts, feats, offset)
+        with _tf32_matmuls(self.tf32):
+            logits, labels = self._run(pts, feats, offset)
         if not return_probs:
             return self._like(labels, points)
         return self._like(labels, points), self._like(torch.softmax(logits, dim=1), points)
