@@ -83,7 +83,9 @@ ALL_ROWS = TABLE_II_ROWS + tuple(r for r in TABLE_III_ROWS if r not in TABLE_II_
 FINISHED = ("plateau", "max-epochs")
 #: Flags that define a run's result: a finished run is reused only while they match.
 RUN_DEFINING = ("sequences", "data_seed", "duration", "widths", "batch_size", "lr", "max_epochs", "patience",
-                "min_delta", "amp", "device", "generator")
+                "min_delta", "amp", "tf32", "device", "generator")
+#: The value of a run-defining setting that run records written before it existed were trained with.
+SETTING_BEFORE_RECORDED = {"tf32": False}
 
 
 def generator_digest() -> str:
@@ -216,7 +218,7 @@ def train_run(spec: dict) -> dict | None:
     train_set, val_set = load_splits(spec["clouds"], spec["features"])
     device = resolve_device(s["device"])
     cfg = TrainConfig(out=spec["work"], epochs=s["max_epochs"], batch_size=s["batch_size"], lr=s["lr"],
-                      device=str(device), amp=s["amp"], workers=spec["workers"], seed=spec["seed"],
+                      device=str(device), amp=s["amp"], tf32=bool(s.get("tf32")), workers=spec["workers"], seed=spec["seed"],
                       features=tuple(spec["features"]), overwrite=True, progress=False,
                       model=ModelConfig(widths=tuple(s["widths"]), **spec["switches"]))
     trainer = Trainer(cfg, DistInfo(), device, train_set, val_set)
@@ -287,8 +289,10 @@ def settings_diff(rec: dict, settings: dict) -> list:
     """The run-defining settings in which run record ``rec`` differs from ``settings``, as
     ``"--flag old (now new)"`` (empty: the run may be reused)."""
     trained = rec.get("settings") or {}
-    return [f"{_setting_name(k)} {trained.get(k)!r} (now {settings[k]!r})"
-            for k in RUN_DEFINING if trained.get(k) != settings[k]]
+    def was(k):
+        return trained.get(k, SETTING_BEFORE_RECORDED.get(k))
+
+    return [f"{_setting_name(k)} {was(k)!r} (now {settings[k]!r})" for k in RUN_DEFINING if was(k) != settings[k]]
 
 
 def read_run(path: Path, settings: dict):
@@ -477,7 +481,8 @@ def markdown(stats: dict, meta: dict) -> str:
 
     s = meta["settings"]
     lines = [
-        f"Card: {meta['device']}; torch {meta['torch']}, {'bf16' if s['amp'] else 'fp32'}. "
+        f"Card: {meta['device']}; torch {meta['torch']}, "
+        f"{'bf16 autocast' if s['amp'] else 'fp32'}{' with TF32 matmuls' if s.get('tf32') else ''}. "
         f"Command: `{meta['command']}`.",
         "",
         f"Synthetic data (data seed {s['data_seed']}, {s['sequences']} sequences): {meta['num_train']} train / "
@@ -642,6 +647,9 @@ def parse_args(argv):
     ap.add_argument("--batch-size", type=_positive(int), default=32, help="clouds per step (default: %(default)s)")
     ap.add_argument("--lr", type=_positive(float), default=0.05, help="initial learning rate (default: %(default)s)")
     ap.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA (default: fp32)")
+    ap.add_argument("--tf32", action="store_true",
+                    help="TF32 matmuls on CUDA (grt train --tf32), to check that the mIoU holds with them "
+                         "(default: fp32)")
     ap.add_argument("--device", default="auto", help="auto, cpu or cuda (default: %(default)s)")
     args = ap.parse_args(argv)
     if args.workers < 0:

@@ -112,6 +112,16 @@ def test_runs_of_another_generator_are_not_reused(tmp_path):
     assert grid.read_run(path, {**settings, "generator": "0123456789ab"})["status"] == "plateau"
 
 
+def test_runs_recorded_before_tf32_count_as_float32_runs(tmp_path):
+    settings = {k: 1 for k in grid.RUN_DEFINING} | {"tf32": False}
+    old = {k: v for k, v in settings.items() if k != "tf32"}  # a record from before --tf32
+    path = tmp_path / "E_s0.json"
+    path.write_text(json.dumps({"settings": old, "status": "plateau"}))
+    assert grid.read_run(path, settings)["status"] == "plateau"
+    assert grid.settings_diff({"settings": old}, {**settings, "tf32": True}) == ["--tf32 False (now True)"]
+    assert grid.parse_args(["--tf32"]).tf32 and not grid.parse_args([]).tf32
+
+
 TINY = ["--device", "cpu", "--sequences", "3", "--duration", "2", "--widths", "8,16", "--seeds", "1",
         "--max-epochs", "1", "--parallel", "2", "--threads", "1", "--workers", "0", "--batch-size", "16"]
 
