@@ -19,6 +19,9 @@
 #                not yet run on a GPU), predictor and trainer that call them, and the FPS-prefix
 #                property (grt.packed.cloud_prefix_rows) on CUDA
 #   tests-fps    the CUDA cases of tests/test_fps_small_cuda.py, test_fps.py and test_knn.py
+#   ncu          Nsight Compute's throughput, occupancy and warp-stall sections of one launch of each
+#                attention forward schedule, the Triton reference and a forward+backward
+#                (benchmarks/ncu_attention.py; "ncu:--sizes 200000x64x16 --dtypes float32")
 #   sanitize     compute-sanitizer memcheck over benchmarks/sanitize_ops.py, then racecheck --fast
 #   torch-cluster  JIT-build torch_cluster's fps/knn (also done on first use by sampling/model; minutes
 #                on a fresh machine, give it STAGE_TIMEOUT >= 300), kept as $OUT/tc-build-KEY.tar.gz;
@@ -226,6 +229,9 @@ for spec in "$@"; do
         tests-all) run_stage tests-all python3 -m pytest -q -x "${args[@]}" "$REPO/tests" ;;
         tests-fps) run_stage tests-fps python3 -m pytest -q "${args[@]}" "$REPO/tests/test_fps_small_cuda.py" \
                        "$REPO/tests/test_fps.py" "$REPO/tests/test_knn.py" -k cuda ;;
+        ncu) run_stage ncu ncu --clock-control none -k "regex:gva_|fwd" --section SpeedOfLight --section Occupancy \
+                 --section WarpStateStats --section MemoryWorkloadAnalysis --section LaunchStats \
+                 python3 "$REPO/benchmarks/ncu_attention.py" "${args[@]}" ;;
         sanitize) run_stage memcheck compute-sanitizer --tool memcheck --error-exitcode 3 \
                       python3 "$REPO/benchmarks/sanitize_ops.py" "${args[@]}"
                   run_stage racecheck compute-sanitizer --tool racecheck --error-exitcode 3 \
