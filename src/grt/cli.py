@@ -245,8 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_eval_args(p, out_required=True, default_split="val")
     p.add_argument("--num-plots", type=_int_in(0), default=6, help="number of BEV PNGs to draw (default: %(default)s)")
     p.add_argument("--tf32", action="store_true",
-                   help="CUDA: the forward's float32 matrix products as TF32 (grt.Predictor(tf32=True): faster, "
-                        "probabilities within about 1e-3 of float32's); no effect on the CPU")
+                   help="CUDA: the forward's float32 matrix products as TF32 (grt.Predictor(tf32=True): faster "
+                        "GEMMs, slightly different probabilities); no effect on the CPU")
 
     p = sub.add_parser("demo", help="synthetic data -> train -> eval -> plots, in minutes on a CPU", allow_abbrev=False,
                        description="Generate a small synthetic set, train a small GRT briefly, evaluate it "

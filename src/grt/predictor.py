@@ -23,8 +23,9 @@ How it runs
   are captured so).  At the paper's widths most of the forward's arithmetic is the positional
   encodings' second layer, ``(N k, C) x (C, C)`` at every block, which float32 runs on the
   slower SIMT units.  TF32 keeps 10 of float32's 23 mantissa bits in the products (sums stay
-  float32), so probabilities move by about 1e-3: compare the labels with the float32 ones on
-  your data before you deploy it (``docs/model.md`` §9).  No effect on the CPU.
+  float32), so probabilities move, by an amount not yet measured on a GPU (the CUDA test allows
+  2e-2): compare the labels with the float32 ones on your data before you deploy it
+  (``docs/model.md`` §9).  No effect on the CPU.
 * ``compile=True`` (opt-in, off by default) runs the forward (normalisation,
   network, argmax) compiled by ``torch.compile`` (inductor, fullgraph; a failed
   compilation warns and falls back to the eager forward, see
