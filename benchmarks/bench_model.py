@@ -26,7 +26,7 @@
 Cases (paper configuration E by default, widths 32..512): ``train_b32`` (forward
 + cross-entropy + backward, no optimiser) of a batch of 32 radar-sized clouds
 (300-900 points, ~19k points) in fp32, the same with TF32 matmuls
-(``train_b32_tf32``, ``torch.set_float32_matmul_precision("high")``) and under
+(``train_b32_tf32``, ``grt.runs.cuda_tf32``, as ``grt train --tf32``) and under
 ``torch.autocast(bfloat16)`` (``train_b32_bf16``) on CUDA, ``forward_b32``
 (eval, ``no_grad``) and ``infer_1`` (one 600-point cloud, eval), and on CUDA both
 with TF32 matmuls (``forward_b32_tf32``, ``infer_1_tf32``: ``grt.Predictor(tf32=True)``;
@@ -60,6 +60,7 @@ from grt import ops  # noqa: E402
 from grt.graphs import capture  # noqa: E402
 from grt.nn import TABLE_II, GaussianRadarTransformer  # noqa: E402
 from grt.predictor import CompiledForward  # noqa: E402
+from grt.runs import cuda_tf32  # noqa: E402
 
 from _common import (device_name, load_torch_cluster, median, peak_memory, print_table, radar_batch,  # noqa: E402
                      report_compile_error, time_cpu, time_cuda, write_json)
@@ -123,16 +124,6 @@ def anchor_ops(torch_cluster, ratio: float):
 # --------------------------------------------------------------------------- cases
 
 
-@contextlib.contextmanager
-def tf32_matmuls():
-    previous = torch.get_float32_matmul_precision()
-    torch.set_float32_matmul_precision("high")
-    try:
-        yield
-    finally:
-        torch.set_float32_matmul_precision(previous)
-
-
 def case_fns(model, net, batch, single, given: bool, infer=None) -> dict:
     """The callables of every case: training steps through ``net`` (the model or a compiled wrapper
     of it), eval forwards through ``infer(points, features, offset, num_samples)`` (default: ``net``);
@@ -152,7 +143,7 @@ def case_fns(model, net, batch, single, given: bool, infer=None) -> dict:
         F.cross_entropy(net(points, features, offset, **kb), labels).backward()
 
     def train_step_tf32():
-        with tf32_matmuls():
+        with cuda_tf32():
             train_step()
 
     def train_step_bf16():
@@ -173,11 +164,11 @@ def case_fns(model, net, batch, single, given: bool, infer=None) -> dict:
         return infer(*single[:3], k1.get("num_samples"))
 
     def forward_batch_tf32():  # what grt.Predictor(tf32=True) runs
-        with tf32_matmuls():
+        with cuda_tf32():
             return forward_batch()
 
     def forward_single_tf32():
-        with tf32_matmuls():
+        with cuda_tf32():
             return forward_single()
 
     return {"train_b32": train_step, "train_b32_tf32": train_step_tf32, "train_b32_bf16": train_step_bf16,

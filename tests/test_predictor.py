@@ -327,10 +327,10 @@ def test_tf32_is_a_cuda_switch_scoped_to_each_call():
     points, features = _cloud(200, seed=3)
     np.testing.assert_array_equal(cpu32.predict_proba(points, features), plain.predict_proba(points, features))
     before = torch.backends.cuda.matmul.allow_tf32
-    with grt.predictor._tf32_matmuls(True):
+    with grt.runs.cuda_tf32(True):
         assert torch.backends.cuda.matmul.allow_tf32
     assert torch.backends.cuda.matmul.allow_tf32 == before
-    with pytest.raises(RuntimeError, match="boom"), grt.predictor._tf32_matmuls(True):
+    with pytest.raises(RuntimeError, match="boom"), grt.runs.cuda_tf32(True):
         raise RuntimeError("boom")
     assert torch.backends.cuda.matmul.allow_tf32 == before
 

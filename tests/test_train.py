@@ -551,13 +551,33 @@ def test_tf32_switch_is_scoped_to_the_run(tmp_path):
     from grt import distributed as gdist
     from grt.train import Trainer
 
-    before = torch.get_float32_matmul_precision()
+    before = (torch.get_float32_matmul_precision(), torch.backends.mkldnn.matmul.fp32_precision)
+    # on the CPU --tf32 changes nothing: oneDNN's float32 products stay as they were
     tr = Trainer(_cfg(tmp_path, "tf", tf32=True), gdist.DistInfo(), torch.device("cpu"), _Clouds(4, seed=1), None)
     try:
-        assert torch.get_float32_matmul_precision() == "high"
+        assert (torch.get_float32_matmul_precision(), torch.backends.mkldnn.matmul.fp32_precision) == before
     finally:
         tr.close()
-    assert torch.get_float32_matmul_precision() == before
+    # the switch is CUDA's, entered for the run and left at close()
+    from grt.runs import cuda_tf32
+
+    cuda_before = torch.backends.cuda.matmul.allow_tf32
+    with cuda_tf32():
+        assert torch.backends.cuda.matmul.allow_tf32
+    assert torch.backends.cuda.matmul.allow_tf32 == cuda_before
+    # a set-up that fails inside (--resume with nothing to resume) gives the process-wide switches
+    # back: the subnormal-float mode it had set for the run
+    from grt.denormals import denormals_flushed, flush_denormals
+
+    flushed = denormals_flushed()
+    flush_denormals(False)
+    try:
+        with pytest.raises(CheckpointError, match="no checkpoint to resume"):
+            Trainer(_cfg(tmp_path, "tf2", tf32=True, resume=True), gdist.DistInfo(), torch.device("cpu"),
+                    _Clouds(4, seed=1), None)
+        assert not denormals_flushed()
+    finally:
+        flush_denormals(flushed)
 
 
 @pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"), reason="FTZ/DAZ is x86-64's")

@@ -80,7 +80,6 @@ layout (``offset`` = cumulative END row of each cloud).
 
 from __future__ import annotations
 
-import contextlib
 import traceback
 import warnings
 from dataclasses import dataclass
@@ -95,6 +94,7 @@ from .graphs import capture
 from .ops._checks import check_offset_values
 from .nn.model import bucket_plan
 from .packed import filler_points
+from .runs import cuda_tf32
 
 __all__ = ["Predictor", "Frame", "bucket_size", "CompiledForward"]
 
@@ -286,20 +286,6 @@ class _StaticBatch:
         return self._outputs
 
 
-@contextlib.contextmanager
-def _tf32_matmuls(enabled: bool):
-    """CUDA float32 matrix products as TF32 inside the block (if ``enabled``), as they were after it."""
-    if not enabled:
-        yield
-        return
-    previous = torch.backends.cuda.matmul.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = True
-    try:
-        yield
-    finally:
-        torch.backends.cuda.matmul.allow_tf32 = previous
-
-
 def _resolve_device(device) -> torch.device:
     if device is None or device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -436,7 +422,7 @@ class Predictor:
         pts = _float_rows("points", points, self.point_dim)
         feats = _float_rows("features", features, len(self.feature_names), rows=pts.shape[0])
         offset = _host_offset([pts.shape[0]] if offset is None else offset, pts.shape[0])
-        with _tf32_matmuls(self.tf32):
+        with cuda_tf32(self.tf32):
             logits, labels = self._run(pts, feats, offset)
         if not return_probs:
             return self._like(labels, points)

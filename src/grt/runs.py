@@ -18,6 +18,7 @@ Loading speed (docs/model.md, "Training throughput"): training items carry only
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -30,13 +31,31 @@ import torch
 
 from .data.transforms import spread_indices
 
-__all__ = ["DataError", "resolve_device", "run_device", "check_data_root", "open_split", "make_loader", "build_model",
+__all__ = ["DataError", "cuda_tf32", "resolve_device", "run_device", "check_data_root", "open_split", "make_loader", "build_model",
            "auto_workers", "cache_fits", "Limited", "TrainItems", "TrainingFields", "InMemory", "TRAIN_FIELDS",
            "training_fields", "EpochSampler"]
 
 
 class DataError(ValueError):
     """The --data directory does not hold a usable data set."""
+
+
+@contextlib.contextmanager
+def cuda_tf32(enabled: bool = True):
+    """CUDA float32 matrix products as TF32 inside the block (``enabled``), as they were after it.
+
+    The one switch of ``grt train --tf32``, ``grt predict --tf32`` and ``grt.Predictor(tf32=True)``:
+    ``torch.backends.cuda.matmul.allow_tf32``, and nothing of the CPU (where
+    ``torch.set_float32_matmul_precision("high")`` would also change oneDNN's float32 products)."""
+    if not enabled:
+        yield
+        return
+    previous = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = True
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = previous
 
 
 def resolve_device(name: str) -> torch.device:

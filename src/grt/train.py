@@ -51,7 +51,7 @@ are computed there (``model.sample_counts``) and passed as ``num_samples``;
 ``compile`` wraps the model in ``torch.compile`` with the point dimension
 marked dynamic (one graph for every batch size instead of one per batch) and
 ``compile_mode`` (``torch.compile``'s ``mode``); ``tf32`` allows TF32
-matmuls for the run.  ``bucket_points`` pads each batch with one filler cloud (labels ignored by
+matmuls on CUDA for the run (:func:`grt.runs.cuda_tf32`; the CPU's stay float32).  ``bucket_points`` pads each batch with one filler cloud (labels ignored by
 the loss) to a multiple of that many points, with per-level totals that depend on the bucket only
 (:func:`grt.nn.model.pad_to_bucket`): the real clouds' logits and the loss are those of the unpadded
 batch, and batches repeat a few shapes, which ``compile_mode="reduce-overhead"`` (CUDA graphs of the
@@ -74,6 +74,7 @@ validations (``stop_reason`` ``"patience"``; every log line records
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -102,7 +103,7 @@ from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
 from .host_memory import tune_cpu_allocator
 from .runs import DataError, EpochSampler, InMemory, Limited, TrainingFields, TrainItems, auto_workers, cache_fits, \
-    make_loader, open_split, resolve_device
+    cuda_tf32, make_loader, open_split, resolve_device
 
 __all__ = ["TrainConfig", "TrainResult", "RunState", "Trainer", "NonFiniteError", "train"]
 
@@ -271,21 +272,25 @@ class Trainer:
         self.last_path, self.best_path = self.out / "last.pt", self.out / "best.pt"
         self.tensorboard = self._open_tensorboard_module()
         self.state, self.history, self.stop_reason, self.signals = RunState(), [], None, StopSignals()
-        self.matmul_precision = torch.get_float32_matmul_precision()  # restored by close()
-        if cfg.tf32:
-            torch.set_float32_matmul_precision("high")
-        # CPU: subnormal gradients slow the GEMMs 2-3x (grt.denormals); the state found is restored by close()
-        self.denormals_flushed = denormals_flushed() if device.type == "cpu" else None
-        if self.denormals_flushed is not None:
-            auto_flush_denormals()
         self.ddp = self.train_loader = self.val_loader = self.writer = None
-        resume = self._read_resume()
-        self._setup_data(train_set, val_set)
-        self._setup_model(resume)
-        self._setup_optimizer()
-        if resume is not None:
-            self._restore(resume)
-        self._write_run_files(fresh=resume is None)
+        self._scoped, self.denormals_flushed = contextlib.ExitStack(), None
+        try:  # a set-up that fails still gives back the process-wide switches below (close())
+            # TF32 matmuls on CUDA for the run (restored by close()); the CPU's products stay float32
+            self._scoped.enter_context(cuda_tf32(cfg.tf32 and device.type == "cuda"))
+            # CPU: subnormal gradients slow the GEMMs 2-3x (grt.denormals); the state found is restored by close()
+            self.denormals_flushed = denormals_flushed() if device.type == "cpu" else None
+            if self.denormals_flushed is not None:
+                auto_flush_denormals()
+            resume = self._read_resume()
+            self._setup_data(train_set, val_set)
+            self._setup_model(resume)
+            self._setup_optimizer()
+            if resume is not None:
+                self._restore(resume)
+            self._write_run_files(fresh=resume is None)
+        except BaseException:
+            self.close()
+            raise
 
     # ---- set up
 
@@ -761,7 +766,7 @@ class Trainer:
         """Release the loaders' workers, the DDP wrapper (it holds the process group) and the log writer."""
         self.train_loader = self.val_loader = None
         self.ddp = self.run_model = self.graphed = None
-        torch.set_float32_matmul_precision(self.matmul_precision)
+        self._scoped.close()
         if self.denormals_flushed is not None:
             flush_denormals(self.denormals_flushed)
         if self.writer is not None:
