@@ -882,21 +882,25 @@ def test_cuda_geometry_stream_gives_the_one_stream_logits(config):
     model = seeded(lambda: GaussianRadarTransformer(**TABLE_II[config])).cuda().eval()
     points, features, offset = [t.cuda() for t in make_batch([300, 12, 0, 90, 900, 1], seed=23)]
     counts = model.sample_counts(offset)
+
+    def same(got, what):  # the size of a difference tells a missing wait (large) from reassociation (~1e-7)
+        assert torch.equal(got, want), f"{what}: max |diff| {(got - want).abs().max().item():.3g}"
+
     with torch.inference_mode():
         model.geometry_stream = False
         want = model(points, features, offset, num_samples=counts)
         model.geometry_stream = True
-        for _ in range(3):
-            assert torch.equal(model(points, features, offset), want)
+        for i in range(3):
+            same(model(points, features, offset), f"eager side-stream run {i}")
         graph, static = grt.graphs.capture(lambda: model(points, features, offset, num_samples=counts))
-        for _ in range(3):
+        for i in range(3):
             static.zero_()
             graph.replay()
-            assert torch.equal(static, want)
+            same(static, f"side-stream graph replay {i}")
         model.geometry_stream = False
         graph1, static1 = grt.graphs.capture(lambda: model(points, features, offset, num_samples=counts))
         graph1.replay()
-    assert torch.equal(static1, want)
+        same(static1, "one-stream graph replay")
 
 
 @requires_cuda
