@@ -218,8 +218,8 @@ def train_run(spec: dict) -> dict | None:
     train_set, val_set = load_splits(spec["clouds"], spec["features"])
     device = resolve_device(s["device"])
     cfg = TrainConfig(out=spec["work"], epochs=s["max_epochs"], batch_size=s["batch_size"], lr=s["lr"],
-                      device=str(device), amp=s["amp"], tf32=bool(s.get("tf32")), workers=spec["workers"], seed=spec["seed"],
-                      features=tuple(spec["features"]), overwrite=True, progress=False,
+                      device=str(device), amp=s["amp"], tf32=bool(s.get("tf32")), workers=spec["workers"],
+                      seed=spec["seed"], features=tuple(spec["features"]), overwrite=True, progress=False,
                       model=ModelConfig(widths=tuple(s["widths"]), **spec["switches"]))
     trainer = Trainer(cfg, DistInfo(), device, train_set, val_set)
     curve, best, status, t_run = [], None, "max-epochs", time.perf_counter()

@@ -154,7 +154,8 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
                         "--bucket-points, one process, no --compile, and bf16 for --amp; the first batch of "
                         "each bucket costs about three steps")
     p.add_argument("--tf32", action="store_true", default=S,
-                   help="TF32 matmuls on CUDA (torch.backends.cuda.matmul.allow_tf32; CPU products stay fp32): faster GEMMs with a "
+                   help="TF32 matmuls on CUDA (torch.backends.cuda.matmul.allow_tf32; the CPU's stay fp32): faster GEMMs "
+                        "with a "
                         "10-bit mantissa, about 1e-3 relative error per product (default: off, full fp32)")
     p.add_argument("--workers", type=_workers, default=S,
                    help=f"DataLoader worker processes, kept between epochs; auto = this process's share of the "

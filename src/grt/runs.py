@@ -31,9 +31,9 @@ import torch
 
 from .data.transforms import spread_indices
 
-__all__ = ["DataError", "cuda_tf32", "resolve_device", "run_device", "check_data_root", "open_split", "make_loader", "build_model",
-           "auto_workers", "cache_fits", "Limited", "TrainItems", "TrainingFields", "InMemory", "TRAIN_FIELDS",
-           "training_fields", "EpochSampler"]
+__all__ = ["DataError", "cuda_tf32", "resolve_device", "run_device", "check_data_root", "open_split", "make_loader",
+           "build_model", "auto_workers", "cache_fits", "Limited", "TrainItems", "TrainingFields", "InMemory",
+           "TRAIN_FIELDS", "training_fields", "EpochSampler"]
 
 
 class DataError(ValueError):

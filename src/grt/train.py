@@ -51,7 +51,8 @@ are computed there (``model.sample_counts``) and passed as ``num_samples``;
 ``compile`` wraps the model in ``torch.compile`` with the point dimension
 marked dynamic (one graph for every batch size instead of one per batch) and
 ``compile_mode`` (``torch.compile``'s ``mode``); ``tf32`` allows TF32
-matmuls on CUDA for the run (:func:`grt.runs.cuda_tf32`; the CPU's stay float32).  ``bucket_points`` pads each batch with one filler cloud (labels ignored by
+matmuls on CUDA for the run (:func:`grt.runs.cuda_tf32`; the CPU's stay float32).
+``bucket_points`` pads each batch with one filler cloud (labels ignored by
 the loss) to a multiple of that many points, with per-level totals that depend on the bucket only
 (:func:`grt.nn.model.pad_to_bucket`): the real clouds' logits and the loss are those of the unpadded
 batch, and batches repeat a few shapes, which ``compile_mode="reduce-overhead"`` (CUDA graphs of the
@@ -763,7 +764,8 @@ class Trainer:
         self.writer.flush()
 
     def close(self) -> None:
-        """Release the loaders' workers, the DDP wrapper (it holds the process group) and the log writer."""
+        """Release the loaders' workers, the DDP wrapper (it holds the process group) and the log writer,
+        and give back the process-wide switches of the run (TF32 on CUDA, the subnormal-float mode)."""
         self.train_loader = self.val_loader = None
         self.ddp = self.run_model = self.graphed = None
         self._scoped.close()
