@@ -68,7 +68,8 @@ from bench_attention import plain as plain_attention  # noqa: E402
 
 CASES = ("train_b32", "train_b32_tf32", "train_b32_bf16", "forward_b32", "infer_1", "forward_b32_tf32",
          "infer_1_tf32")
-CUDA_ONLY = ("train_b32_tf32", "train_b32_bf16", "forward_b32_tf32", "infer_1_tf32")
+TF32_CASES = ("train_b32_tf32", "forward_b32_tf32", "infer_1_tf32")
+CUDA_ONLY = TF32_CASES + ("train_b32_bf16",)
 STACKS = ("grt eager", "grt compiled", "grt compiled + CUDA graph", "grt CUDA graph", "anchor", "reference",
           "grt eager, twin segment_softmax", "grt CUDA graph, twin segment_softmax",
           "grt eager, twin layer_norm_gelu", "grt CUDA graph, twin layer_norm_gelu",
@@ -142,10 +143,6 @@ def case_fns(model, net, batch, single, given: bool, infer=None) -> dict:
         model.zero_grad(set_to_none=True)
         F.cross_entropy(net(points, features, offset, **kb), labels).backward()
 
-    def train_step_tf32():
-        with cuda_tf32():
-            train_step()
-
     def train_step_bf16():
         model.train()
         model.zero_grad(set_to_none=True)
@@ -163,17 +160,15 @@ def case_fns(model, net, batch, single, given: bool, infer=None) -> dict:
         model.eval()
         return infer(*single[:3], k1.get("num_samples"))
 
-    def forward_batch_tf32():  # what grt.Predictor(tf32=True) runs
-        with cuda_tf32():
-            return forward_batch()
+    def tf32(fn):  # the case under grt train --tf32 / grt.Predictor(tf32=True)
+        def run():
+            with cuda_tf32():
+                return fn()
+        return run
 
-    def forward_single_tf32():
-        with cuda_tf32():
-            return forward_single()
-
-    return {"train_b32": train_step, "train_b32_tf32": train_step_tf32, "train_b32_bf16": train_step_bf16,
-            "forward_b32": forward_batch, "infer_1": forward_single, "forward_b32_tf32": forward_batch_tf32,
-            "infer_1_tf32": forward_single_tf32}
+    return {"train_b32": train_step, "train_b32_tf32": tf32(train_step), "train_b32_bf16": train_step_bf16,
+            "forward_b32": forward_batch, "infer_1": forward_single, "forward_b32_tf32": tf32(forward_batch),
+            "infer_1_tf32": tf32(forward_single)}
 
 
 def cuda_graph(fn):
@@ -306,7 +301,7 @@ def main(argv=None):
         compiled = case_fns(model, torch.compile(model, mode=args.compile_mode), batch, single, given=True,
                             infer=forward)
         for case in cases:
-            if not (args.quick and case in ("train_b32_tf32", "forward_b32_tf32", "infer_1_tf32")):
+            if not (args.quick and case in TF32_CASES):
                 bench.record(case, "grt compiled", compiled[case], size.get(case, n_points))
         if cuda:
             for case in ("forward_b32", "infer_1"):
@@ -315,9 +310,7 @@ def main(argv=None):
         report_compile_error(forward)
     if cuda:
         given = case_fns(model, model, batch, single, given=True)
-        graphed = [c for c in ("train_b32", "train_b32_tf32", "train_b32_bf16") if c in cases] + \
-            ["forward_b32", "infer_1"] + [c for c in ("forward_b32_tf32", "infer_1_tf32") if c in cases]
-        for case in graphed:
+        for case in (c for c in CASES if c in cases or c in ("forward_b32", "infer_1")):
             # (a TF32 case is captured inside its TF32 scope: the graph keeps the TF32 GEMMs)
             bench.record(case, "grt CUDA graph", cuda_graph(given[case]), size.get(case, n_points))
 

@@ -289,10 +289,8 @@ def settings_diff(rec: dict, settings: dict) -> list:
     """The run-defining settings in which run record ``rec`` differs from ``settings``, as
     ``"--flag old (now new)"`` (empty: the run may be reused)."""
     trained = rec.get("settings") or {}
-    def was(k):
-        return trained.get(k, SETTING_BEFORE_RECORDED.get(k))
-
-    return [f"{_setting_name(k)} {was(k)!r} (now {settings[k]!r})" for k in RUN_DEFINING if was(k) != settings[k]]
+    was = {k: trained.get(k, SETTING_BEFORE_RECORDED.get(k)) for k in RUN_DEFINING}
+    return [f"{_setting_name(k)} {was[k]!r} (now {settings[k]!r})" for k in RUN_DEFINING if was[k] != settings[k]]
 
 
 def read_run(path: Path, settings: dict):

@@ -154,9 +154,8 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
                         "--bucket-points, one process, no --compile, and bf16 for --amp; the first batch of "
                         "each bucket costs about three steps")
     p.add_argument("--tf32", action="store_true", default=S,
-                   help="TF32 matmuls on CUDA (torch.backends.cuda.matmul.allow_tf32; the CPU's stay fp32): faster GEMMs "
-                        "with a "
-                        "10-bit mantissa, about 1e-3 relative error per product (default: off, full fp32)")
+                   help="TF32 matmuls on CUDA (torch.backends.cuda.matmul.allow_tf32; the CPU's stay fp32): faster "
+                        "GEMMs with a 10-bit mantissa, about 1e-3 relative error per product (default: off, full fp32)")
     p.add_argument("--workers", type=_workers, default=S,
                    help=f"DataLoader worker processes, kept between epochs; auto = this process's share of the "
                         f"cores less 2, from 1 to 8 (default: {d.workers})")
@@ -383,7 +382,6 @@ def cmd_eval(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    from .checkpoint import load_model
     from .data import IGNORE_INDEX
     from .evaluate import format_table
     from .predict import predict_split, write_viewer_predictions
@@ -392,10 +390,9 @@ def cmd_predict(args) -> int:
 
     check_data_root(args.data)
     device = run_device(args.device)
-    model, state = load_model(args.checkpoint, device)
-    names = list(state["class_names"])
-    predictor = Predictor(model, feature_names=state["features"], class_names=names, device=device, tf32=args.tf32)
-    ds = _open_eval_data(args, state["features"])
+    predictor = Predictor.from_checkpoint(args.checkpoint, device, tf32=args.tf32)
+    names = list(predictor.class_names)
+    ds = _open_eval_data(args, list(predictor.feature_names))
     loader = make_loader(ds, args.batch_size, workers=args.workers, pin=device.type == "cuda")
     out = Path(args.out)
     every = max(1, len(ds) // max(1, args.num_plots))

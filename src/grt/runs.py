@@ -47,11 +47,8 @@ def cuda_tf32(enabled: bool = True):
     The one switch of ``grt train --tf32``, ``grt predict --tf32`` and ``grt.Predictor(tf32=True)``:
     ``torch.backends.cuda.matmul.allow_tf32``, and nothing of the CPU (where
     ``torch.set_float32_matmul_precision("high")`` would also change oneDNN's float32 products)."""
-    if not enabled:
-        yield
-        return
     previous = torch.backends.cuda.matmul.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cuda.matmul.allow_tf32 = previous or bool(enabled)
     try:
         yield
     finally:
