@@ -957,3 +957,69 @@ def test_gtl_drops_into_a_3d_point_model_and_trains():
     assert losses[-1] < 0.7 * losses[0], losses
     acc = (model(points, features, offset).argmax(1) == labels).float().mean()
     assert acc > 0.75
+
+
+# ----------------------------------------------------------------------------- NarrowLinear
+
+
+class _MatmulShapes(torch.utils._python_dispatch.TorchDispatchMode):
+    """Records the operand shapes of every mm / addmm dispatched inside the mode."""
+
+    def __init__(self):
+        super().__init__()
+        self.shapes = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.overloadpacket in (torch.ops.aten.mm, torch.ops.aten.addmm):
+            mats = [a for a in args if isinstance(a, torch.Tensor) and a.dim() == 2]
+            self.shapes.append(tuple(tuple(m.shape) for m in mats[-2:]))
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("bias", [True, False])
+@pytest.mark.parametrize("lead", [(300,), (40, 7)])
+def test_narrow_linear_is_nn_linear_with_the_fast_weight_gradient(bias, lead):
+    """NarrowLinear: nn.Linear's parameters, keys, output and gradients (to float32 rounding), on
+    2-D and 3-D input; its CPU backward forms the weight gradient as (D, M) x (M, C), never the
+    (C, M) x (M, D) product MKL runs slowly; over NARROW_FEATURES inputs it is nn.Linear."""
+    from grt.nn.linear import NARROW_FEATURES, NarrowLinear
+
+    g = torch.Generator().manual_seed(3)
+    torch.manual_seed(0)
+    narrow, plain = NarrowLinear(2, 24, bias=bias), nn.Linear(2, 24, bias=bias)
+    plain.load_state_dict(narrow.state_dict())
+    assert list(narrow.state_dict()) == list(plain.state_dict())
+    x = torch.randn(*lead, 2, generator=g)
+    grad = torch.randn(*lead, 24, generator=g)
+    rows = math.prod(lead)
+    outs = []
+    for module in (narrow, plain):
+        with _MatmulShapes() as mode:
+            y = module(x)
+            y.backward(grad)
+        outs.append((y.detach(), module.weight.grad, mode.shapes))
+    torch.testing.assert_close(outs[0][0], outs[1][0], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(outs[0][1], outs[1][1], rtol=1e-5, atol=1e-5)
+    if bias:
+        torch.testing.assert_close(narrow.bias.grad, plain.bias.grad, rtol=1e-5, atol=1e-5)
+    assert ((2, rows), (rows, 24)) in outs[0][2] and ((24, rows), (rows, 2)) not in outs[0][2]
+    assert ((24, rows), (rows, 2)) in outs[1][2]  # what nn.Linear does (the case being avoided)
+    # inference, and wider inputs, are F.linear itself
+    with torch.no_grad():
+        torch.testing.assert_close(narrow(x), plain(x), rtol=0, atol=0)
+    wide = NarrowLinear(NARROW_FEATURES + 1, 4)
+    xw = torch.randn(5, NARROW_FEATURES + 1, generator=g)
+    with _MatmulShapes() as mode:
+        wide(xw).sum().backward()
+    assert ((4, 5), (5, NARROW_FEATURES + 1)) in mode.shapes
+
+
+def test_network_narrow_layers_are_narrow_linear():
+    """The layers fed with positions or raw features (pe first layers, AUS position scores, the
+    stem) are NarrowLinear."""
+    from grt.nn.linear import NarrowLinear
+
+    model = GaussianRadarTransformer(widths=SMALL)
+    narrow = {name for name, m in model.named_modules() if isinstance(m, NarrowLinear)}
+    assert "stem" in narrow and "stem_block.attn.pos_enc.0" in narrow and "up.0.score_pos" in narrow
+    assert len(narrow) == 1 + 9 + 4

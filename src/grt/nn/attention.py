@@ -15,6 +15,7 @@ from torch import nn
 from .. import ops, packed
 from ..ops.knn import MAX_K
 from ..packed import check_packed, relative_positions
+from .linear import NarrowLinear
 
 __all__ = ["GaussianTransformerLayer", "GaussianTransformerBlock", "FCNormGELU"]
 
@@ -97,7 +98,7 @@ class GaussianTransformerLayer(nn.Module):
             raise ValueError(f"{name}: need dim > 0 and point_dim >= 2, got dim={dim}, point_dim={point_dim}")
         self.dim, self.num_neighbors, self.mode, self.point_dim = dim, num_neighbors, mode, point_dim
         self.to_qkv = nn.Linear(dim, 3 * dim)
-        self.pos_enc = nn.Sequential(nn.Linear(point_dim, dim), nn.GELU(), nn.Linear(dim, dim))
+        self.pos_enc = nn.Sequential(NarrowLinear(point_dim, dim), nn.GELU(), nn.Linear(dim, dim))
 
     def extra_repr(self) -> str:
         return f"dim={self.dim}, num_neighbors={self.num_neighbors}, mode={self.mode!r}, point_dim={self.point_dim}"

@@ -18,6 +18,7 @@ from ..ops._ref_sampling import ratio_fraction
 from ..packed import check_packed, cloud_prefix_rows, filler_points, host_readable, relative_positions
 from .attention import GaussianTransformerBlock, norm_gelu
 from .sampling import AttentiveDownsampling, AttentiveUpsampling
+from .linear import NarrowLinear
 from .streams import geometry_ahead, geometry_stream_default
 
 __all__ = ["GaussianRadarTransformer", "ModelConfig", "InputNormalizer", "TABLE_II", "bucket_padding", "bucket_totals",
@@ -373,7 +374,7 @@ class GaussianRadarTransformer(nn.Module):
         block = dict(num_neighbors=cfg.num_neighbors, mode=cfg.attention, point_dim=cfg.point_dim)
 
         self.input_norm = InputNormalizer(cfg.in_channels)
-        self.stem = nn.Linear(cfg.in_channels, widths[0])
+        self.stem = NarrowLinear(cfg.in_channels, widths[0])
         self.stem_block = GaussianTransformerBlock(widths[0], **block)
         self.down = nn.ModuleList(
             AttentiveDownsampling(widths[l - 1], widths[l], cfg.sampling_neighbors, cfg.ratio,

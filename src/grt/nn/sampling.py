@@ -20,6 +20,7 @@ from torch import nn
 from .. import ops
 from ..packed import check_neighbors as check_neighbors_index, check_packed, flat_rows, gather_rows, host_readable
 from .attention import FCNormGELU, check_neighbor_count
+from .linear import NarrowLinear
 
 __all__ = ["AttentiveDownsampling", "AttentiveUpsampling", "LocalAreas", "UpAreas"]
 
@@ -254,7 +255,7 @@ class AttentiveUpsampling(nn.Module):
         if mode == "attentive":
             # W [f_j, r_ij] = W_f f_j + W_r r_ij: the feature part is computed once per coarse point.
             self.score_feat = nn.Linear(out_dim, out_dim)
-            self.score_pos = nn.Linear(point_dim, out_dim, bias=False)
+            self.score_pos = NarrowLinear(point_dim, out_dim, bias=False)
             self.out_proj = _fc_norm_gelu(out_dim, out_dim)
 
     def extra_repr(self) -> str:
