@@ -29,6 +29,7 @@
 #   profile      benchmarks/profile_model.py            attention  benchmarks/bench_attention.py
 #   model        benchmarks/bench_model.py              sampling   benchmarks/bench_sampling.py
 #   predictor    benchmarks/bench_predictor.py          train      benchmarks/bench_train.py
+#   linear-grad  benchmarks/bench_linear_grad.py (the two weight-gradient forms of Linear(2 -> C))
 #   grid         benchmarks/train_grid.py (Tables II/III): runs in /tmp/grt_grid_out, the report
 #                (grid.json with every run, grid.md, grid.png) in $OUT/grid, rewritten after each
 #                finished run -- a call may bring back at most 8 files, and a killed call keeps the
@@ -244,6 +245,7 @@ for spec in "$@"; do
         sampling) bench sampling bench_sampling.py "${args[@]}"; keep_tc_build ;;
         predictor) bench predictor bench_predictor.py "${args[@]}" ;;
         train) bench train bench_train.py "${args[@]}" ;;
+        linear-grad) bench linear-grad bench_linear_grad.py "${args[@]}" ;;
         grid) [ "${MPS:-0}" = 1 ] && start_mps
               run_stage grid python3 "$REPO/benchmarks/train_grid.py" --out /tmp/grt_grid_out \
                   --report "$OUT/grid" "${args[@]}"

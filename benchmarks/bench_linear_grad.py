@@ -1,0 +1,80 @@
+"""The weight gradient of ``Linear(D -> C)`` on the positional encodings' rows, in both orientations.
+
+``nn.Linear`` multiplies by the view ``weight.t()``, so autograd forms the weight's gradient as
+``grad_out.t() @ input``, a ``(C, M) x (M, D)`` product; ``grt.nn.linear.NarrowLinear``
+multiplies by a contiguous copy instead, and the gradient becomes ``(input.t() @ grad_out).t()``
+(``docs/model.md``).  For each ``(M, C)`` of the paper's network (``M`` = points x 16 neighbours
+at each level of a 32-cloud batch) this times, on one device:
+
+* ``gemm t(g)@x`` / ``gemm t(t(x)@g)``: the two products alone;
+* ``linear`` / ``contiguous``: forward + backward of the layer written as ``F.linear`` and as
+  ``addmm(bias, x, weight.t().contiguous())`` (what NarrowLinear runs on the CPU; on CUDA it
+  runs ``F.linear``, and this row says what the other form would give there).
+
+Medians of ``--reps`` calls (CUDA events on a GPU, after a warm-up), the device's name printed::
+
+    OMP_NUM_THREADS=2 python benchmarks/bench_linear_grad.py --device cpu
+    python benchmarks/bench_linear_grad.py --device cuda --dims 2,3
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import device_name, print_table, time_fn, write_json  # noqa: E402
+
+#: (rows M = points x 16, channels C) of the positional encodings at the five levels of the
+#: paper's network on a 32-cloud batch of about 24k points
+SHAPES = ((385504, 32), (192896, 64), (96592, 128), (48416, 256), (24320, 512))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--dims", default="2", help="input widths D, comma-separated (default: %(default)s)")
+    ap.add_argument("--reps", type=int, default=None, help="timed calls per case (default: 5 on the CPU, 30 on CUDA)")
+    ap.add_argument("--quick", action="store_true", help="the three widest levels only")
+    ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    args = ap.parse_args(argv)
+    device = torch.device(args.device)
+    reps = args.reps or (30 if device.type == "cuda" else 5)
+    print(f"device: {device_name(device)}; torch {torch.__version__}")
+    g = torch.Generator().manual_seed(0)
+    rows = []
+    for d in (int(x) for x in args.dims.split(",")):
+        for m, c in SHAPES[2:] if args.quick else SHAPES:
+            x = torch.randn(m, d, generator=g).to(device)
+            grad = torch.randn(m, c, generator=g).to(device)
+            weight = torch.randn(c, d, generator=g).to(device).requires_grad_()
+            bias = torch.randn(c, generator=g).to(device).requires_grad_()
+
+            def step(form):
+                weight.grad = bias.grad = None
+                y = F.linear(x, weight, bias) if form == "linear" else torch.addmm(bias, x, weight.t().contiguous())
+                y.backward(grad)
+
+            t = {
+                "gemm t(g)@x": time_fn(lambda: grad.t() @ x, device, reps=reps),
+                "gemm t(t(x)@g)": time_fn(lambda: (x.t() @ grad).t(), device, reps=reps),
+                "linear": time_fn(lambda: step("linear"), device, reps=reps),
+                "contiguous": time_fn(lambda: step("contiguous"), device, reps=reps),
+            }
+            rows.append({"D": d, "M": m, "C": c, **{k: round(v, 4) for k, v in t.items()},
+                         "gemm ratio": round(t["gemm t(g)@x"] / t["gemm t(t(x)@g)"], 2),
+                         "layer ratio": round(t["linear"] / t["contiguous"], 2)})
+    print("milliseconds (ratio: the nn.Linear form's time over the other's)")
+    print_table(rows, list(rows[0]))
+    if args.json:
+        write_json(args.json, rows, {"device": device_name(device)})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
