@@ -639,6 +639,36 @@ def test_cpu_bf16_autocast_trains_close_to_float32(tmp_path):
         assert model.head[0](torch.ones(2, TINY[0])).dtype == torch.float32
 
 
+@pytest.mark.parametrize("native", [False, True])
+def test_cpu_bf16_autocast_warns_where_the_cpu_emulates_bf16(tmp_path, monkeypatch, capsys, native):
+    """--amp on a CPU without AVX-512 BF16 or AMX says that its bf16 products are emulated (a
+    16x slower step was measured on such a CPU) and still trains in bf16 as asked; on a CPU
+    with them, and without --amp, nothing is said."""
+    from grt import distributed as gdist
+    from grt import train as gtrain
+
+    monkeypatch.setattr(gtrain, "cpu_has_native_bf16", lambda: native)
+    for amp in (True, False):
+        trainer = gtrain.Trainer(_cfg(tmp_path, f"warn{amp}", amp=amp, quiet=False), gdist.DistInfo(),
+                                 torch.device("cpu"), _Clouds(4, seed=1), _Clouds(2, seed=2))
+        try:
+            assert trainer.use_amp == amp
+        finally:
+            trainer.close()
+        said = "emulates the bf16 products" in capsys.readouterr().out
+        assert said == (amp and not native)
+
+
+def test_cpu_has_native_bf16_follows_torch_probes(monkeypatch):
+    """cpu_has_native_bf16: true when torch reports AVX-512 BF16 or AMX tiles, false when neither."""
+    from grt.evaluate import cpu_has_native_bf16
+
+    for avx512_bf16, amx, want in ((False, False, False), (True, False, True), (False, True, True)):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda v=avx512_bf16: v, raising=False)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda v=amx: v, raising=False)
+        assert cpu_has_native_bf16() is want
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_training_step_does_not_sync(tmp_path):
     """On the GPU the loop's part of a training step (copy in, forward, backward, fused step with

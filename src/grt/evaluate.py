@@ -291,6 +291,15 @@ def amp_enabled(device, amp_dtype: Optional[torch.dtype]) -> bool:
     return amp_dtype is not None and (kind == "cuda" or (kind == "cpu" and amp_dtype == torch.bfloat16))
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AVX-512 BF16 or AMX tiles).  Without either,
+    oneDNN emulates the bf16 GEMMs: a bf16-autocast training step of the paper's network took
+    47 s on a 2-core AMD EPYC (Zen 3, AVX2) against 3 s in float32 (``benchmarks/RESULTS.md``,
+    sixteenth session), where a Sapphire Rapids Xeon (AMX) ran it 1.3x faster than float32."""
+    probes = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
+    return any(bool(p()) for p in probes if p is not None)
+
+
 def amp_context(device, amp_dtype: Optional[torch.dtype], *, cache_enabled: bool = True):
     """``torch.autocast`` to ``amp_dtype`` on ``device`` where :func:`amp_enabled`, else a no-op context.
     ``cache_enabled=False`` (inside a CUDA graph capture) casts the weights anew at every use."""

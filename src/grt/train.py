@@ -98,7 +98,7 @@ from .config import RUN_DEFINING, TrainConfig
 from .data.collate import BucketCollate, PackedBatch, collate_packed
 from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
 from .denormals import auto_flush_denormals, denormals_flushed, flush_denormals
-from .evaluate import amp_context, amp_enabled, evaluate_model
+from .evaluate import amp_context, amp_enabled, cpu_has_native_bf16, evaluate_model
 from .graphs import GraphedTrainStep
 from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
@@ -422,6 +422,10 @@ class Trainer:
         if cfg.amp and not self.use_amp:
             _log("[grt] --amp --amp-dtype fp16 ignored on CPU (fp16 has no fast CPU path; --amp-dtype bf16 has): "
                  "training in float32", cfg.quiet)
+        if self.use_amp and self.device.type == "cpu" and not cpu_has_native_bf16():
+            _log("[grt] warning: --amp on a CPU without AVX-512 BF16 or AMX: oneDNN emulates the bf16 products, "
+                 "which made a training step about 16x slower than float32 on an AVX2 CPU (docs/model.md); "
+                 "leave out --amp here", cfg.quiet)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.amp_dtype == torch.float16)
         self.graphed = None
         if cfg.cuda_graphs:  # (the device and process count were checked first thing)
