@@ -12,8 +12,9 @@ thousands and ``D`` = 2.  MKL runs that shape at a fraction of the memory bandwi
 are the network's largest tensors, and this was about a fifth of the CPU training step.
 
 Only the CPU, and only where a gradient is wanted, takes the other form; CUDA and inference run
-``F.linear`` as before (cuBLAS's choice there has not been measured).  The parameters and
-``state_dict`` keys are ``nn.Linear``'s.
+``F.linear`` as before (whether the other form pays with cuBLAS has not been measured yet:
+``benchmarks/bench_linear_grad.py --device cuda`` times both).  The parameters and
+``state_dict`` keys are ``nn.Linear``'s; under CPU bf16 autocast the same form is taken.
 """
 
 from __future__ import annotations

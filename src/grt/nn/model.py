@@ -17,8 +17,8 @@ from ..ops.knn import MAX_K
 from ..ops._ref_sampling import ratio_fraction
 from ..packed import check_packed, cloud_prefix_rows, filler_points, host_readable, relative_positions
 from .attention import GaussianTransformerBlock, norm_gelu
-from .sampling import AttentiveDownsampling, AttentiveUpsampling
 from .linear import NarrowLinear
+from .sampling import AttentiveDownsampling, AttentiveUpsampling
 from .streams import geometry_ahead, geometry_stream_default
 
 __all__ = ["GaussianRadarTransformer", "ModelConfig", "InputNormalizer", "TABLE_II", "bucket_padding", "bucket_totals",
