@@ -101,6 +101,14 @@ def copy_bandwidth(device: torch.device | str, nbytes: int = 1 << 30) -> float:
     return 2 * nbytes / (ms * 1e-3)
 
 
+def cpu_gemm_rate(n: int = 2048, reps: int = 5) -> float:
+    """GFLOP/s of a float32 ``(n, n) x (n, n)`` product on the CPU (median of ``reps``), at torch's
+    thread count: the machine's state at the time of a CPU figure.  On a shared or virtual
+    machine it moves by a third within an hour, and a CPU step time is read against it."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n ** 3 / (median(time_cpu(lambda: a @ b, warmup=1, reps=reps)) * 1e6)
+
+
 def peak_memory(fn: Callable[[], object], device: torch.device | str) -> int:
     """Peak bytes allocated by ``fn`` on a CUDA device above what was allocated before it
     (0 on the CPU, where torch keeps no allocator statistics)."""

@@ -37,7 +37,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import device_name, write_json  # noqa: E402
+from _common import cpu_gemm_rate, device_name, write_json  # noqa: E402
 from bench_loader import cpu_name, load_avg, synthetic_set  # noqa: E402
 
 from grt import distributed as gdist  # noqa: E402
@@ -257,11 +257,17 @@ def main(argv=None) -> int:
            "compile": args.compile, "compile_mode": args.compile_mode, "bucket_points": args.bucket_points,
            "cuda_graphs": args.cuda_graphs, "tf32": args.tf32, "amp": args.amp, "num_train": len(tr.train_set)}
     try:
+        if dev.type == "cpu":  # the machine's state: a step time on a shared CPU is read against it
+            row["gemm_gflops_before"] = cpu_gemm_rate()
         rate, step_ms = step_alone(tr, steps)
         row["step_clouds_per_s"], row["step_ms_median"] = rate, step_ms
         median = f", median step {step_ms:.1f} ms" if dev.type != "cuda" else ""
         print(f"step alone: {rate:,.0f} clouds/s ({1e3 * args.batch_size / rate:.1f} ms per step of "
               f"{args.batch_size} clouds, {steps} steps{median})")
+        if dev.type == "cpu":
+            row["gemm_gflops_after"] = cpu_gemm_rate()
+            print(f"float32 GEMM 2048^3 on this CPU: {row['gemm_gflops_before']:.0f} GFLOP/s before the steps, "
+                  f"{row['gemm_gflops_after']:.0f} after")
         if not args.step_only:
             row["loader_clouds_per_s"] = loader_alone(tr)
             print(f"loader alone: {row['loader_clouds_per_s']:,.0f} clouds/s")
