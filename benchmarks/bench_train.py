@@ -13,7 +13,9 @@ fused optimiser and step) and measures on one device:
   the next batch (the loading cost a step sees; target <= 15% at batch 32).
 
 With ``--profile`` it prints torch.profiler's top operators of a few steps.
-The device name is printed.  Examples::
+The device name is printed; on the CPU also the rate of a float32 ``2048^3``
+product before and after the step measurement (a shared or virtual machine's
+throughput moves by a third within an hour: read the step time against it).  Examples::
 
     python benchmarks/bench_train.py --quick                         # GPU: under ~2 min on an H100
     python benchmarks/bench_train.py --quick --compile --tf32 --cache
