@@ -105,7 +105,8 @@ def cpu_gemm_rate(n: int = 2048, reps: int = 5) -> float:
     """GFLOP/s of a float32 ``(n, n) x (n, n)`` product on the CPU (median of ``reps``), at torch's
     thread count: the machine's state at the time of a CPU figure.  On a shared or virtual
     machine it moves by a third within an hour, and a CPU step time is read against it."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+    gen = torch.Generator().manual_seed(0)  # its own generator: the caller's random stream is left alone
+    a, b = torch.randn(n, n, generator=gen), torch.randn(n, n, generator=gen)
     return 2 * n ** 3 / (median(time_cpu(lambda: a @ b, warmup=1, reps=reps)) * 1e6)
 
 
