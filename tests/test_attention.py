@@ -474,11 +474,16 @@ def test_large_finite_inputs_stay_finite():
 def test_use_reference_dispatches_to_twin():
     q, k, v, pe, idx = make_inputs(10, 10, 4, 3, seed=1)
     bad_idx = idx.clone()
-    bad_idx[0, 0] = 10  # out of range: the kernel path raises; the twin path raises differently
+    bad_idx[0, 0] = 10  # out of range: the kernel path and the twin path raise alike
     with grt.ops.use_reference():
         out = gva(q, k, v, pe, idx)
-        with pytest.raises(IndexError, match="index 10"):
+        with pytest.raises(IndexError, match=r"idx must be -1 or in \[0, M=10\)"):
             gva(q, k, v, pe, bad_idx)
+        bad_idx[0, 0] = -2  # the twin alone would read it as padding
+        with pytest.raises(IndexError, match=r"idx must be -1 or in \[0, M=10\)"):
+            gva(q, k, v, pe, bad_idx)
+        with pytest.raises(TypeError, match="q, k, v and pe must share one dtype"):
+            gva(q, k.to(torch.float32 if k.dtype == torch.float64 else torch.float64), v, pe, idx)  # twin: promotes
     torch.testing.assert_close(out, ref_gva(q, k, v, pe, idx))
 
 

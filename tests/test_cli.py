@@ -111,6 +111,23 @@ def test_eval_of_a_non_checkpoint_says_so(tiny_data, tmp_path, capsys):
     assert len(err.strip().splitlines()) == 1
 
 
+def test_an_out_path_that_is_a_file_is_one_error_line(tiny_data, tmp_path, capsys):
+    from grt.checkpoint import save_checkpoint
+    from grt.data import CLASS_NAMES, FEATURE_NAMES
+    from grt.nn import GaussianRadarTransformer
+
+    torch.manual_seed(0)
+    model = GaussianRadarTransformer(widths=(8, 16), num_neighbors=4, sampling_neighbors=3)
+    ckpt = save_checkpoint(tmp_path / "best.pt", {"model": model.state_dict(), "model_config": model.config(),
+                                                  "epoch": 1, "class_names": list(CLASS_NAMES),
+                                                  "features": list(FEATURE_NAMES)})
+    (tmp_path / "taken").write_text("not a folder")
+    rc, out, err = _main(capsys, "eval", "--data", tiny_data, "--checkpoint", ckpt, "--split", "val",
+                         "--out", tmp_path / "taken", "--device", "cpu", "--workers", "0")
+    assert rc == 2 and "grt eval: error:" in err and "File exists" in err and "Traceback" not in err
+    assert (tmp_path / "taken").read_text() == "not a folder"
+
+
 # --------------------------------------------------------------------------- config file, resume, extend
 
 

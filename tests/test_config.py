@@ -61,6 +61,10 @@ def test_model_config_and_keywords_build_the_same_model():
     (dict(ratio=0.0), "ratio"),
     (dict(point_dim=1), "point_dim"),
     (dict(in_channels=2.5), "in_channels"),
+    (dict(in_channels="four"), "in_channels must be a positive int"),
+    # a config file's text "false" / "no" is a true string in Python: refused, not read as on
+    (dict(ads="false"), "ads must be true or false"), (dict(aus="no"), "aus must be true or false"),
+    (dict(ads=2), "ads must be true or false"),
 ])
 def test_model_config_refuses_bad_values(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -167,6 +171,8 @@ def test_foreign_files_are_not_grt_checkpoints(tmp_path):
     (dict(on_nonfinite="ignore"), "--on-nonfinite"), (dict(features="x,q"), "--features"),
     (dict(workers=-1), "--workers"), (dict(workers="many"), "--workers"), (dict(amp_dtype="fp8"), "--amp-dtype"),
     (dict(patience=-1), "--patience"), (dict(log_every=0), "--log-every"),
+    (dict(amp="no"), "--amp must be true or false"), (dict(augment="false"), "--augment must be true or false"),
+    (dict(cuda_graphs=1), "--cuda-graphs must be true or false"), (dict(quiet=None), "--quiet"),
 ])
 def test_train_config_refuses_bad_values(bad, flag):
     with pytest.raises(ValueError, match=flag):

@@ -344,6 +344,13 @@ def test_missing_and_malformed_files(synth, tmp_path):
     p.write_text(json.dumps(sc))
     with pytest.raises(RadarScenesError, match="sequence_6.*radar_indices"):
         RadarScenes(tmp_path, "val", cache_dir=_cache(tmp_path), progress=False)
+    # two scans claiming the same rows (the later scan's sensor would take the earlier one's rows)
+    sc["scenes"][last]["radar_indices"][1] -= 1000
+    keys = list(sc["scenes"])
+    sc["scenes"][keys[5]]["radar_indices"] = list(sc["scenes"][keys[6]]["radar_indices"])
+    p.write_text(json.dumps(sc))
+    with pytest.raises(RadarScenesError, match=f"sequence_6.*scans {keys[5]} and {keys[6]} share rows"):
+        RadarScenes(tmp_path, "val", cache_dir=_cache(tmp_path), progress=False)
     # a radar_data without a needed field
     d = data / "sequence_1" / "radar_data.h5"
     with h5py.File(d, "r") as f:

@@ -93,3 +93,14 @@ def test_export_arguments_and_bad_checkpoint(tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         run_export(args)
     assert not (tmp_path / "m.pt2").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without a GPU")
+def test_export_for_cuda_without_a_gpu_is_one_error_line(checkpoint, tmp_path, capsys):
+    from grt.cli import main
+
+    path, _, _ = checkpoint
+    rc = main(["export", "--checkpoint", str(path), "--out", str(tmp_path / "m.pt2"), "--device", "cuda"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "grt export: error: --device cuda requested but no CUDA device is available" in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "m.pt2").exists()

@@ -134,6 +134,31 @@ def test_knn_nan(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_knn_dist2_gradient(device):
+    """dist2 carries the gradient of the squared distances in query and ref (the reference's,
+    which sorts a dense distance matrix); padding entries (a 3-point cloud, k = 5) get none."""
+    query, qoff, points, off = _batch(device, torch.float64, 2, sizes=[20, 0, 3], seed=21)
+    g = torch.Generator().manual_seed(22)
+    weight = torch.rand(query.shape[0], 5, generator=g, dtype=torch.float64).to(device)
+    grads = []
+    for fn in (grt.ops.knn, ref.knn):
+        q, p = query.clone().requires_grad_(), points.clone().requires_grad_()
+        idx, dist2 = fn(q, qoff, p, off, 5)
+        assert dist2.requires_grad
+        torch.where(idx >= 0, dist2 * weight, 0.0).sum().backward()
+        grads.append((idx, dist2.detach(), q.grad, p.grad))
+    (idx, d, gq, gp), (ridx, rd, rgq, rgp) = grads
+    assert torch.equal(idx, ridx) and torch.allclose(d, rd, rtol=1e-12, atol=0)
+    assert torch.allclose(gq, rgq, rtol=1e-10, atol=1e-10) and torch.allclose(gp, rgp, rtol=1e-10, atol=1e-10)
+    assert gq.abs().sum() > 0 and torch.isinf(d[-2:, 3:]).all()  # cloud 3: 2 queries, 3 refs
+    q = query[:6].clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: grt.ops.knn(x, make_offset([6], device=device), x,
+                                                          make_offset([6], device=device), 3)[1], (q,))
+    with torch.no_grad():  # no recomputation without grad mode
+        assert not grt.ops.knn(q, make_offset([6], device=device), q, make_offset([6], device=device), 3)[1].requires_grad
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_knn_mixed_offsets_non_contiguous(device):
     query, qoff, points, off = _batch(device, torch.float32, 4, sizes=[30, 0, 12], seed=9)
     q2, p2 = query[:, 1::2], points.t().contiguous().t()[:, :2]

@@ -8,6 +8,7 @@ edge cases, the errors, autocast, torch.compile and the repeatability of the CUD
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -162,6 +163,10 @@ def test_bad_inputs_raise_clear_errors():
         fused(x, w, b, float("nan"), None)
     with pytest.raises(ValueError, match="layer_norm_gelu: eps must be finite"):
         fused(x, w, b, -1.0, None)
+    # the wrapper takes numpy's scalars as numbers, so they meet the same check (not the twin's none)
+    with pytest.raises(ValueError, match="layer_norm_gelu: eps must be finite"):
+        grt.ops.layer_norm_gelu(x, w, b, np.float32("nan"))
+    assert torch.equal(grt.ops.layer_norm_gelu(x, w, b, np.float64(1e-5)), grt.ops.layer_norm_gelu(x, w, b, 1e-5))
     with pytest.raises(ValueError, match="layer_norm_gelu: x must have 1 to"):
         fused(torch.zeros(4, 0), torch.ones(0), torch.zeros(0), 1e-5, None)
     y, mean, rstd = fused(x, w, b, 1e-5, None)

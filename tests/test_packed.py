@@ -42,6 +42,11 @@ def test_batch_from_offsets(offset_dtype):
     assert batch_from_offsets(offset).dtype == torch.int64
     assert batch_from_offsets([3, 3, 5, 9]).tolist() == expected
     assert batch_from_offsets(torch.zeros(0, dtype=offset_dtype)).shape == (0,)
+    # malformed host offsets would give rows a wrong (or a B-th, non-existent) cloud: refused
+    for bad, rows, match in (([3, 2, 5], None, "non-decreasing"), ([2, 5], 7, r"offset\[-1\].*N=7"),
+                             ([-1, 3], None, "non-negative"), ([], 4, "empty"), ([[3, 5]], None, "1-D")):
+        with pytest.raises(ValueError, match=match):
+            batch_from_offsets(torch.tensor(bad, dtype=offset_dtype), rows)
 
 
 def test_offsets_from_batch():

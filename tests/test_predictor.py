@@ -19,7 +19,7 @@ from conftest import make_offset, requires_cuda, slow_test
 from grt.checkpoint import CheckpointError, save_checkpoint
 from grt.data import CLASS_NAMES, FEATURE_NAMES, FeatureNormalizer, RadarScenes
 from grt.nn import GaussianRadarTransformer
-from grt.predictor import Predictor, bucket_size
+from grt.predictor import NonFiniteOutputError, Predictor, bucket_size
 
 TINY = dict(widths=(8, 16, 16, 16, 16), num_neighbors=4, sampling_neighbors=3)
 
@@ -144,6 +144,10 @@ def test_bad_input_names_the_argument():
         pred.predict_batch(points, features, [5.0, 20.0])
     with pytest.raises(ValueError, match="feature_names has 2 names"):
         Predictor(_model(), feature_names=("x", "y"), device="cpu")
+    with pytest.raises(ValueError, match=r"feature_names has 4 names \(3 distinct\)"):
+        Predictor(_model(), feature_names=("x", "y", "v", "v"), device="cpu")
+    with pytest.raises(ValueError, match="class_names has 1 names but the model has 6 output classes"):
+        Predictor(_model(), class_names=("a",), device="cpu")
     nan_model = _model()
     with torch.no_grad():
         nan_model.head[-1].bias[0] = float("inf")
@@ -180,6 +184,56 @@ def test_from_checkpoint_and_refused_checkpoints(tmp_path):
     with pytest.raises(CheckpointError, match="std <= 0"):
         Predictor.from_checkpoint(_checkpoint(tmp_path / "std.pt", model, norm, normalizer=zero_std),
                                   device="cpu")
+    # names that do not fit the model: a label would index a wrong or missing class name
+    for over, match in (({"class_names": ["a"]}, "class_names .* must be 6 strings"),
+                        ({"features": ["x", "y", "zz", "rcs"]}, "features .* must be 4 distinct names"),
+                        ({"features": ["x", "y", "v"]}, "features .* must be 4 distinct names")):
+        with pytest.raises(CheckpointError, match=match):
+            Predictor.from_checkpoint(_checkpoint(tmp_path / "names.pt", model, norm, **over), device="cpu")
+
+
+def test_overflowing_finite_input_is_refused_not_labelled():
+    """Finite features so large that the network's float32 arithmetic overflows give NaN logits;
+    the predictor refuses them (argmax of NaN would be class 0), and push_scan skips that frame."""
+    pred = Predictor(_model(), _normalizer(), device="cpu")
+    points, features = _cloud(40, seed=5)
+    labels = pred.predict(points, features)
+    assert labels.min() >= 0
+    with pytest.raises(NonFiniteOutputError, match="NaN or inf for 40 of 40 detections"):
+        pred.predict(points, features * 1e20)
+    with pytest.raises(ValueError, match="overflow float32"):
+        pred.predict_proba(points, features * 1e20)
+    np.testing.assert_array_equal(pred.predict(points, features), labels)  # the predictor still works
+    # push_scan screens a frame as the data reader screens a cloud (grt.data.radarscenes.PLAUSIBLE_LIMITS),
+    # so a finite but absurd velocity or pose never reaches the network
+    x, y = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
+    for col, pose, field in ((2, (0.0, 0.0, 0.0), "vr_compensated"), (None, (0.0, 0.0, 1e5), "pose yaw_seq")):
+        with pytest.warns(UserWarning, match=f"implausible values in {field}"):
+            v = features[:, 2] * (1e30 if col == 2 else 1)
+            frames = [pred.push_scan(s, x, y, v, features[:, 3], pose) for s in (1, 2, 3, 4)]
+        assert frames == [None] * 4
+    assert pred.num_skipped == 2
+    # an rcs beyond the limits does not matter to a predictor without the rcs feature
+    torch.manual_seed(3)
+    pred_xyv = Predictor(GaussianRadarTransformer(**{**TINY, "in_channels": 3}).eval(),
+                         FeatureNormalizer([1.0, -2.0, 0.5], [20.0, 15.0, 2.0], ("x", "y", "v")),
+                         feature_names=("x", "y", "v"), device="cpu")
+    frames = [pred_xyv.push_scan(s, x, y, features[:, 2], features[:, 3] * 1e30, (0.0, 0.0, 0.0))
+              for s in (1, 2, 3, 4)]
+    assert frames[-1] is not None and pred_xyv.num_skipped == 0
+
+
+def test_push_scan_time_order_holds_across_frames():
+    pred = Predictor(_model(), _normalizer(), device="cpu")
+    points, features = _cloud(30, seed=6)
+    x, y = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
+    frames = [pred.push_scan(s, x, y, features[:, 2], features[:, 3], (0.0, 0.0, 0.0), timestamp=10 * s)
+              for s in (1, 2, 3, 4)]
+    assert frames[-1] is not None and frames[-1].timestamp == 40
+    with pytest.raises(ValueError, match=r"timestamp 5 is older than the previous scan's \(40\)"):
+        pred.push_scan(1, x, y, features[:, 2], features[:, 3], (0.0, 0.0, 0.0), timestamp=5)
+    pred.reset()  # starts over
+    assert pred.push_scan(1, x, y, features[:, 2], features[:, 3], (0.0, 0.0, 0.0), timestamp=5) is None
 
 
 def test_cli_eval_and_predict_refuse_non_finite_checkpoints(tmp_path, capsys):

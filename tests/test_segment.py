@@ -116,6 +116,21 @@ def test_one_cloud_int32_offsets_and_nan(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_list_and_numpy_offsets_are_converted(device):
+    import numpy as np
+
+    gen = torch.Generator().manual_seed(8)
+    x = torch.randn(10, 3, generator=gen).to(device)
+    want = grt.ops.segment_softmax(x, make_offset([4, 6], device=device))
+    for off in ([4, 10], np.array([4, 10], dtype=np.int32)):
+        assert torch.equal(grt.ops.segment_softmax(x, off), want)
+    with pytest.raises(ValueError, match="non-decreasing"):
+        grt.ops.segment_softmax(x.cpu(), [6, 4, 10])
+    assert grt.ops.sample_offsets([3, 3, 7], 0.5).tolist() == [2, 2, 4]
+    assert grt.ops.sample_offsets(np.array([3, 4], dtype=np.int32), 0.5).dtype == torch.int32
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_empty_batch(device):
     x = torch.zeros(0, 9, 8, device=device)
     assert fused(x, torch.zeros(0, dtype=torch.int64, device=device), None, False).shape == (0, 9, 8)
@@ -208,6 +223,10 @@ def test_wrapper_runs_the_kernels_or_the_twin(device, monkeypatch):
     assert torch.equal(grt.ops.segment_softmax(x, offset, mask, True), fused(x, offset, mask, True))
     with grt.ops.use_reference():
         assert torch.equal(grt.ops.segment_softmax(x, offset, mask, True), twin)
+        if device == "cpu":  # the twin checks host offsets as the op does, one cloud too
+            for bad, match in ((offset.flip(0), "non-decreasing"), (offset[:1], r"offset\[-1\] must equal")):
+                with pytest.raises(ValueError, match=match):
+                    grt.ops.segment_softmax(x, bad, mask, True)
 
 
 def test_compiles_fullgraph():

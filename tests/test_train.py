@@ -344,7 +344,8 @@ def test_nonfinite_loss_stops_or_is_skipped(tmp_path):
     from grt.train import NonFiniteError, train
 
     tr, va = _Poisoned(8, seed=1, bad=[5]), _Clouds(3, seed=2)
-    with pytest.raises(NonFiniteError, match=r"non-finite loss \(nan\) at epoch 1, step \d/2.*--lr 0.02"):
+    with pytest.raises(NonFiniteError, match=r"non-finite loss \(nan\) at epoch 1, step \d/2.*no checkpoint was "
+                                             r"written yet.*holds no last.pt.*--lr 0.02"):
         train(_cfg(tmp_path, "stop"), train_set=tr, val_set=va)
     assert not (tmp_path / "stop" / "best.pt").exists() and not (tmp_path / "stop" / "last.pt").exists()
 

@@ -206,7 +206,27 @@ def load_model(path, device="cpu"):
     if not bool((model.input_norm.std > 0).all()):
         raise CheckpointError(f"checkpoint {str(path)!r}: its input normaliser has a std <= 0 "
                               f"({model.input_norm.std.tolist()})")
+    _check_names(path, state, model)
     return model.to(device).eval(), state
+
+
+def _check_names(path, state: Mapping[str, Any], model) -> None:
+    """The checkpoint's class names (one per output) and feature names (known radar fields, one
+    per input, distinct) fit its model, else :class:`CheckpointError`: a label would otherwise
+    index a wrong or missing name."""
+    from .data.labels import FEATURE_NAMES
+
+    names = state["class_names"]
+    if not isinstance(names, (list, tuple)) or len(names) != model.num_classes \
+            or not all(isinstance(n, str) for n in names):
+        raise CheckpointError(f"checkpoint {str(path)!r}: class_names {names!r} must be {model.num_classes} "
+                              f"strings, one per output of its model")
+    features = state.get("features") or (state.get("train_config") or {}).get("features")
+    if features is not None and (not isinstance(features, (list, tuple)) or len(features) != model.in_channels
+                                 or len(set(features)) != len(features)
+                                 or any(f not in FEATURE_NAMES for f in features)):
+        raise CheckpointError(f"checkpoint {str(path)!r}: features {features!r} must be {model.in_channels} "
+                              f"distinct names from {', '.join(FEATURE_NAMES)}, one per input of its model")
 
 
 def _flat(d: Mapping[str, Any], prefix: str = "") -> Dict[str, Any]:

@@ -508,8 +508,8 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     try:
         return _COMMANDS[args.command](args)
-    except (DataError, CheckpointError, FileNotFoundError, NotADirectoryError, PermissionError, ValueError,
-            RuntimeError) as exc:
+    except (DataError, CheckpointError, OSError, ValueError, RuntimeError) as exc:  # OSError: a path that
+        # exists as a file, a missing or read-only folder, a full disk
         if os.environ.get("GRT_DEBUG"):
             raise
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

@@ -125,7 +125,10 @@ class TrainConfig:
         _check(self.compile_mode in COMPILE_MODES, "--compile-mode", self.compile_mode, " or ".join(COMPILE_MODES))
         _check(_is_int(self.bucket_points) and self.bucket_points >= 0, "--bucket-points", self.bucket_points,
                "an int >= 0 (0: no size buckets)")
-        _check(isinstance(self.cuda_graphs, bool), "--cuda-graphs", self.cuda_graphs, "true or false")
+        for f in dataclasses.fields(self):  # a config file's "no" or "false" is a true string: refused
+            if f.type in (bool, "bool"):
+                v = getattr(self, f.name)
+                _check(isinstance(v, bool), f"--{f.name.replace('_', '-')}", v, "true or false")
         if self.cuda_graphs:
             _check(self.bucket_points > 0, "--bucket-points", self.bucket_points,
                    "> 0 with --cuda-graphs (a graph needs the static shapes of size buckets; e.g. 1024)")

@@ -142,6 +142,9 @@ def add_export_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_export(args: argparse.Namespace) -> int:
     """``grt export``: write the program and say how to load it; returns the exit code."""
+    from .runs import resolve_device
+
+    resolve_device(args.device)  # --device cuda without a GPU: a clear error before any work
     path = export_model(args.checkpoint, args.out, aoti=args.aoti, device=args.device)
     kind = "AOTInductor package" if args.aoti else "torch.export program"
     load = "torch._inductor.aoti_load_package(path)" if args.aoti else "torch.export.load(path).module()"

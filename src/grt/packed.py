@@ -72,9 +72,16 @@ def batch_from_offsets(offset, num_rows: int | None = None) -> torch.Tensor:
         num_rows: ``N``.  Given, the call costs two kernels and no host sync;
             ``None`` reads ``offset[-1]`` (a sync for CUDA tensors).
 
-    Empty clouds own no row.  The inverse of :func:`offsets_from_batch`.
+    Empty clouds own no row.  The inverse of :func:`offsets_from_batch`.  Host-readable offsets
+    (lists, arrays, CPU tensors) are checked: 1-D, non-negative, non-decreasing, and ending at
+    ``num_rows`` when it is given (``ValueError`` otherwise, where a row would get a wrong cloud).
     """
     offset = _as_index_tensor("offset", offset)
+    if offset.dim() != 1:
+        raise ValueError(f"offset must be a 1-D tensor of cumulative end rows, got shape {tuple(offset.shape)}")
+    if host_readable(offset):
+        vals = offset.tolist()
+        _check_offset_values("offset", vals, (vals[-1] if vals else 0) if num_rows is None else num_rows)
     if num_rows is None:
         num_rows = int(offset[-1]) if offset.numel() else 0
     rows = torch.arange(num_rows, device=offset.device, dtype=offset.dtype)

@@ -13,7 +13,11 @@ Inputs are numpy arrays or torch tensors (any float dtype, any device);
 feature normaliser of the checkpoint is applied inside).  Outputs follow the
 input: numpy in -> numpy out, a tensor in -> a tensor on the input's device.
 Labels index ``pred.class_names``.  NaN/inf inputs, wrong shapes and malformed
-offsets raise ``ValueError``/``TypeError`` naming the argument.
+offsets raise ``ValueError``/``TypeError`` naming the argument.  Finite inputs so large that
+the network's output overflows (features beyond about 1e17) raise
+:class:`NonFiniteOutputError` (a ``ValueError``) rather than labels read off NaN;
+:meth:`Predictor.push_scan` skips such a frame with a warning, as it skips frames with
+NaN/inf fields.
 
 How it runs
 -----------
@@ -89,14 +93,14 @@ import numpy as np
 import torch
 
 from .data.labels import CLASS_NAMES, FEATURE_NAMES
-from .data.radarscenes import SENSOR_IDS, build_clouds
+from .data.radarscenes import SENSOR_IDS, _implausible, build_clouds
 from .graphs import capture
 from .ops._checks import check_offset_values
 from .nn.model import bucket_plan
 from .packed import filler_points
 from .runs import cuda_tf32
 
-__all__ = ["Predictor", "Frame", "bucket_size", "CompiledForward"]
+__all__ = ["Predictor", "Frame", "bucket_size", "CompiledForward", "NonFiniteOutputError"]
 
 #: Smallest bucket (rows) of the static-shape path.
 MIN_BUCKET = 64
@@ -193,6 +197,11 @@ def _host_offset(offset, n: int) -> torch.Tensor:
     return t
 
 
+class NonFiniteOutputError(ValueError):
+    """Finite inputs gave a NaN or inf output of the network (values far outside the range it
+    was trained on overflow float32 inside it): :meth:`Predictor.predict` refuses to label them."""
+
+
 class CompiledForward:
     """The eval forward ``(points, features, offset, num_samples) -> (logits, labels)`` of a model,
     the features normalised by ``mean``/``std`` first (when given).
@@ -205,11 +214,14 @@ class CompiledForward:
     working inductor / Triton here), it warns once, keeps the traceback in :attr:`compile_error`
     and runs eagerly from then on.  ``compile=False``: eager.
     ``num_samples`` (the per-level totals, from host offsets) keep the call free of host syncs, so
-    either way the call can be captured in a CUDA graph.
+    either way the call can be captured in a CUDA graph.  ``mark_non_finite=True``: rows whose
+    logits hold NaN or inf get the label ``-1`` (the :class:`Predictor` refuses them).
     """
 
-    def __init__(self, model: torch.nn.Module, mean=None, std=None, *, compile: bool = False):
+    def __init__(self, model: torch.nn.Module, mean=None, std=None, *, compile: bool = False,
+                 mark_non_finite: bool = False):
         self.model, self._mean, self._std = model, mean, std
+        self._mark_non_finite = mark_non_finite
         self._compiled = torch.compile(self._eager, fullgraph=True) if compile else None
         #: The formatted traceback of a failed compilation (``None`` while none failed).
         self.compile_error: str | None = None
@@ -223,7 +235,10 @@ class CompiledForward:
         if self._mean is not None:
             features = (features - self._mean) / self._std
         logits = self.model(points, features, offset, num_samples=num_samples, level_offsets=level_offsets)
-        return logits, logits.argmax(dim=1)
+        labels = logits.argmax(dim=1)
+        if self._mark_non_finite:  # in the same graph: the caller reads the labels anyway
+            labels = torch.where(torch.isfinite(logits).all(dim=1), labels, -1)
+        return logits, labels
 
     def __call__(self, points, features, offset, num_samples, level_offsets=None):
         """``(logits, labels)``; ``level_offsets`` (optional) is an ``(L, B)`` tensor of the
@@ -303,6 +318,21 @@ def first_non_finite(named_tensors) -> Optional[str]:
     return None
 
 
+def _implausible_fields(scans: list, feature_names) -> list:
+    """The fields of a frame's scans that the data reader's rule refuses: NaN, inf or beyond
+    ``PLAUSIBLE_LIMITS`` in the positions, the newest scan's pose, or a used feature's column."""
+    cols = {"x_seq": [s.x_seq for s in scans], "y_seq": [s.y_seq for s in scans]}
+    if "v" in feature_names:
+        cols["vr_compensated"] = [s.vr_compensated for s in scans]
+    if "rcs" in feature_names:
+        cols["rcs"] = [s.rcs for s in scans]
+    bad = [name for name, parts in cols.items() if _implausible(np.concatenate(parts), name).any()]
+    pose = scans[-1].pose
+    bad += [f"pose {name}" for name, value in zip(("x_seq", "y_seq", "yaw_seq"), pose)
+            if _implausible(np.asarray([value]), name).any()]
+    return bad
+
+
 class Predictor:
     """Labels per detection from a trained GRT (see the module docstring).
 
@@ -339,9 +369,12 @@ class Predictor:
         self.class_names = tuple(class_names)
         self.point_dim = int(model.point_dim)
         channels = int(model.in_channels)
-        if len(self.feature_names) != channels:
-            raise ValueError(f"feature_names has {len(self.feature_names)} names but the model takes "
-                             f"{channels} input features")
+        if len(self.feature_names) != channels or len(set(self.feature_names)) != channels:
+            raise ValueError(f"feature_names has {len(self.feature_names)} names "
+                             f"({len(set(self.feature_names))} distinct) but the model takes {channels} input features")
+        if len(self.class_names) != int(model.num_classes):
+            raise ValueError(f"class_names has {len(self.class_names)} names but the model has "
+                             f"{int(model.num_classes)} output classes")
         self._mean = self._std = None
         if normalizer is not None:
             self._mean = normalizer.mean.to(self.device, torch.float32)
@@ -349,10 +382,12 @@ class Predictor:
             if self._mean.numel() != channels or not bool((self._std > 0).all()):
                 raise ValueError("normalizer must have one mean/std per input feature and std > 0")
         self.static_shapes = self.device.type == "cuda" if static_shapes is None else bool(static_shapes)
-        self._forward = CompiledForward(self.model, self._mean, self._std, compile=bool(compile))
+        self._forward = CompiledForward(self.model, self._mean, self._std, compile=bool(compile),
+                                        mark_non_finite=True)
         self._static: dict = {}
         self._pool = torch.cuda.graph_pool_handle() if self.device.type == "cuda" and self.static_shapes else None
         self._window: list = []
+        self._last_timestamp: Optional[int] = None
         #: frames of :meth:`push_scan` dropped for non-finite values
         self.num_skipped = 0
 
@@ -424,9 +459,17 @@ class Predictor:
         offset = _host_offset([pts.shape[0]] if offset is None else offset, pts.shape[0])
         with cuda_tf32(self.tf32):
             logits, labels = self._run(pts, feats, offset)
+        out = self._like(labels, points)
+        bad = out < 0
+        if bool(bad.any()):
+            raise NonFiniteOutputError(
+                f"the network's output is NaN or inf for {int(bad.sum())} of {len(out)} detections (first in "
+                f"row {int(bad.nonzero()[0][0])}), although points and features are finite: values far beyond "
+                f"the training data's range (largest |feature| {float(feats.abs().max()):g}, largest |point| "
+                f"{float(pts.abs().max()):g}) overflow float32 inside the network")
         if not return_probs:
-            return self._like(labels, points)
-        return self._like(labels, points), self._like(torch.softmax(logits, dim=1), points)
+            return out
+        return out, self._like(torch.softmax(logits, dim=1), points)
 
     def predict_batch(self, points, features, offset, *, return_probs: bool = False):
         """Labels of packed clouds: ``points (N, D)``, raw ``features (N, F)``, ``offset (B,)``
@@ -457,8 +500,9 @@ class Predictor:
 
     # ------------------------------------------------------------------ streaming
     def reset(self) -> None:
-        """Forget the scans of the open accumulation window."""
+        """Forget the scans of the open accumulation window (and the last timestamp seen)."""
         self._window = []
+        self._last_timestamp = None
 
     def push_scan(self, sensor_id: int, x_seq, y_seq, vr_compensated, rcs, pose, *,
                   timestamp: Optional[int] = None, return_probs: bool = False) -> Optional[Frame]:
@@ -470,10 +514,17 @@ class Predictor:
             vr_compensated: ``(n,)`` ego-motion compensated radial velocity (m/s).
             rcs: ``(n,)`` radar cross section (dBsm).
             pose: ``(x_seq, y_seq, yaw_seq)`` of the car at this scan (odometry).
-            timestamp: optional int; must not decrease from scan to scan.
+            timestamp: optional int; must not decrease from scan to scan, across frames too
+                (:meth:`reset` starts over).
             return_probs: also fill ``Frame.probs``.
         """
+        unknown = [f for f in self.feature_names if f not in FEATURE_NAMES]
+        if unknown:
+            raise ValueError(f"push_scan builds the features {', '.join(FEATURE_NAMES)} of a scan; this "
+                             f"predictor's feature_names also hold {unknown} (use predict for those)")
         scan = self._make_scan(sensor_id, x_seq, y_seq, vr_compensated, rcs, pose, timestamp)
+        if scan.timestamp is not None:
+            self._last_timestamp = scan.timestamp
         self._window.append(scan)
         groups = build_clouds([s.sensor_id for s in self._window])
         if len(groups) == 0:
@@ -500,16 +551,22 @@ class Predictor:
         pose = np.asarray(pose, dtype=np.float64).reshape(-1)
         if pose.shape != (3,):
             raise ValueError(f"pose must be (x_seq, y_seq, yaw_seq), got {pose.shape[0]} values")
-        if timestamp is not None and self._window and self._window[-1].timestamp is not None \
-                and int(timestamp) < self._window[-1].timestamp:
+        if timestamp is not None and self._last_timestamp is not None and int(timestamp) < self._last_timestamp:
             raise ValueError(f"timestamp {timestamp} is older than the previous scan's "
-                             f"({self._window[-1].timestamp}); scans must be pushed in time order")
+                             f"({self._last_timestamp}); scans must be pushed in time order (reset() starts over)")
         return _Scan(int(sensor_id), cols["x_seq"].astype(np.float64), cols["y_seq"].astype(np.float64),
                      cols["vr_compensated"].astype(np.float32), cols["rcs"].astype(np.float32), pose,
                      None if timestamp is None else int(timestamp))
 
     def _frame(self, scans: list, return_probs: bool) -> Optional[Frame]:
         newest = scans[-1]
+        bad = _implausible_fields(scans, self.feature_names)
+        if bad:
+            self.num_skipped += 1
+            warnings.warn(f"Predictor.push_scan: skipped a frame with NaN, inf or implausible values in "
+                          f"{', '.join(bad)} (beyond grt.data.radarscenes.PLAUSIBLE_LIMITS, as the data reader "
+                          f"skips them; {self.num_skipped} skipped so far)", stacklevel=3)
+            return None
         x, y = _car_frame(np.concatenate([s.x_seq for s in scans]), np.concatenate([s.y_seq for s in scans]),
                           newest.pose)
         cols = {"x": x, "y": y, "v": np.concatenate([s.vr_compensated for s in scans]),
@@ -521,7 +578,13 @@ class Predictor:
             warnings.warn(f"Predictor.push_scan: skipped a frame with NaN/inf in a used field "
                           f"({self.num_skipped} skipped so far)", stacklevel=3)
             return None
-        out = self.predict(points, features, return_probs=return_probs)
+        try:
+            out = self.predict(points, features, return_probs=return_probs)
+        except NonFiniteOutputError as exc:
+            self.num_skipped += 1
+            warnings.warn(f"Predictor.push_scan: skipped a frame: {exc} ({self.num_skipped} skipped so far)",
+                          stacklevel=3)
+            return None
         labels, probs = out if return_probs else (out, None)
         return Frame(points=points, features=features, labels=labels, probs=probs,
                      sensor_ids=tuple(s.sensor_id for s in scans), scan_sizes=tuple(len(s.x_seq) for s in scans),

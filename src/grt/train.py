@@ -661,7 +661,7 @@ class Trainer:
             return
         raise NonFiniteError(
             f"non-finite loss ({loss}) at {where}: training stopped and nothing of this epoch was saved "
-            f"(last.pt holds the state after epoch {st.epoch}). Likely causes: a learning rate too high "
+            f"({self._saved_state()}). Likely causes: a learning rate too high "
             f"(--lr {cfg.lr}), non-finite or huge input features in the data, or fp16 overflow (--amp-dtype "
             f"fp16); --on-nonfinite skip skips such batches instead")
 
@@ -722,7 +722,13 @@ class Trainer:
         bad = nonfinite_entry(self.model.state_dict())
         if bad is not None:
             raise NonFiniteError(f"the weights became non-finite ({bad}) {when}, though every loss was finite; "
-                                 f"they were not saved (last.pt holds epoch {self.state.epoch}). Lower --lr")
+                                 f"they were not saved ({self._saved_state()}). Lower --lr")
+
+    def _saved_state(self) -> str:
+        """What the run folder keeps after a stop: the epoch in last.pt, or that there is none."""
+        if self.last_path.is_file():
+            return f"{self.last_path} holds the state after epoch {self.state.epoch}"
+        return f"no checkpoint was written yet: {self.out} holds no last.pt"
 
     def _save_position(self) -> None:
         """last.pt at the current (mid-epoch) position, after a stop request."""

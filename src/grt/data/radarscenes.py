@@ -254,6 +254,14 @@ def _index_sequence(seq_dir: Path, name: str) -> dict:
         rows = np.concatenate([np.arange(a, b) for a, b in scan_rows if b > a])
         scan_of_row[rows] = np.repeat(np.arange(len(scan_rows)), lens)
         covered = scan_of_row >= 0
+        if np.count_nonzero(covered) != lens.sum():  # a row in two scans: name the first pair
+            order = np.argsort(scan_rows[:, 0], kind="stable")
+            order = order[lens[order] > 0]
+            j = int(np.flatnonzero(scan_rows[order[1:], 0] < scan_rows[order[:-1], 1])[0])
+            a, b = order[j], order[j + 1]
+            raise RadarScenesError(f"{name}: {scenes_path} scans {ts_keys[a]} and {ts_keys[b]} share rows "
+                                   f"of radar_data (radar_indices {scan_rows[a].tolist()} and "
+                                   f"{scan_rows[b].tolist()})")
         if (row_ts[covered] != scan_ts[scan_of_row[covered]]).any() or \
                 (row_sensor[covered] != scan_sensor[scan_of_row[covered]]).any():
             raise RadarScenesError(f"{name}: rows of {h5_path} disagree with the timestamp/sensor_id "

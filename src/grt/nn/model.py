@@ -43,9 +43,22 @@ ATTENTIONS = ("gaussian", "softmax")
 
 
 def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or int(value) != value or int(value) <= 0:
+    try:
+        ok = not isinstance(value, (bool, str)) and int(value) == value and int(value) > 0
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
         raise ValueError(f"ModelConfig: {name} must be a positive int, got {value!r}")
     return int(value)
+
+
+def _flag(name: str, value) -> bool:
+    """``value`` as a bool: ``True``/``False`` (also numpy's, and the ints 0 and 1), else ValueError."""
+    if isinstance(value, bool) or (type(value).__name__ == "bool_" and hasattr(value, "item")):
+        return bool(value)
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    raise ValueError(f"ModelConfig: {name} must be true or false, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -96,8 +109,8 @@ class ModelConfig:
         if not 0.0 < float(self.ratio) <= 1.0:
             raise ValueError(f"ModelConfig: ratio must be in (0, 1], got {self.ratio!r}")
         object.__setattr__(self, "ratio", float(self.ratio))
-        object.__setattr__(self, "ads", bool(self.ads))
-        object.__setattr__(self, "aus", bool(self.aus))
+        for name in ("ads", "aus"):  # a config file's "false" or "no" is a true string: refused
+            object.__setattr__(self, name, _flag(name, getattr(self, name)))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":

@@ -26,7 +26,7 @@ from typing import Optional, Tuple
 
 import torch
 
-from ._checks import check_int, check_offset, check_offset_values, check_tensor, is_tracing
+from ._checks import as_offset, check_int, check_offset, check_offset_values, check_tensor, is_tracing
 
 __all__ = ["fps", "knn", "sample_offsets", "sqdist_rows", "ratio_fraction"]
 
@@ -72,7 +72,8 @@ def sample_offsets(offset: torch.Tensor, ratio: float) -> torch.Tensor:
     """Offsets of the FPS samples: ``ceil(n_b * ratio)`` per cloud, computed exactly.
 
     Args:
-        offset: ``(B,)`` int32/int64 cumulative end index of each cloud.
+        offset: ``(B,)`` int32/int64 cumulative end index of each cloud (or a list / numpy array
+            of ints, taken as a CPU tensor).
         ratio: fraction in ``(0, 1]``, read as the fraction ``p/q`` of
             :func:`ratio_fraction` (``0.1`` is exactly one tenth, so 30 points
             give 3 samples although ``30 * 0.1 == 3.0000000000000004``).
@@ -84,6 +85,8 @@ def sample_offsets(offset: torch.Tensor, ratio: float) -> torch.Tensor:
         synchronisation).
     """
     p, q = ratio_fraction(ratio)
+    if not isinstance(offset, torch.Tensor):  # a list / numpy array: a CPU tensor
+        offset = as_offset("offset", offset, torch.empty(0))
     if offset_values := _host_offsets(offset):
         out, start, total = [], 0, 0
         for end in offset_values:
@@ -120,7 +123,7 @@ def check_coordinate_range(name: str, points: torch.Tensor) -> None:
     if points.numel() == 0:
         return
     limit = math.sqrt(torch.finfo(points.dtype).max / (8 * points.shape[1]))
-    largest = float(torch.nan_to_num(points.abs(), nan=0.0, posinf=math.inf).max())
+    largest = float(torch.nan_to_num(points.detach().abs(), nan=0.0, posinf=math.inf).max())
     if largest > limit:
         raise ValueError(
             f"{name} has a coordinate of magnitude {largest:g}; {str(points.dtype).replace('torch.', '')} squared "

@@ -128,8 +128,10 @@ def segment_softmax_ids(
 def segment_softmax(scores: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor | None = None,
                     mean_one: bool = False) -> torch.Tensor:
     """Twin of :func:`grt.ops.segment_softmax`: segments from ``offset`` (the packed layout of the rows)."""
-    from ..packed import batch_from_offsets  # grt.packed imports grt.ops
+    from ..packed import batch_from_offsets, host_readable  # grt.packed imports grt.ops
 
     B = offset.shape[0]
-    ids = None if B == 1 else batch_from_offsets(offset, scores.shape[0])
+    # batch_from_offsets checks host-readable offsets (one cloud too: its end must be N)
+    ids = batch_from_offsets(offset, scores.shape[0]) if B > 1 or host_readable(offset) else None
+    ids = None if B == 1 else ids
     return segment_softmax_ids(scores, ids, B, mask=mask, mean_one=mean_one)

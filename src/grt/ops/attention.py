@@ -123,6 +123,7 @@ def gaussian_vector_attention(
     (bfloat16 by default; float64 inputs stay float64 there).
     """
     if reference_enabled():
+        _check_for_twin(q, k, v, pe, idx, check_idx)
         return _ref_attention.gaussian_vector_attention(q, k, v, pe, idx, mode, pe_in_value)
     if (
         check_idx is not False
@@ -132,6 +133,19 @@ def gaussian_vector_attention(
     ):
         _CHECK_IDX(idx, k)
     return _FWD(q, k, v, pe, idx, mode, pe_in_value)[0]
+
+
+def _check_for_twin(q, k, v, pe, idx, check_idx) -> None:
+    """Under :func:`grt.ops.use_reference`, the faults the twin would read silently: mixed dtypes
+    (the twin would promote) and an index out of ``[-1, M)`` (it would read ``-2`` as padding),
+    with the range check's rule for CPU and CUDA indices."""
+    tensors = (("q", q), ("k", k), ("v", v), ("pe", pe))
+    if all(isinstance(t, torch.Tensor) for _, t in tensors) and len({t.dtype for _, t in tensors}) > 1:
+        raise TypeError("gaussian_vector_attention: q, k, v and pe must share one dtype, got "
+                        + ", ".join(f"{name} {t.dtype}" for name, t in tensors))
+    if isinstance(idx, torch.Tensor) and isinstance(k, torch.Tensor) and not torch.compiler.is_compiling() \
+            and (idx.is_cpu or (check_idx is not False and (check_idx or _C.check_device_values()))):
+        _CHECK_IDX(idx, k)
 
 
 def _device_idx_checkable(idx, check_idx) -> bool:

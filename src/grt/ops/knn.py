@@ -52,7 +52,10 @@ def knn(
     Returns:
         ``idx (M, k)`` int64: ``idx[i, j]`` is the global row of ``ref`` that is
         the ``j``-th nearest to query row ``i`` (``-1`` = none);
-        ``dist2 (M, k)`` dtype of ``query``: the squared distances (``+inf`` = none).
+        ``dist2 (M, k)`` dtype of ``query``: the squared distances (``+inf`` = none).  Where
+        ``query`` or ``ref`` requires grad (and grad mode is on), ``dist2`` is recomputed from
+        ``idx`` with PyTorch ops and carries the gradient of the distances (equal to the kernel's
+        values up to the last bit of rounding); padding entries get a zero gradient.
     """
     check_tensor("query", query)
     check_tensor("ref", ref)
@@ -61,7 +64,21 @@ def knn(
     k = check_int("k", k)
     if reference_enabled():
         return _ref.knn(query, query_offset, ref, ref_offset, k)
-    return _OP(query, query_offset, ref, ref_offset, k)
+    idx, dist2 = _OP(query, query_offset, ref, ref_offset, k)
+    if torch.is_grad_enabled() and (query.requires_grad or ref.requires_grad):
+        dist2 = _differentiable_dist2(query, ref, idx, dist2)
+    return idx, dist2
+
+
+def _differentiable_dist2(query: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor,
+                          dist2: torch.Tensor) -> torch.Tensor:
+    """``dist2`` recomputed from ``idx`` with PyTorch ops, so that it carries the gradient of the
+    squared distances in ``query`` and ``ref`` (the kernel's output has none); padding keeps
+    ``+inf`` and a zero gradient.  The indices are not differentiable."""
+    if ref.shape[0] == 0 or idx.numel() == 0:
+        return dist2.detach()
+    diff = query.unsqueeze(1) - ref.index_select(0, idx.clamp_min(0).reshape(-1)).view(*idx.shape, ref.shape[1])
+    return torch.where(idx >= 0, diff.square().sum(-1), dist2.detach())
 
 
 @torch.library.register_fake("grt::knn")

@@ -10,6 +10,7 @@ kernels ``torch.compile`` traces with.
 
 from __future__ import annotations
 
+import numbers
 import os
 
 import torch
@@ -68,6 +69,8 @@ def layer_norm_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, e
     (:func:`grt.ops.use_reference`) is twice differentiable.  Inputs the op does not take
     (mixed dtypes, ``eps`` not a number) follow the twin, which behaves as PyTorch does.
     """
+    if isinstance(eps, numbers.Real) and not isinstance(eps, bool):  # numpy scalars too: checked by the op
+        eps = float(eps)
     if not isinstance(x, torch.Tensor) or x.dim() == 0 or reference_enabled() or (x.is_cuda and not CUDA_KERNELS):
         return _ref_norm.layer_norm_gelu(x, weight, bias, eps, residual)
     if torch.is_autocast_enabled(x.device.type):

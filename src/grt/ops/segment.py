@@ -17,7 +17,7 @@ import torch
 from grt import _C  # noqa: F401  (loads the kernels)
 
 from . import _ref_segment
-from ._checks import accumulation_dtype
+from ._checks import accumulation_dtype, as_offset
 from ._state import reference_enabled
 
 __all__ = ["segment_softmax"]
@@ -49,7 +49,8 @@ def segment_softmax(scores: torch.Tensor, offset: torch.Tensor, mask: torch.Tens
         scores: ``(N, C)`` (one entry per row) or ``(N, K, C)`` (``K`` entries
             per row, e.g. one per neighbour pair), any floating dtype.
         offset: ``(B,)`` int32/int64 cumulative end row of each cloud
-            (``docs/ops.md``, "Packed clouds"), on the device of ``scores``.
+            (``docs/ops.md``, "Packed clouds"), on the device of ``scores`` (a list or numpy
+            array of ints is converted to a tensor there).
             Checked on the CPU (and on CUDA under
             :func:`grt.ops.set_check_device_values`); trusted on CUDA otherwise,
             but never read out of range.
@@ -70,6 +71,8 @@ def segment_softmax(scores: torch.Tensor, offset: torch.Tensor, mask: torch.Tens
     tensors to the twin instead.  Differentiable once in ``scores`` through a fused backward; the
     twin (:func:`grt.ops.use_reference`) is twice differentiable.
     """
+    if isinstance(scores, torch.Tensor):  # a list / numpy array of offsets: a tensor on scores' device
+        offset = as_offset("offset", offset, scores)
     if reference_enabled() or (scores.is_cuda and not CUDA_KERNELS):
         return _ref_segment.segment_softmax(scores, offset, mask, mean_one)
     return _FWD(scores, offset, mask, mean_one)
