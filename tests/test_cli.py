@@ -227,3 +227,43 @@ def test_tensorboard_gets_the_epoch_scalars(tiny_data, tmp_path, capsys, monkeyp
     tags = {e[0] for e in logged}
     assert ("dir", str(tmp_path / "run" / "tensorboard")) in logged and ("closed",) in logged
     assert {"loss", "lr", "val/miou", "val/f1", "val/iou_static"} <= tags
+
+
+_FAILING_WORKERS = '''
+import torch
+from grt.cli import _first_line
+from grt.runs import make_loader
+
+class Failing(torch.utils.data.Dataset):
+    def __len__(self):
+        return 8
+
+    def __getitem__(self, i):
+        raise OSError(5, f"simulated read failure of item {i}")
+
+def run():
+    for _ in make_loader(Failing(), 2, workers=2):
+        pass
+
+try:
+    run()
+except OSError as e:
+    kept = e  # its traceback holds run()'s frame, and so the loader's iterator, until exit
+    print(_first_line(e))
+'''
+
+
+def test_a_worker_error_neither_hangs_the_exit_nor_loses_its_message():
+    """A read error in a DataLoader worker, re-raised in the main process, left the loader's
+    iterator alive (its traceback holds it) and its workers, which ignore SIGTERM, running:
+    multiprocessing's exit hook then waited for them without end.  The process must exit, and the
+    one line grt prints must be the worker's message, not torch's "Caught ... in worker"."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    try:
+        proc = subprocess.run([sys.executable, "-c", _FAILING_WORKERS], capture_output=True, text=True,
+                              timeout=120, env=env)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the process did not exit after its DataLoader workers failed (hang at exit)")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == ("OSError: [Errno 5] simulated read failure of item 0 "
+                                   "(in DataLoader worker process 0)"), proc.stdout

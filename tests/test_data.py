@@ -224,6 +224,25 @@ def test_index_cache_reused_and_invalidated(handbuilt, tmp_path, monkeypatch):
     assert len(calls) == 1
 
 
+@pytest.mark.parametrize("damage", ["empty", "truncated", "garbage", "bad crc"])
+def test_a_damaged_index_cache_is_rebuilt(handbuilt, tmp_path, damage):
+    root, gt = handbuilt
+    cache = _cache(tmp_path)
+    a = RadarScenes(root, "train", cache_dir=cache, progress=False)
+    (npz,) = cache.glob("*.npz")
+    data = npz.read_bytes()
+    if damage == "bad crc":  # flip a byte inside the first stored array: the zip's CRC check fails
+        i = data.index(b"NUMPY") + 200
+        data = data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1:]
+    npz.write_bytes({"empty": b"", "truncated": data[:300], "garbage": b"not a zip file" * 20,
+                     "bad crc": data}[damage])
+    b = RadarScenes(root, "train", cache_dir=cache, progress=False)
+    assert len(b) == len(a)
+    np.testing.assert_array_equal(a[1]["points"], b[1]["points"])
+    with np.load(npz) as z:  # rewritten whole
+        assert "key" in z.files
+
+
 @pytest.mark.parametrize("field,value", [("yaw_seq", np.inf), ("x_seq", 5e7), ("y_seq", np.nan)])
 def test_implausible_pose_skips_the_cloud(tmp_path, field, value):
     data = tmp_path / "data"

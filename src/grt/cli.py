@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -500,6 +501,19 @@ def cmd_export(args) -> int:
 _COMMANDS = {"export": cmd_export, "train": cmd_train, "eval": cmd_eval, "predict": cmd_predict, "demo": cmd_demo, "synth": cmd_synth}
 
 
+def _first_line(exc: BaseException) -> str:
+    """The line of ``exc``'s message to print.  An error of a DataLoader worker reaches the main
+    process as "Caught X in DataLoader worker process N." followed by the worker's traceback,
+    whose last line holds the message that names the file: that line is kept, with the worker."""
+    lines = [line for line in str(exc).strip().splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    if lines[0].startswith("Caught ") and "DataLoader worker" in lines[0] and len(lines) > 1:
+        last = re.sub(r"^(?:\w+\.)+(?=\w+: )", "", lines[-1].strip())  # the class without its module path
+        return f"{last} (in {lines[0].split(' in ', 1)[1].rstrip('.')})"
+    return lines[0]
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -512,7 +526,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         # exists as a file, a missing or read-only folder, a full disk
         if os.environ.get("GRT_DEBUG"):
             raise
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        msg = _first_line(exc)
         hint = "" if isinstance(exc, (DataError, CheckpointError)) else " (GRT_DEBUG=1 shows the traceback)"
         print(f"grt {args.command}: error: {msg}{hint}", file=sys.stderr)
         return 2

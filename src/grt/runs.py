@@ -18,11 +18,13 @@ Loading speed (docs/model.md, "Training throughput"): training items carry only
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import signal
 import sys
 import warnings
+import weakref
 from pathlib import Path
 from typing import Optional
 
@@ -126,6 +128,39 @@ def _worker_init(_worker_id: int) -> None:
     sys.setswitchinterval(5e-4)
 
 
+#: the multi-process iterators of :func:`make_loader`'s loaders still alive (see :class:`_Loader`)
+_LIVE_ITERATORS: "weakref.WeakSet" = weakref.WeakSet()
+
+
+def _shut_down_live_workers() -> None:
+    """At exit, shut down the workers of every loader iterator still alive, as its own ``__del__``
+    would have.  An exception raised out of a loop over a loader (a worker's read error, re-raised
+    in the main process) keeps the iterator in a reference cycle with its traceback, so that
+    ``__del__`` never runs; multiprocessing's own exit hook then sends the workers SIGTERM, which
+    :func:`_worker_init` makes them ignore, and waits for them without end.  Registered after
+    multiprocessing's hook, so it runs before it."""
+    for it in list(_LIVE_ITERATORS):
+        shutdown = getattr(it, "_shutdown_workers", None)
+        if shutdown is not None:
+            try:
+                shutdown()
+            except Exception:  # noqa: BLE001  (exiting: nothing left to tell the user)
+                pass
+
+
+atexit.register(_shut_down_live_workers)
+
+
+class _Loader(torch.utils.data.DataLoader):
+    """A ``DataLoader`` whose worker iterators are known to :func:`_shut_down_live_workers`."""
+
+    def _get_iterator(self):
+        it = super()._get_iterator()
+        if self.num_workers > 0:
+            _LIVE_ITERATORS.add(it)
+        return it
+
+
 def make_loader(dataset, batch_size: int, *, shuffle: bool = False, workers: int = 0, seed: int = 0, sampler=None,
                 pin: bool = False, persistent: bool = False, prefetch: int = 4, collate_fn=None):
     """DataLoader of packed batches (``collate_fn``, default ``grt.data.collate``); ``pin`` for
@@ -134,7 +169,7 @@ def make_loader(dataset, batch_size: int, *, shuffle: bool = False, workers: int
     Workers run torch single-threaded (the DataLoader sets it), so they spawn no thread pools."""
     from .data import collate
 
-    return torch.utils.data.DataLoader(
+    return _Loader(
         dataset,
         batch_size=batch_size,
         shuffle=shuffle if sampler is None else False,

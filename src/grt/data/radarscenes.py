@@ -46,6 +46,7 @@ import hashlib
 import json
 import os
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -338,8 +339,8 @@ class IndexCache:
                 with np.load(cache, allow_pickle=False) as z:
                     if str(z["key"]) == key:
                         return {k: z[k] for k in z.files if k != "key"}
-            except (OSError, ValueError, KeyError):
-                pass  # unreadable cache: rebuild
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+                pass  # unreadable (empty, truncated, half-written, bad CRC): rebuild
         idx = _index_sequence(seq_dir, name)
         if cache is not None:
             self._save(cache, key, idx)
