@@ -827,6 +827,14 @@ def test_scale_and_jitter(moving_item):
     np.testing.assert_array_equal(j["features"][:, 2:], item["features"][:, 2:])
     with pytest.raises(ValueError, match="low"):
         transforms.RandomScale(1.2, 1.1)
+    # NaN or inf would silently make every point NaN (or overflow later)
+    for bad in (dict(sigma=np.nan), dict(sigma=np.inf), dict(clip=np.nan)):
+        with pytest.raises(ValueError, match="RandomJitter: sigma and clip must be finite"):
+            transforms.RandomJitter(**bad)
+    with pytest.raises(ValueError, match="RandomRotation: max_angle must be finite"):
+        transforms.RandomRotation(np.inf)
+    with pytest.raises(ValueError, match="RandomJitter"):
+        transforms.train_transform(jitter=np.nan)
 
 
 def test_instance_augmentation(moving_item):

@@ -1049,3 +1049,49 @@ def test_cli_train_eval_predict(tiny_data, tmp_path, capsys):
     uuids = {str(u) for i in range(len(val)) for u in val[i]["uuids"]}
     assert set(preds) == uuids and set(preds.values()) <= set(range(6))
     assert len(list((tmp_path / "pr" / "bev").glob("*.png"))) == 2
+
+
+def test_a_folder_with_any_run_file_needs_overwrite_which_clears_the_old_checkpoints(tmp_path):
+    """best.pt or a log alone is a run too: a new run there without --overwrite was allowed and
+    emptied the log; with --overwrite the old best.pt stayed beside the new run's last.pt."""
+    from grt.train import train
+
+    tr, va = _Clouds(8, seed=1), _Clouds(3, seed=2)
+    train(_cfg(tmp_path, "run", epochs=1), train_set=tr, val_set=va)
+    run = tmp_path / "run"
+    old_log = (run / "log.jsonl").read_text()
+    (run / "last.pt").unlink()
+    with pytest.raises(CheckpointError, match=r"already holds a run \(best.pt, log.jsonl\)"):
+        train(_cfg(tmp_path, "run", epochs=1), train_set=tr, val_set=va)
+    assert (run / "log.jsonl").read_text() == old_log and (run / "best.pt").is_file()
+    # --overwrite: a run of another network leaves no checkpoint of the old one behind
+    from grt.nn.model import ModelConfig
+
+    wide = ModelConfig(widths=(8, 16), num_neighbors=8)
+    train(_cfg(tmp_path, "run", epochs=1, overwrite=True, model=wide, max_steps=0), train_set=tr, val_set=va)
+    for name in ("best.pt", "last.pt"):
+        if (run / name).exists():
+            assert tuple(load_checkpoint(run / name)["model_config"]["widths"]) == (8, 16), name
+
+
+def test_log_stays_one_line_per_epoch_and_best_survives_a_resume_without_validation(tmp_path):
+    from grt.train import train
+
+    tr, va = _Clouds(8, seed=1), _Clouds(3, seed=2)
+    train(_cfg(tmp_path, "run", epochs=1), train_set=tr, val_set=va)
+    run = tmp_path / "run"
+    best = load_checkpoint(run / "best.pt")
+    # a line cut short by a full disk (no newline) must not swallow the next epoch's line
+    with open(run / "log.jsonl", "a") as f:
+        f.write('{"epoch": 2, "loss": 1.')
+    # resumed without the validation split (it is the same split: val_split is unchanged): best.pt
+    # keeps the validated epoch 1 instead of following last.pt
+    train(_cfg(tmp_path, "run", epochs=2, resume=True), train_set=tr, val_set=None)
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2]
+    kept = load_checkpoint(run / "best.pt")
+    assert kept["epoch"] == best["epoch"] == 1 and kept["best_miou"] == best["best_miou"]
+    assert load_checkpoint(run / "last.pt")["epoch"] == 2
+    # resuming against another validation split is refused: best.pt compares epochs on one split
+    with pytest.raises(CheckpointError, match="limit_val"):
+        train(_cfg(tmp_path, "run", epochs=3, resume=True, limit_val=2), train_set=tr, val_set=va)

@@ -37,9 +37,10 @@ __all__ = ["TrainConfig", "ON_NONFINITE", "RUN_DEFINING", "parse_features", "rea
 
 #: What training does on a non-finite loss: stop with an error, or skip the batch and count it.
 ON_NONFINITE = ("stop", "skip")
-#: Options that define a run: resuming with another value is refused (``epochs`` may grow).
+#: Options that define a run: resuming with another value is refused (``epochs`` may grow).  The
+#: validation split and its limit are among them: best.pt is chosen by comparing epochs on them.
 RUN_DEFINING = ("batch_size", "lr", "momentum", "weight_decay", "seed", "features", "augment", "limit_train",
-                "model")
+                "val_split", "limit_val", "model")
 
 
 def parse_features(spec) -> Tuple[str, ...]:

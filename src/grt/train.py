@@ -109,6 +109,10 @@ from .runs import DataError, EpochSampler, InMemory, Limited, TrainingFields, Tr
 __all__ = ["TrainConfig", "TrainResult", "RunState", "Trainer", "NonFiniteError", "train"]
 
 
+#: the files whose presence (non-empty) makes a folder a run: a new run there needs --overwrite
+_RUN_FILES = ("last.pt", "best.pt", "log.jsonl")
+
+
 class NonFiniteError(RuntimeError):
     """Training produced a non-finite loss or non-finite weights."""
 
@@ -308,9 +312,10 @@ class Trainer:
     def _read_resume(self) -> Optional[Dict[str, Any]]:
         cfg = self.cfg
         if not cfg.resume:
-            if self.last_path.exists() and not cfg.overwrite:
-                raise CheckpointError(f"--out {str(self.out)!r} already holds a run (last.pt); pass --resume to "
-                                      f"continue it or --overwrite to start over")
+            held = [name for name in _RUN_FILES if (self.out / name).is_file() and (self.out / name).stat().st_size]
+            if held and not cfg.overwrite:  # best.pt alone, or a log, is a run too
+                raise CheckpointError(f"--out {str(self.out)!r} already holds a run ({', '.join(held)}); pass "
+                                      f"--resume to continue it (needs last.pt) or --overwrite to start over")
             return None
         if not self.last_path.is_file():
             raise CheckpointError(f"--resume: no checkpoint to resume in {str(self.out)!r} "
@@ -489,6 +494,8 @@ class Trainer:
                 remove_stale_temporaries(path)
             if fresh:
                 atomic_write_text(self.out / "log.jsonl", "")
+                for path in (self.last_path, self.best_path):  # --overwrite: no checkpoint of the old run
+                    path.unlink(missing_ok=True)               # stays beside the new one
             if self.tensorboard is not None:
                 self.writer = self.tensorboard(log_dir=str(self.out / "tensorboard"))
         _log(f"[grt] training on {self.device} x{self.world}: {len(self.train_set)} train clouds, {n_val} val "
@@ -680,12 +687,13 @@ class Trainer:
         record.update(best_epoch=st.best_epoch, stopped_early=self.stop_reason == "patience")
         self.history.append(record)
         if self.rank == 0:
+            # best.pt and the log line before last.pt: a stop between them (a kill, a full disk) resumes
+            # from the older last.pt, which runs the epoch again and rewrites both
             state = self._checkpoint()
-            save_checkpoint(self.last_path, state)
             if improved:
                 save_checkpoint(self.best_path, state)
-            with open(self.out / "log.jsonl", "a") as f:
-                f.write(json.dumps(record) + "\n")
+            self._write_log(record)
+            save_checkpoint(self.last_path, state)
             self._tensorboard(record)
             msg = (f"[grt] epoch {st.epoch}/{cfg.epochs}  loss {record['loss']:.4f}  lr {record['lr']:.5f}  "
                    f"{record['train_clouds_per_s']:.1f} clouds/s")
@@ -695,11 +703,29 @@ class Trainer:
             _log(msg, cfg.quiet)
         gdist.barrier()
 
+    def _write_log(self, record: dict) -> None:
+        """``log.jsonl`` rewritten whole (atomically): its lines of earlier epochs, then ``record``.
+        An epoch run again after a resume replaces its line, and a line cut short by a full disk
+        or a kill is dropped, so the log always parses and matches the checkpoints."""
+        path = self.out / "log.jsonl"
+        lines = []
+        if path.is_file():
+            for line in path.read_text().splitlines():
+                try:
+                    old = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(old, dict) and isinstance(old.get("epoch"), int) and old["epoch"] < record["epoch"]:
+                    lines.append(line)
+        atomic_write_text(path, "".join(f"{line}\n" for line in lines + [json.dumps(record)]))
+
     def _validate(self, record: dict) -> bool:
         """Validation metrics into ``record`` when due; whether best.pt should follow this epoch."""
         cfg, st = self.cfg, self.state
         due = (st.epoch + 1) % cfg.val_every == 0 or st.epoch + 1 == cfg.epochs
-        if self.val_loader is None:  # no validation: best follows last
+        if self.val_loader is None:  # no validation: best follows last, unless an earlier epoch validated
+            if st.metrics is not None:
+                return False  # a resume without the validation split keeps the validated best.pt
             st.best_epoch = st.epoch + 1
             return True
         if not due:

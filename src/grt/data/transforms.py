@@ -28,6 +28,7 @@ Use :func:`train_transform` to build the default pipeline.
 
 from __future__ import annotations
 
+import math
 import os
 from typing import Callable, Sequence
 
@@ -119,10 +120,10 @@ class RandomGeometry(_Random):
     def __init__(self, scale=None, max_angle=0.0, sigma=0.0, clip=0.1, features=FEATURE_NAMES, seed=None):
         if scale is not None and not 0 < scale[0] <= scale[1]:
             raise ValueError(f"RandomScale: need 0 < low <= high, got low={scale[0]}, high={scale[1]}")
-        if not max_angle >= 0:
-            raise ValueError(f"RandomRotation: max_angle must be >= 0, got {max_angle}")
-        if sigma < 0 or clip < 0:
-            raise ValueError(f"RandomJitter: sigma and clip must be >= 0, got {sigma}, {clip}")
+        if not 0 <= max_angle < math.inf:
+            raise ValueError(f"RandomRotation: max_angle must be finite and >= 0, got {max_angle}")
+        if not (0 <= sigma < math.inf and 0 <= clip < math.inf):  # NaN too: it would make every point NaN
+            raise ValueError(f"RandomJitter: sigma and clip must be finite and >= 0, got {sigma}, {clip}")
         super().__init__(seed)
         self.scale, self.max_angle, self.sigma, self.clip = scale, float(max_angle), float(sigma), float(clip)
         self.features = tuple(features)
