@@ -126,6 +126,14 @@ def test_an_out_path_that_is_a_file_is_one_error_line(tiny_data, tmp_path, capsy
                          "--out", tmp_path / "taken", "--device", "cpu", "--workers", "0")
     assert rc == 2 and "grt eval: error:" in err and "File exists" in err and "Traceback" not in err
     assert (tmp_path / "taken").read_text() == "not a folder"
+    # a split without clouds gave all-null metrics and exit status 0
+    empty = tmp_path / "empty" / "data"
+    empty.mkdir(parents=True)
+    (empty / "sequences.json").write_text(json.dumps({"sequences": {}}))
+    for cmd in ("eval", "predict"):
+        rc, out, err = _main(capsys, cmd, "--data", empty.parent, "--checkpoint", ckpt, "--split", "val",
+                             "--out", tmp_path / f"out_{cmd}", "--device", "cpu", "--workers", "0")
+        assert rc == 2 and f"split 'val' holds no usable clouds" in err and f"nothing to {cmd}" in err, err
 
 
 # --------------------------------------------------------------------------- config file, resume, extend

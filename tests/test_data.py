@@ -757,6 +757,32 @@ def test_feature_normalizer(synth, tmp_path):
         FeatureNormalizer()(f)
 
 
+class _Features(torch.utils.data.Dataset):
+    def __init__(self, arrays):
+        self.arrays = arrays
+
+    def __len__(self):
+        return len(self.arrays)
+
+    def __getitem__(self, i):
+        return {"features": self.arrays[i]}
+
+
+def test_feature_normalizer_far_from_zero_bad_values_and_bad_state():
+    rng = np.random.default_rng(4)
+    far = [1e9 + rng.normal(0, 0.5, (200, 2)) for _ in range(3)]
+    norm = FeatureNormalizer().fit(_Features(far))
+    np.testing.assert_allclose(norm.std.numpy(), np.concatenate(far).std(0), rtol=1e-6)  # not 1.0
+    bad = [rng.normal(size=(5, 2)), rng.normal(size=(4, 2))]
+    bad[1][2, 0] = np.nan
+    with pytest.raises(ValueError, match="item 1 has NaN or inf features"):
+        FeatureNormalizer().fit(_Features(bad))
+    for mean, std, match in (([0, 0], [1, 0], "std must be finite and > 0"), ([0, 0], [1, -1], "std must"),
+                             ([0, np.nan], [1, 1], "mean must be finite"), ([0, 0], [np.inf, 1], "std must")):
+        with pytest.raises(ValueError, match=match):
+            FeatureNormalizer.from_state_dict({"mean": mean, "std": std})
+
+
 @pytest.mark.parametrize("n", [0, 1, 2, 7, 100])
 @pytest.mark.parametrize("m", [None, 0, 1, 2, 5, 99, 100, 1000])
 def test_spread_indices(n, m):
@@ -907,3 +933,12 @@ def test_plot_cloud(tmp_path, moving_item):
     assert not list(tmp_path.glob(".*.tmp*"))  # written atomically
     with pytest.raises(ValueError, match="labels"):
         plot_cloud(item["points"], item["labels"][:-1], tmp_path / "c.png")
+
+
+def test_sequences_argument_takes_one_name_and_refuses_unknown_ones(handbuilt, tmp_path):
+    root, gt = handbuilt
+    all_of_it = RadarScenes(root, "train", cache_dir=_cache(tmp_path), progress=False)
+    one = RadarScenes(root, "train", sequences=gt["name"], cache_dir=_cache(tmp_path), progress=False)
+    assert one.sequence_names == [gt["name"]] and len(one) == len(all_of_it) > 0  # not read letter by letter
+    with pytest.raises(ValueError, match=r"sequences: \['seq_x'\] are not in .*sequences.json"):
+        RadarScenes(root, "train", sequences=[gt["name"], "seq_x"], cache_dir=_cache(tmp_path), progress=False)

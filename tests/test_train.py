@@ -1095,3 +1095,22 @@ def test_log_stays_one_line_per_epoch_and_best_survives_a_resume_without_validat
     # resuming against another validation split is refused: best.pt compares epochs on one split
     with pytest.raises(CheckpointError, match="limit_val"):
         train(_cfg(tmp_path, "run", epochs=3, resume=True, limit_val=2), train_set=tr, val_set=va)
+
+
+def test_an_epoch_resumed_mid_way_logs_the_means_of_all_its_steps(tmp_path):
+    """A stop in the middle of an epoch (here --max-steps 1 of 2) keeps the epoch's loss sums in
+    last.pt: the resumed epoch's logged losses equal an uninterrupted run's, not the mean of the
+    steps after the resume alone."""
+    from grt.train import train
+
+    tr, va = _Clouds(8, seed=1), _Clouds(3, seed=2)
+    train(_cfg(tmp_path, "full", epochs=1), train_set=tr, val_set=va)
+    train(_cfg(tmp_path, "cut", epochs=1, max_steps=1), train_set=tr, val_set=va)
+    ck = load_checkpoint(tmp_path / "cut" / "last.pt")
+    assert ck["step_in_epoch"] == 1 and len(ck["epoch_sums"]) == 4 and ck["epoch_sums"][3] == 1
+    train(_cfg(tmp_path, "cut", epochs=1, resume=True), train_set=tr, val_set=va)
+    full, cut = ([json.loads(line) for line in (tmp_path / run / "log.jsonl").read_text().splitlines()]
+                 for run in ("full", "cut"))
+    assert [r["epoch"] for r in cut] == [1]
+    for key in ("loss", "lovasz", "ce"):
+        assert cut[0][key] == pytest.approx(full[0][key], rel=1e-6), key

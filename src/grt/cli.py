@@ -334,9 +334,13 @@ def cmd_train(args) -> int:
 
 
 def _open_eval_data(args, features):
-    from .runs import open_split
+    from .runs import DataError, open_split
 
-    return open_split(args.data, args.split, features, args.cache_dir, args.limit)
+    ds = open_split(args.data, args.split, features, args.cache_dir, args.limit)
+    if len(ds) == 0:  # metrics of nothing would be all null, with exit status 0
+        raise DataError(f"--data {str(args.data)!r}: split {args.split!r} holds no usable clouds (no sequences "
+                        f"of that split in sequences.json, or every cloud skipped); nothing to {args.command}")
+    return ds
 
 
 def cmd_eval(args) -> int:

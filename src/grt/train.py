@@ -278,6 +278,7 @@ class Trainer:
         self.tensorboard = self._open_tensorboard_module()
         self.state, self.history, self.stop_reason, self.signals = RunState(), [], None, StopSignals()
         self.ddp = self.train_loader = self.val_loader = self.writer = None
+        self._resume_sums: Optional[List[float]] = None  # an interrupted epoch's loss sums (last.pt)
         self._scoped, self.denormals_flushed = contextlib.ExitStack(), None
         try:  # a set-up that fails still gives back the process-wide switches below (close())
             # TF32 matmuls on CUDA for the run (restored by close()); the CPU's products stay float32
@@ -443,6 +444,9 @@ class Trainer:
             global_step=int(ck.get("global_step", 0)), best_miou=float(ck.get("best_miou", -1.0)),
             best_epoch=int(ck.get("best_epoch", 0)), stale_validations=int(ck.get("stale_validations", 0)),
             metrics=ck.get("metrics"), skipped_nonfinite=int(ck.get("skipped_nonfinite", 0)))
+        sums = ck.get("epoch_sums")
+        self._resume_sums = [float(x) for x in sums] if st.step_in_epoch and isinstance(sums, list) \
+            and len(sums) == 4 else None
         if st.global_step != st.epoch * self.steps_per_epoch + st.step_in_epoch:
             raise CheckpointError(
                 f"{str(self.last_path)!r} is at epoch {st.epoch}, step {st.step_in_epoch} (global step "
@@ -517,12 +521,13 @@ class Trainer:
                  f"continue it", cfg.quiet)
         with StopSignals() as self.signals:
             while st.epoch < cfg.epochs and self.stop_reason is None:
+                meter = None
                 if self._limit_reached():
                     self.stop_reason = "max-steps"
                 else:
                     meter = self.train_epoch()
                 if self.stop_reason is not None and st.step_in_epoch < self.steps_per_epoch:
-                    self._save_position()  # mid-epoch (or before its first step): stop here
+                    self._save_position(meter)  # mid-epoch (or before its first step): stop here
                     break
                 self.end_epoch(meter)  # (a stop on an epoch's last step finishes the epoch, then stops)
                 if self.stop_reason is None and st.epoch < cfg.epochs and _any_rank(self.signals.reason is not None,
@@ -561,6 +566,10 @@ class Trainer:
         self.sampler.set_epoch(st.epoch, st.step_in_epoch * self.per_rank_batch)
         self.ddp.train()
         meter = _EpochMeter(self.device, st.global_step)
+        if self._resume_sums is not None:  # the steps of this epoch before a mid-epoch stop
+            if self.rank == 0:  # (global sums: the other ranks add nothing to them)
+                meter.sums = [float(x) for x in self._resume_sums]
+            self._resume_sums = None
         bar = None
         if cfg.progress and self.rank == 0 and not cfg.quiet:
             from tqdm import tqdm
@@ -756,12 +765,14 @@ class Trainer:
             return f"{self.last_path} holds the state after epoch {self.state.epoch}"
         return f"no checkpoint was written yet: {self.out} holds no last.pt"
 
-    def _save_position(self) -> None:
-        """last.pt at the current (mid-epoch) position, after a stop request."""
+    def _save_position(self, meter: Optional["_EpochMeter"]) -> None:
+        """last.pt at the current (mid-epoch) position, after a stop request; it keeps the epoch's
+        loss sums so far (over all ranks), so that the resumed epoch's logged means cover all its steps."""
         st = self.state
         self._check_weights(f"at epoch {st.epoch + 1}, step {st.step_in_epoch}")
+        sums = meter.global_sums() if meter is not None else self._resume_sums
         if self.rank == 0:
-            save_checkpoint(self.last_path, self._checkpoint())
+            save_checkpoint(self.last_path, {**self._checkpoint(), "epoch_sums": sums})
         _log(f"[grt] stopped by {self._why()} at epoch {st.epoch + 1}, step {st.step_in_epoch}/"
              f"{self.steps_per_epoch} (global step {st.global_step}); saved {self.last_path}; continue with "
              f"grt train --resume {self.out}", self.cfg.quiet)
@@ -860,6 +871,13 @@ class _EpochMeter:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         self.seconds = time.perf_counter() - self.t0
+
+    def global_sums(self) -> List[float]:
+        """The loss sums and finite-batch count so far, summed over all ranks."""
+        sums = torch.tensor(self.sums, dtype=torch.float64, device=self.device)
+        if gdist.is_initialized() and gdist.world_size() > 1:
+            torch.distributed.all_reduce(sums)
+        return sums.cpu().tolist()
 
     def summary(self) -> dict:
         """Mean losses and throughput over all ranks."""

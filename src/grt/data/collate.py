@@ -167,6 +167,10 @@ class FeatureNormalizer:
         self.std = None if std is None else torch.as_tensor(std, dtype=torch.float64).reshape(-1)
         if self.mean is not None and self.std is not None and self.mean.shape != self.std.shape:
             raise ValueError(f"mean {tuple(self.mean.shape)} and std {tuple(self.std.shape)} differ in shape")
+        if self.mean is not None and not bool(torch.isfinite(self.mean).all()):
+            raise ValueError(f"FeatureNormalizer: mean must be finite, got {self.mean.tolist()}")
+        if self.std is not None and not bool((torch.isfinite(self.std) & (self.std > 0)).all()):
+            raise ValueError(f"FeatureNormalizer: std must be finite and > 0, got {self.std.tolist()}")
         self.names = None if names is None else tuple(names)
         self.eps = float(eps)
 
@@ -184,20 +188,25 @@ class FeatureNormalizer:
         else:
             ids = np.arange(n)
         get = getattr(dataset, "load", None) or dataset.__getitem__
-        s = s2 = None
+        s = s2 = shift = None
         count = 0
         for i in ids:
             f = np.asarray(get(int(i))["features"], dtype=np.float64)
-            if s is None:
-                s = np.zeros(f.shape[1])
-                s2 = np.zeros(f.shape[1])
-            s += f.sum(0)
-            s2 += (f * f).sum(0)
-            count += len(f)
+            if not np.isfinite(f).all():
+                raise ValueError(f"FeatureNormalizer.fit: item {int(i)} has NaN or inf features")
+            if shift is None and len(f):
+                # sums about a shift near the mean (the first cloud's): E[x^2] - E[x]^2 about 0 would
+                # lose the variance of columns far from 0 (1e9 +- 0.5 gave a std of 1)
+                shift, s, s2 = f.mean(0), np.zeros(f.shape[1]), np.zeros(f.shape[1])
+            if len(f):
+                d = f - shift
+                s += d.sum(0)
+                s2 += (d * d).sum(0)
+                count += len(f)
         if count == 0:
             raise ValueError("FeatureNormalizer.fit: the dataset has no points")
-        mean = s / count
-        var = np.maximum(s2 / count - mean**2, 0.0)
+        mean = shift + s / count
+        var = np.maximum(s2 / count - (s / count) ** 2, 0.0)
         std = np.sqrt(var)
         std[std < self.eps] = 1.0
         self.mean = torch.as_tensor(mean)

@@ -370,7 +370,8 @@ class RadarScenes(torch.utils.data.Dataset):
         cache_dir: where the per-sequence cloud index is cached (default:
             :func:`default_cache_dir`, outside the data set; see the module doc).
         sequences: optional iterable of sequence names (``"sequence_3"``) or
-            numbers to restrict to (intersected with the split).
+            numbers (or one of them) to restrict to, intersected with the split;
+            a name that is not in ``sequences.json`` raises ``ValueError``.
         progress: show a tqdm bar while indexing (default: only on a terminal).
 
     Item (``__getitem__``), for a cloud of ``n`` points, oldest scan first:
@@ -412,7 +413,12 @@ class RadarScenes(torch.utils.data.Dataset):
             raise RadarScenesError(f"malformed {seq_json}: {type(e).__name__}: {e}") from e
         names = [n for n in cats if split == "all" or split_of(n, cats[n]) == split]
         if sequences is not None:
+            if isinstance(sequences, (str, int)):  # one name or number, not its characters or digits
+                sequences = [sequences]
             want = {s if isinstance(s, str) else f"sequence_{int(s)}" for s in sequences}
+            unknown = sorted(want - set(cats))
+            if unknown:  # a misspelt name would otherwise just select nothing
+                raise ValueError(f"sequences: {unknown} are not in {seq_json}")
             names = [n for n in names if n in want]
         self.sequence_names = sorted(names, key=sequence_number)
         self.categories = {n: cats[n] for n in self.sequence_names}
