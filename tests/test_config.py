@@ -173,6 +173,7 @@ def test_foreign_files_are_not_grt_checkpoints(tmp_path):
     (dict(patience=-1), "--patience"), (dict(log_every=0), "--log-every"),
     (dict(amp="no"), "--amp must be true or false"), (dict(augment="false"), "--augment must be true or false"),
     (dict(cuda_graphs=1), "--cuda-graphs must be true or false"), (dict(quiet=None), "--quiet"),
+    (dict(resume=True, overwrite=True), "--overwrite must be off with --resume"),
 ])
 def test_train_config_refuses_bad_values(bad, flag):
     with pytest.raises(ValueError, match=flag):

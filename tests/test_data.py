@@ -734,6 +734,10 @@ def test_collate_errors():
     bad["labels"] = bad["labels"][:2]
     with pytest.raises(ValueError, match=r"items\[0\]"):
         collate([bad])
+    floats = _item(3)
+    floats["labels"] = np.array([0.0, 1.7, np.nan])  # a cast would give 1 and the lowest int64
+    with pytest.raises(TypeError, match=r"items\[1\]\['labels'\] must hold integer class ids"):
+        collate([_item(3), floats])
 
 
 def test_feature_normalizer(synth, tmp_path):

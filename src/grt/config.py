@@ -137,6 +137,8 @@ class TrainConfig:
                    "off with --cuda-graphs (for compiled graphs use --compile --compile-mode reduce-overhead)")
             _check(not (self.amp and self.amp_dtype == "fp16"), "--amp-dtype", self.amp_dtype,
                    "bf16 with --cuda-graphs --amp (fp16's gradient scaler reads the device every step)")
+        _check(not (self.resume and self.overwrite), "--overwrite", self.overwrite,
+               "off with --resume (--resume continues the run in --out, --overwrite starts it over)")
         _check(self.on_nonfinite in ON_NONFINITE, "--on-nonfinite", self.on_nonfinite, " or ".join(ON_NONFINITE))
         _check(isinstance(self.model, ModelConfig), "model", self.model, "a grt.nn.model.ModelConfig")
         self.model = dataclasses.replace(self.model, in_channels=len(self.features), num_classes=len(CLASS_NAMES))

@@ -29,6 +29,9 @@ def _as_tensor(x, dtype, key, i):
         raise ValueError(f"collate: items[{i}]['features'] must be (n, F), got shape {tuple(t.shape)}")
     if key == "labels" and t.dim() != 1:
         raise ValueError(f"collate: items[{i}]['labels'] must be (n,), got shape {tuple(t.shape)}")
+    if key == "labels" and (t.is_floating_point() or t.is_complex() or t.dtype == torch.bool):
+        # a cast would turn 1.7 into 1 and NaN into the lowest int64, silently
+        raise TypeError(f"collate: items[{i}]['labels'] must hold integer class ids, got dtype {t.dtype}")
     return t.to(dtype)
 
 
