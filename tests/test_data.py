@@ -761,26 +761,15 @@ def test_feature_normalizer(synth, tmp_path):
         FeatureNormalizer()(f)
 
 
-class _Features(torch.utils.data.Dataset):
-    def __init__(self, arrays):
-        self.arrays = arrays
-
-    def __len__(self):
-        return len(self.arrays)
-
-    def __getitem__(self, i):
-        return {"features": self.arrays[i]}
-
-
 def test_feature_normalizer_far_from_zero_bad_values_and_bad_state():
     rng = np.random.default_rng(4)
     far = [1e9 + rng.normal(0, 0.5, (200, 2)) for _ in range(3)]
-    norm = FeatureNormalizer().fit(_Features(far))
+    norm = FeatureNormalizer().fit([{"features": f} for f in far])
     np.testing.assert_allclose(norm.std.numpy(), np.concatenate(far).std(0), rtol=1e-6)  # not 1.0
     bad = [rng.normal(size=(5, 2)), rng.normal(size=(4, 2))]
     bad[1][2, 0] = np.nan
     with pytest.raises(ValueError, match="item 1 has NaN or inf features"):
-        FeatureNormalizer().fit(_Features(bad))
+        FeatureNormalizer().fit([{"features": f} for f in bad])
     for mean, std, match in (([0, 0], [1, 0], "std must be finite and > 0"), ([0, 0], [1, -1], "std must"),
                              ([0, np.nan], [1, 1], "mean must be finite"), ([0, 0], [np.inf, 1], "std must")):
         with pytest.raises(ValueError, match=match):

@@ -573,12 +573,7 @@ class Predictor:
                 "rcs": np.concatenate([s.rcs for s in scans])}
         points = np.stack([x, y], axis=1)
         features = np.stack([cols[f] for f in self.feature_names], axis=1).astype(np.float32, copy=False)
-        if not (np.isfinite(points).all() and np.isfinite(features).all()):
-            self.num_skipped += 1
-            warnings.warn(f"Predictor.push_scan: skipped a frame with NaN/inf in a used field "
-                          f"({self.num_skipped} skipped so far)", stacklevel=3)
-            return None
-        try:
+        try:  # (every used field passed the screen above, so points and features are finite)
             out = self.predict(points, features, return_probs=return_probs)
         except NonFiniteOutputError as exc:
             self.num_skipped += 1

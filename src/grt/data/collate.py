@@ -197,15 +197,16 @@ class FeatureNormalizer:
             f = np.asarray(get(int(i))["features"], dtype=np.float64)
             if not np.isfinite(f).all():
                 raise ValueError(f"FeatureNormalizer.fit: item {int(i)} has NaN or inf features")
-            if shift is None and len(f):
+            if not len(f):
+                continue
+            if shift is None:
                 # sums about a shift near the mean (the first cloud's): E[x^2] - E[x]^2 about 0 would
                 # lose the variance of columns far from 0 (1e9 +- 0.5 gave a std of 1)
                 shift, s, s2 = f.mean(0), np.zeros(f.shape[1]), np.zeros(f.shape[1])
-            if len(f):
-                d = f - shift
-                s += d.sum(0)
-                s2 += (d * d).sum(0)
-                count += len(f)
+            d = f - shift
+            s += d.sum(0)
+            s2 += (d * d).sum(0)
+            count += len(f)
         if count == 0:
             raise ValueError("FeatureNormalizer.fit: the dataset has no points")
         mean = shift + s / count

@@ -9,6 +9,7 @@ import operator
 from dataclasses import dataclass
 from typing import Any, Iterator, Mapping, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -54,9 +55,7 @@ def _positive_int(name: str, value) -> int:
 
 def _flag(name: str, value) -> bool:
     """``value`` as a bool: ``True``/``False`` (also numpy's, and the ints 0 and 1), else ValueError."""
-    if isinstance(value, bool) or (type(value).__name__ == "bool_" and hasattr(value, "item")):
-        return bool(value)
-    if isinstance(value, int) and value in (0, 1):
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, int) and value in (0, 1)):
         return bool(value)
     raise ValueError(f"ModelConfig: {name} must be true or false, got {value!r}")
 

@@ -133,5 +133,4 @@ def segment_softmax(scores: torch.Tensor, offset: torch.Tensor, mask: torch.Tens
     B = offset.shape[0]
     # batch_from_offsets checks host-readable offsets (one cloud too: its end must be N)
     ids = batch_from_offsets(offset, scores.shape[0]) if B > 1 or host_readable(offset) else None
-    ids = None if B == 1 else ids
-    return segment_softmax_ids(scores, ids, B, mask=mask, mean_one=mean_one)
+    return segment_softmax_ids(scores, None if B == 1 else ids, B, mask=mask, mean_one=mean_one)

@@ -125,12 +125,7 @@ def gaussian_vector_attention(
     if reference_enabled():
         _check_for_twin(q, k, v, pe, idx, check_idx)
         return _ref_attention.gaussian_vector_attention(q, k, v, pe, idx, mode, pe_in_value)
-    if (
-        check_idx is not False
-        and not torch.compiler.is_compiling()
-        and (check_idx or _C.check_device_values())
-        and _device_idx_checkable(idx, check_idx)
-    ):
+    if _device_check_due(idx, check_idx):
         _CHECK_IDX(idx, k)
     return _FWD(q, k, v, pe, idx, mode, pe_in_value)[0]
 
@@ -143,9 +138,16 @@ def _check_for_twin(q, k, v, pe, idx, check_idx) -> None:
     if all(isinstance(t, torch.Tensor) for _, t in tensors) and len({t.dtype for _, t in tensors}) > 1:
         raise TypeError("gaussian_vector_attention: q, k, v and pe must share one dtype, got "
                         + ", ".join(f"{name} {t.dtype}" for name, t in tensors))
-    if isinstance(idx, torch.Tensor) and isinstance(k, torch.Tensor) and not torch.compiler.is_compiling() \
-            and (idx.is_cpu or (check_idx is not False and (check_idx or _C.check_device_values()))):
+    if isinstance(idx, torch.Tensor) and isinstance(k, torch.Tensor) and (
+            (idx.is_cpu and not torch.compiler.is_compiling()) or _device_check_due(idx, check_idx)):
         _CHECK_IDX(idx, k)
+
+
+def _device_check_due(idx, check_idx) -> bool:
+    """Whether a CUDA index gets the opt-in range check (see ``check_idx``); CPU indices are
+    checked inside the forward kernel."""
+    return (check_idx is not False and not torch.compiler.is_compiling()
+            and bool(check_idx or _C.check_device_values()) and _device_idx_checkable(idx, check_idx))
 
 
 def _device_idx_checkable(idx, check_idx) -> bool:

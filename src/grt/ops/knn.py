@@ -75,10 +75,11 @@ def _differentiable_dist2(query: torch.Tensor, ref: torch.Tensor, idx: torch.Ten
     """``dist2`` recomputed from ``idx`` with PyTorch ops, so that it carries the gradient of the
     squared distances in ``query`` and ``ref`` (the kernel's output has none); padding keeps
     ``+inf`` and a zero gradient.  The indices are not differentiable."""
+    from ..packed import relative_positions  # grt.packed imports grt.ops
+
     if ref.shape[0] == 0 or idx.numel() == 0:
         return dist2.detach()
-    diff = query.unsqueeze(1) - ref.index_select(0, idx.clamp_min(0).reshape(-1)).view(*idx.shape, ref.shape[1])
-    return torch.where(idx >= 0, diff.square().sum(-1), dist2.detach())
+    return torch.where(idx >= 0, relative_positions(query, ref, idx).square().sum(-1), dist2.detach())
 
 
 @torch.library.register_fake("grt::knn")
