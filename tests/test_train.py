@@ -1114,3 +1114,54 @@ def test_an_epoch_resumed_mid_way_logs_the_means_of_all_its_steps(tmp_path):
     assert [r["epoch"] for r in cut] == [1]
     for key in ("loss", "lovasz", "ce"):
         assert cut[0][key] == pytest.approx(full[0][key], rel=1e-6), key
+
+
+def test_demo_regenerates_data_made_with_other_settings(tmp_path, capsys, monkeypatch):
+    """`grt demo` reuses its synthetic data only when the tree's record says it was made with the
+    --sequences and --seed asked for; other settings (or no record) are generated over."""
+    import grt.train
+    from grt.data import synthetic
+
+    calls = []
+
+    def fake_generate(out_dir, sequences, seed, **kw):
+        calls.append((sequences, seed))
+        data = Path(out_dir) / "data"
+        data.mkdir(parents=True, exist_ok=True)
+        (data / "sequences.json").write_text("{}")
+        (data / synthetic.GENERATION_RECORD).write_text(json.dumps(synthetic.generation_settings(sequences, seed)))
+
+    class Stop(Exception):
+        pass
+
+    def stop_training(cfg):
+        raise Stop
+
+    monkeypatch.setattr(synthetic, "generate", fake_generate)
+    monkeypatch.setattr(grt.train, "train", stop_training)
+    out = tmp_path / "demo"
+
+    def demo(*flags):
+        with pytest.raises(Stop):
+            _main(capsys, "demo", "--out", str(out), *flags)
+        return capsys.readouterr().out
+
+    assert "generating 3 synthetic" in demo("--sequences", "3") and calls == [(3, 0)]
+    assert "reusing" in demo("--sequences", "3") and calls == [(3, 0)]
+    printed = demo("--sequences", "3", "--seed", "5")
+    assert "made with 3 sequences, seed 0" in printed and calls == [(3, 0), (3, 5)]
+    assert "reusing" in demo("--sequences", "3", "--seed", "5") and len(calls) == 2
+    (out / "synthetic" / "data" / synthetic.GENERATION_RECORD).unlink()  # a tree made before the record
+    assert "unrecorded settings" in demo("--sequences", "3", "--seed", "5") and len(calls) == 3
+
+
+def test_generate_records_its_settings(tmp_path):
+    from grt.data import synthetic
+
+    synthetic.generate(tmp_path, sequences=2, seed=4, duration=1.0, effects=synthetic.Effects(ghosts=False))
+    rec = synthetic.read_generation_settings(tmp_path)
+    assert rec == synthetic.generation_settings(2, 4, 1.0, synthetic.Effects(ghosts=False))
+    assert rec["effects"]["ghosts"] is False and rec["seed"] == 4
+    assert rec != synthetic.generation_settings(2, 4, 1.0)
+    (tmp_path / "data" / synthetic.GENERATION_RECORD).write_text("{not json")
+    assert synthetic.read_generation_settings(tmp_path) is None

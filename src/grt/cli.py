@@ -437,9 +437,16 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data_root = out / "synthetic"
-    if (data_root / "data" / "sequences.json").is_file():
-        print(f"[demo] 1/4 reusing synthetic data in {data_root}")
+    wanted = synthetic.generation_settings(args.sequences, args.seed)
+    found = synthetic.read_generation_settings(data_root)
+    if found == wanted and (data_root / "data" / "sequences.json").is_file():
+        print(f"[demo] 1/4 reusing synthetic data in {data_root} ({args.sequences} sequences, seed {args.seed})")
     else:
+        if found is not None or (data_root / "data").exists():
+            made = ("unrecorded settings" if found is None else
+                    f"{found.get('sequences')} sequences, seed {found.get('seed')}")
+            print(f"[demo] 1/4 the synthetic data in {data_root} was made with {made}; "
+                  f"--sequences {args.sequences} --seed {args.seed} asks for other data: writing it over")
         print(f"[demo] 1/4 generating {args.sequences} synthetic sequences in {data_root} ...", flush=True)
         synthetic.generate(data_root, sequences=args.sequences, seed=args.seed)
     t_data = time.perf_counter() - t_start

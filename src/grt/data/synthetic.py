@@ -71,7 +71,7 @@ import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -1115,6 +1115,29 @@ def _write_sequence(args):
                                              "label_counts": np.bincount(lab, minlength=12).tolist()}
 
 
+# written last by :func:`generate` into ``<out_dir>/data``: the settings that made the tree
+GENERATION_RECORD = "synthetic.json"
+
+
+def generation_settings(sequences: int, seed: int, duration: float | None = None,
+                        effects: Effects | None = None) -> dict:
+    """The settings :func:`generate` records in ``data/synthetic.json`` (compare with
+    :func:`read_generation_settings` to tell whether a tree on disk was made with them)."""
+    effects = Effects() if effects is None else effects
+    return {"generator": "grt.data.synthetic", "sequences": int(sequences), "seed": int(seed),
+            "duration": None if duration is None else float(duration), "effects": asdict(effects)}
+
+
+def read_generation_settings(out_dir) -> dict | None:
+    """The settings recorded by :func:`generate` under ``out_dir``, or ``None`` when there is no
+    readable record (a tree made before the record existed, or one that is not synthetic)."""
+    try:
+        d = json.loads((Path(out_dir) / "data" / GENERATION_RECORD).read_text())
+    except (OSError, ValueError):
+        return None
+    return d if isinstance(d, dict) else None
+
+
 def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | None = None,
              workers: int | None = None, effects: Effects | None = None, verbose: bool = False) -> Path:
     """Write a synthetic RadarScenes tree under ``<out_dir>/data`` and return ``Path(out_dir)``.
@@ -1162,6 +1185,8 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
     atomic_write_text(data / "sequences.json", json.dumps({"n_sequences": len(seqs), "sequences": seqs}, indent=1))
     atomic_write_text(data / "sensors.json", json.dumps(
         {f"radar_{k}": {"id": k, "x": v[0], "y": v[1], "yaw": v[2]} for k, v in DEFAULT_MOUNTINGS.items()}, indent=1))
+    atomic_write_text(data / GENERATION_RECORD, json.dumps(
+        generation_settings(sequences, seed, duration, effects), indent=1))
     if verbose:
         rows = sum(r["rows"] for _, _, r in results)
         counts = np.sum([r["label_counts"] for _, _, r in results], axis=0)
