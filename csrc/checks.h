@@ -107,22 +107,23 @@ inline bool values_on_host(const at::Tensor& t) { return t.device().is_cpu() || 
 inline at::Tensor host_offsets(const at::Tensor& off) { return off.to(at::kCPU, at::kLong).contiguous(); }
 
 // Offset values: >= 0, non-decreasing, last == `last` (`what` says what that
-// number is).  An empty offset is legal only when `last` == 0.
+// number is).  An empty offset is legal only when `last` == 0.  `op` (e.g.
+// "segment_softmax: ") starts each message once; `name` is the argument.
 inline void check_offset_values(const at::Tensor& host, const char* name, int64_t last, const char* what,
-                                int64_t rows) {
+                                int64_t rows, const char* op = "") {
   const int64_t* p = host.data_ptr<int64_t>();
   const int64_t b = host.numel();
   const std::string hint = batch_vector_hint(name, b, rows);
   if (b == 0) {
-    TORCH_CHECK_VALUE(last == 0, name, " is empty (no clouds) but ", what, " is ", last);
+    TORCH_CHECK_VALUE(last == 0, op, name, " is empty (no clouds) but ", what, " is ", last);
     return;
   }
-  TORCH_CHECK_VALUE(p[0] >= 0, name, " must be non-negative, ", name, "[0] = ", p[0], hint);
+  TORCH_CHECK_VALUE(p[0] >= 0, op, name, " must be non-negative, ", name, "[0] = ", p[0], hint);
   for (int64_t i = 1; i < b; ++i) {
-    TORCH_CHECK_VALUE(p[i] >= p[i - 1], name, " must be non-decreasing (cumulative end row of each cloud), ", name,
-                      "[", i, "] = ", p[i], " < ", name, "[", i - 1, "] = ", p[i - 1], hint);
+    TORCH_CHECK_VALUE(p[i] >= p[i - 1], op, name, " must be non-decreasing (cumulative end row of each cloud), ",
+                      name, "[", i, "] = ", p[i], " < ", name, "[", i - 1, "] = ", p[i - 1], hint);
   }
-  TORCH_CHECK_VALUE(p[b - 1] == last, name, "[-1] must equal ", what, " (", last, "), got ", p[b - 1], hint);
+  TORCH_CHECK_VALUE(p[b - 1] == last, op, name, "[-1] must equal ", what, " (", last, "), got ", p[b - 1], hint);
 }
 
 // Largest |coordinate| whose squared distances cannot overflow: with
@@ -415,7 +416,7 @@ inline void check_segment_inputs(const at::Tensor& scores, const at::Tensor& off
   TORCH_CHECK_VALUE(k <= INT32_MAX && scores.size(-1) <= INT32_MAX, GRT_SEGSM "K and C must be < 2^31, got ",
                     scores.sizes());
   if (values_on_host(offset))
-    check_offset_values(host_offsets(offset), GRT_SEGSM "offset", n, "the number of rows of scores", n);
+    check_offset_values(host_offsets(offset), "offset", n, "the number of rows of scores", n, GRT_SEGSM);
 }
 
 // The mask's data for the kernels (a contiguous copy kept alive in `keep` if needed), or nullptr

@@ -160,8 +160,11 @@ def test_double_backward_raises():
 def test_bad_arguments_name_the_argument(bad, match, exc):
     args = dict(scores=torch.zeros(4, 2, 3), offset=torch.tensor([4]), mask=None)
     args.update(bad)
-    with pytest.raises(exc, match=match):
+    with pytest.raises(exc, match=match) as info:
         grt.ops.segment_softmax(args["scores"], args["offset"], args["mask"])
+    message = str(info.value)
+    # the op's name starts the message once, however often the argument is named in it
+    assert message.startswith("segment_softmax: ") and message.count("segment_softmax") == 1, message
 
 
 @pytest.mark.parametrize("device", DEVICES)
