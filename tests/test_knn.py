@@ -159,6 +159,34 @@ def test_knn_dist2_gradient(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_knn_dist2_gradient_keeps_nan_in_its_point(device):
+    """A NaN point gives no gradient to other points: not across clouds (padding gathers row 0 of
+    the whole tensor, here the NaN one) and not within its cloud (its pairs are never returned)."""
+    nan = float("nan")
+    cases = (
+        ([[nan, 0.0], [5.0, 5.0], [6.0, 5.0]], [1, 2], 3, [[0.0, 0.0], [-4.0, 0.0], [4.0, 0.0]]),
+        ([[0.0, 0.0], [1.0, 0.0], [nan, 5.0]], [2, 1], 2, [[-4.0, 0.0], [4.0, 0.0], [0.0, 0.0]]),
+        ([[0.0, 0.0], [1.0, 0.0], [nan, 5.0], [3.0, 0.0]], [4], 3, None),
+    )
+    for rows, sizes, k, expected in cases:
+        for fn in (grt.ops.knn, ref.knn):
+            p = torch.tensor(rows, dtype=torch.float64, device=device, requires_grad=True)
+            off = make_offset(sizes, device=device)
+            idx, dist2 = fn(p, off, p, off, k)
+            dist2[idx >= 0].sum().backward()
+            finite = ~torch.isnan(p.detach()).any(1)
+            assert torch.isfinite(p.grad[finite]).all(), (fn, rows, p.grad)
+            if expected is not None:
+                assert torch.equal(p.grad.cpu(), torch.tensor(expected, dtype=torch.float64)), (fn, p.grad)
+            else:  # one cloud with a NaN point: the finite points' gradient is the one without it
+                q = p.detach()[finite].clone().requires_grad_()
+                qoff = make_offset([int(finite.sum())], device=device)
+                qidx, qd = fn(q, qoff, q, qoff, k)
+                qd[qidx >= 0].sum().backward()
+                assert torch.allclose(p.grad[finite], q.grad), (fn, p.grad, q.grad)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_knn_mixed_offsets_non_contiguous(device):
     query, qoff, points, off = _batch(device, torch.float32, 4, sizes=[30, 0, 12], seed=9)
     q2, p2 = query[:, 1::2], points.t().contiguous().t()[:, :2]

@@ -186,15 +186,19 @@ def knn(
     for (qs, qe), (rs, re) in zip(_bounds(query_offset), _bounds(ref_offset)):
         if qe == qs or re == rs:
             continue
-        d = sqdist_rows(query[qs:qe, None, :], ref[rs:re])  # (mq, nr)
+        with torch.no_grad():  # the order only; the chosen distances are recomputed below
+            d = sqdist_rows(query[qs:qe, None, :], ref[rs:re])  # (mq, nr)
         nan = torch.isnan(d)
         # Order: valid pairs by (distance, column); NaN pairs last (then dropped).
         order = torch.sort(torch.where(nan, torch.full_like(d, math.inf), d), dim=1, stable=True).indices
         order = torch.gather(order, 1, torch.sort(torch.gather(nan, 1, order).to(torch.int8), dim=1, stable=True).indices)
         kk = min(k, re - rs)
         top = order[:, :kk]
-        top_d = torch.gather(d, 1, top)
         top_nan = torch.gather(nan, 1, top)
+        # the chosen pairs' distances, differentiable, NaN pairs zeroed before the square (their
+        # gradient would be 0 * NaN); the same formula as d, so the same values
+        diff = torch.where(top_nan[..., None], 0.0, query[qs:qe, None, :] - ref[rs + top])
+        top_d = sqdist_rows(diff, torch.zeros_like(diff[:1, :1]))
         idx[qs:qe, :kk] = torch.where(top_nan, torch.full_like(top, -1), top + rs)
         dist2[qs:qe, :kk] = torch.where(top_nan, torch.full_like(top_d, math.inf), top_d)
     return idx, dist2

@@ -79,7 +79,11 @@ def _differentiable_dist2(query: torch.Tensor, ref: torch.Tensor, idx: torch.Ten
 
     if ref.shape[0] == 0 or idx.numel() == 0:
         return dist2.detach()
-    return torch.where(idx >= 0, relative_positions(query, ref, idx).square().sum(-1), dist2.detach())
+    valid = idx >= 0
+    # padding gathers ref[0] (of any cloud, maybe NaN): zero its vector before squaring, so that no
+    # 0 * NaN of square's backward reaches ref[0] or the query (the where after it would not stop it)
+    rel = torch.where(valid[..., None], relative_positions(query, ref, idx), 0.0)
+    return torch.where(valid, rel.square().sum(-1), dist2.detach())
 
 
 @torch.library.register_fake("grt::knn")
