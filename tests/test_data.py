@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from grt.data import (CLASS_NAMES, FEATURE_NAMES, IGNORE_INDEX, DataWarning, FeatureNormalizer, RadarScenes,
-                      RadarScenesError, build_clouds, collate, default_cache_dir, plot_cloud, split_of, spread_indices,
-                      synthetic, transforms)
+                      RadarScenesError, build_clouds, collate, default_cache_dir, map_labels, plot_cloud, split_of,
+                      spread_indices, synthetic, transforms)
 
 STATIC = CLASS_NAMES.index("static")
 # the generated sequences' first scans precede the odometry (NaN x_seq): the reader warns about them
@@ -381,6 +381,68 @@ def test_missing_and_malformed_files(synth, tmp_path):
     with pytest.raises(RadarScenesError, match="vr_compensated") as e:
         RadarScenes(tmp_path, "train", cache_dir=_cache(tmp_path), progress=False)
     assert str(d) in str(e.value)
+
+
+def test_rows_no_scan_lists_are_reported(synth, tmp_path):
+    """radar_data rows outside every scan's radar_indices are never read: the loader says how many
+    (also when the index comes from the cache), instead of dropping them silently."""
+    data = tmp_path / "data"
+    shutil.copytree(synth / "data", data)
+    full = RadarScenes(tmp_path, "val", cache_dir=_cache(tmp_path), progress=False)
+    assert full.uncovered_rows == {}
+    p = data / "sequence_6" / "scenes.json"
+    sc = json.loads(p.read_text())
+    keys = list(sc["scenes"])
+    a, b = sc["scenes"][keys[3]]["radar_indices"]
+    del sc["scenes"][keys[3]]
+    p.write_text(json.dumps(sc))
+    for _ in range(2):  # built, then read from the cache
+        with pytest.warns(DataWarning, match=f"{b - a} rows of radar_data in 1 sequences belong to no scan"):
+            ds = RadarScenes(tmp_path, "val", cache_dir=_cache(tmp_path), progress=False)
+        assert ds.uncovered_rows == {"sequence_6": b - a}
+
+
+@pytest.mark.parametrize("field, value", [("odometry_index", 3.7), ("sensor_id", True), ("radar_indices", [0.5, 9])])
+def test_scenes_json_entries_must_be_whole_numbers(synth, tmp_path, field, value):
+    data = tmp_path / "data"
+    shutil.copytree(synth / "data", data)
+    p = data / "sequence_6" / "scenes.json"
+    sc = json.loads(p.read_text())
+    key = list(sc["scenes"])[2]
+    sc["scenes"][key][field] = value
+    p.write_text(json.dumps(sc))
+    with pytest.raises(RadarScenesError, match=f"sequence_6.*scan {key}: {field} must hold whole numbers"):
+        RadarScenes(tmp_path, "val", cache_dir=_cache(tmp_path), progress=False)
+    sc["scenes"][key][field] = float(3) if field == "odometry_index" else sc["scenes"][key][field]
+    if field == "odometry_index":  # a whole float is that number
+        p.write_text(json.dumps(sc))
+        assert len(RadarScenes(tmp_path, "val", cache_dir=_cache(tmp_path), progress=False)) > 0
+
+
+def test_float_label_ids_must_be_whole(synth, tmp_path):
+    """A float label_id column is read only where every value is a whole number: a cast made 10.6
+    "other" (ignored) and -0.5 "car"."""
+    assert map_labels(np.array([11.0, 0.0, 5.0])).tolist() == map_labels(np.array([11, 0, 5])).tolist()
+    for bad in ([10.6, 7.0], [-0.5], [float("nan")]):
+        with pytest.raises(ValueError, match="whole numbers"):
+            map_labels(np.array(bad))
+    with pytest.raises(TypeError, match="integer array"):
+        map_labels(np.array([b"1"]))
+    data = tmp_path / "data"
+    shutil.copytree(synth / "data", data)
+    d = data / "sequence_6" / "radar_data.h5"
+    with h5py.File(d, "r") as f:
+        rd, odo = f["radar_data"][...], f["odometry"][...]
+    dt = [(n, "<f4" if n == "label_id" else rd.dtype[n]) for n in rd.dtype.names]
+    new = np.empty(rd.shape, dtype=dt)
+    for n in rd.dtype.names:
+        new[n] = rd[n]
+    new["label_id"][new["label_id"] == 11] = 10.6
+    with h5py.File(d, "w") as f:
+        f["radar_data"] = new
+        f["odometry"] = odo
+    with pytest.raises(RadarScenesError, match="sequence_6.*label_id must hold whole numbers"):
+        RadarScenes(tmp_path, "val", cache_dir=_cache(tmp_path), progress=False)
 
 
 # ----------------------------------------------------------------------------- splits

@@ -58,9 +58,17 @@ SPLITS = ("train", "val", "test", "all")
 def map_labels(label_id: np.ndarray) -> np.ndarray:
     """Map raw ``label_id`` values ``(n,)`` to training labels ``(n,)`` int64.
 
-    Raises ``ValueError`` for ids outside ``0..11``.
+    Raises ``ValueError`` for ids outside ``0..11`` and for float ids that are not whole numbers
+    (a cast would truncate 10.6 to "other" and -0.5 to "car"), ``TypeError`` for other dtypes.
     """
-    label_id = np.asarray(label_id).astype(np.int64, copy=False)
+    label_id = np.asarray(label_id)
+    if label_id.dtype.kind == "f":
+        whole = np.isfinite(label_id) & (label_id == np.round(label_id))
+        if not whole.all():
+            raise ValueError(f"label_id must hold whole numbers, got {np.unique(label_id[~whole])[:5].tolist()}")
+    elif label_id.dtype.kind not in "iu":
+        raise TypeError(f"label_id must be an integer array, got dtype {label_id.dtype}")
+    label_id = label_id.astype(np.int64, copy=False)
     bad = (label_id < 0) | (label_id >= len(RAW_TO_CLASS))
     if bad.any():
         raise ValueError(f"label_id must be in 0..11, got {np.unique(label_id[bad])[:5].tolist()}")

@@ -63,7 +63,7 @@ SENSOR_IDS = (1, 2, 3, 4)
 RADAR_FIELDS = ("timestamp", "sensor_id", "x_seq", "y_seq", "vr_compensated", "rcs",
                 "label_id", "uuid", "track_id")
 ODOMETRY_FIELDS = ("timestamp", "x_seq", "y_seq", "yaw_seq")
-_INDEX_VERSION = 3
+_INDEX_VERSION = 4
 # bits of the per-cloud mask of unusable values, and the fields behind each
 _NAN_XY, _NAN_V, _NAN_RCS = 1, 2, 4
 _MASK_FIELDS = {_NAN_XY: "x_seq/y_seq/pose", _NAN_V: "vr_compensated", _NAN_RCS: "rcs"}
@@ -211,9 +211,11 @@ def _index_sequence(seq_dir: Path, name: str) -> dict:
             scenes = json.load(f)["scenes"]
         ts_keys = sorted(scenes, key=int)
         scan_ts = np.array([int(t) for t in ts_keys], dtype=np.int64)
-        scan_sensor = np.array([int(scenes[t]["sensor_id"]) for t in ts_keys], dtype=np.int64)
-        scan_rows = np.array([scenes[t]["radar_indices"] for t in ts_keys], dtype=np.int64).reshape(-1, 2)
-        scan_odo = np.array([int(scenes[t]["odometry_index"]) for t in ts_keys], dtype=np.int64)
+        scan_sensor = np.array([_whole(scenes[t]["sensor_id"], "sensor_id", t) for t in ts_keys], dtype=np.int64)
+        scan_rows = np.array([[_whole(i, "radar_indices", t) for i in scenes[t]["radar_indices"]]
+                              for t in ts_keys], dtype=np.int64).reshape(-1, 2)
+        scan_odo = np.array([_whole(scenes[t]["odometry_index"], "odometry_index", t) for t in ts_keys],
+                            dtype=np.int64)
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise RadarScenesError(f"{name}: malformed {scenes_path}: {type(e).__name__}: {e}") from e
 
@@ -272,8 +274,11 @@ def _index_sequence(seq_dir: Path, name: str) -> dict:
         raise RadarScenesError(f"{name}: {scenes_path} has scans of unknown sensors {unknown}")
     try:
         map_labels(cols["label_id"])
-    except ValueError as e:
+    except (TypeError, ValueError) as e:
         raise RadarScenesError(f"{name}: {h5_path} radar_data: {e}") from None
+
+    # rows that no scan covers are never read: counted, and reported by the loader
+    uncovered = int(n_rows - lens.sum())
 
     # per-scan counts of unusable values through cumulative sums over rows
     def scan_is_bad(*fields):
@@ -305,7 +310,16 @@ def _index_sequence(seq_dir: Path, name: str) -> dict:
         "pose": pose,
         "nan_mask": mask,
         "n_scans": np.int64(len(scan_ts)),
+        "uncovered_rows": np.int64(uncovered),
     }
+
+
+def _whole(value, field: str, scan: str) -> int:
+    """A whole number of a scan's entry in ``scenes.json`` (``3.0`` is 3; ``3.7``, ``true`` and
+    text raise ``ValueError``: a cast would silently pick another row)."""
+    if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
+        raise ValueError(f"scan {scan}: {field} must hold whole numbers, got {value!r}")
+    return int(value)
 
 
 def default_cache_dir(data_dir: str | os.PathLike) -> Path:
@@ -384,7 +398,9 @@ class RadarScenes(torch.utils.data.Dataset):
     Attributes: ``sequence_names``, ``num_skipped`` (clouds dropped for a NaN,
     infinite or implausible value in a used field), ``skipped_by_field``
     (``{"x_seq/y_seq/pose" | "vr_compensated" | "rcs": clouds}``, a cloud may
-    count under several), ``cloud_sequence`` / ``cloud_timestamp`` (per item).
+    count under several), ``uncovered_rows`` (``{sequence: rows}`` of ``radar_data`` that no scan
+    of ``scenes.json`` lists: never read, and warned about), ``cloud_sequence`` /
+    ``cloud_timestamp`` (per item).
     """
 
     def __init__(self, root, split: str = "train", features: Sequence[str] = FEATURE_NAMES,
@@ -427,10 +443,12 @@ class RadarScenes(torch.utils.data.Dataset):
         from tqdm.auto import tqdm
 
         need = _NAN_XY | (_NAN_V if "v" in features else 0) | (_NAN_RCS if "rcs" in features else 0)
-        rows, ts, pose, seq, masks = [], [], [], [], []
+        rows, ts, pose, seq, masks, uncovered = [], [], [], [], [], {}
         for k, name in enumerate(tqdm(self.sequence_names, desc=f"indexing RadarScenes {split}",
                                       unit="seq", disable=(not progress) if progress is not None else None)):
             idx = cache.get(self.data_dir / name, name)
+            if int(idx["uncovered_rows"]):
+                uncovered[name] = int(idx["uncovered_rows"])
             keep = (idx["nan_mask"] & need) == 0
             masks.append(idx["nan_mask"] & need)
             rows.append(idx["rows"][keep])
@@ -443,6 +461,12 @@ class RadarScenes(torch.utils.data.Dataset):
         self._pose = cat(pose, (0, 3), np.float64)
         self.cloud_sequence = cat(seq, (0,), np.int32)
         self._report_skipped(cat(masks, (0,), np.uint8))
+        self.uncovered_rows = uncovered
+        if uncovered:
+            first = ", ".join(f"{n}: {c}" for n, c in list(uncovered.items())[:3])
+            warnings.warn(f"RadarScenes({self.split!r}): {sum(uncovered.values())} rows of radar_data in "
+                          f"{len(uncovered)} sequences belong to no scan of their scenes.json and are not "
+                          f"read ({first}{', ...' if len(uncovered) > 3 else ''})", DataWarning)
         self._handles: dict = {}  # sequence name -> open h5py.File, least recently used first
         self._pid = None
 
