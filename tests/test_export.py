@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from conftest import make_offset
-from grt.checkpoint import CheckpointError, save_checkpoint
+from grt.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from grt.data import CLASS_NAMES, FEATURE_NAMES, FeatureNormalizer
 from grt.export import add_export_arguments, export_model, run_export
 from grt.nn import GaussianRadarTransformer
@@ -44,6 +44,8 @@ def test_export_round_trip_matches_eager(checkpoint, tmp_path):
     out = export_model(path, tmp_path / "sub" / "model.pt2")
     assert out.is_file() and [p.name for p in out.parent.iterdir()] == ["model.pt2"]  # no temporaries left
     program = torch.export.load(out).module()
+    with pytest.raises(CheckpointError, match=r"is a \.pt2 package \(grt export's output"):
+        load_checkpoint(out)  # the program where a checkpoint is expected: said so, not "corrupt"
     for sizes in ((300,), (5, 0, 77, 1), (16, 16, 16, 16, 16)):  # other N and B than the traced example
         points, features, offset = _batch(sizes, seed=len(sizes))
         with torch.no_grad():
@@ -104,3 +106,15 @@ def test_export_for_cuda_without_a_gpu_is_one_error_line(checkpoint, tmp_path, c
     err = capsys.readouterr().err
     assert rc == 2 and "grt export: error: --device cuda requested but no CUDA device is available" in err
     assert len(err.strip().splitlines()) == 1 and not (tmp_path / "m.pt2").exists()
+
+
+def test_export_refuses_to_write_over_its_checkpoint(checkpoint, tmp_path):
+    path, _, _ = checkpoint
+    copy = tmp_path / "best.pt"
+    copy.write_bytes(path.read_bytes())
+    link = tmp_path / "link.pt2"
+    link.symlink_to(copy)
+    for out in (copy, tmp_path / "." / "best.pt", link):
+        with pytest.raises(ValueError, match="is the checkpoint itself"):
+            export_model(copy, out)
+    assert copy.read_bytes() == path.read_bytes() and load_checkpoint(copy)["epoch"] == 1

@@ -1165,3 +1165,28 @@ def test_generate_records_its_settings(tmp_path):
     assert rec != synthetic.generation_settings(2, 4, 1.0)
     (tmp_path / "data" / synthetic.GENERATION_RECORD).write_text("{not json")
     assert synthetic.read_generation_settings(tmp_path) is None
+
+
+def test_synth_refuses_to_write_over_a_data_set_it_did_not_make(tmp_path, capsys):
+    """`grt synth --out` on a RadarScenes tree without the generator's record (the real data set,
+    say) is one error line and leaves the files as they were; --overwrite writes over it, and a
+    tree grt synth made is written over without it.  Bad --seed / --workers name the option."""
+    root = tmp_path / "real"
+    (root / "data").mkdir(parents=True)
+    (root / "data" / "sequences.json").write_text('{"sequences": {}}')
+    args = ["synth", "--out", str(root), "--sequences", "1", "--duration", "1", "--workers", "1"]
+    rc, out, err = _main(capsys, *args)
+    assert rc == 2 and "grt synth: error: out_dir=" in err and "did not make" in err and "--overwrite" in err
+    assert (root / "data" / "sequences.json").read_text() == '{"sequences": {}}'
+    assert list((root / "data").iterdir()) == [root / "data" / "sequences.json"]
+    rc, _, _ = _main(capsys, *args, "--overwrite")
+    assert rc == 0 and (root / "data" / "synthetic.json").is_file()
+    rc, _, _ = _main(capsys, *args, "--seed", "3")  # its own tree now
+    assert rc == 0 and json.loads((root / "data" / "synthetic.json").read_text())["seed"] == 3
+    for flag, value in (("--seed", "-5"), ("--workers", "0"), ("--sequences", "0")):
+        with pytest.raises(SystemExit):
+            _main(capsys, "synth", "--out", str(tmp_path / "x"), flag, value)
+        assert f"argument {flag}: expected an integer >= " in capsys.readouterr().err
+    from grt.data import synthetic
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+        synthetic.generate(tmp_path / "y", sequences=1, seed=-1)

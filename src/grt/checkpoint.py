@@ -137,8 +137,23 @@ def _read(path: Path, map_location) -> Any:
         raise CheckpointError(f"{str(path)!r} is not a grt checkpoint (it holds pickled Python objects; "
                               f"grt checkpoints hold tensors and plain values only)") from None
     except Exception as exc:  # damaged archive members, ...
+        if _is_pt2_package(path):
+            raise CheckpointError(f"{str(path)!r} is a .pt2 package (grt export's output: a torch.export program "
+                                  f"or an AOTInductor package), not a grt checkpoint: run it with torch.export.load(path).module() "
+                                  f"or torch._inductor.aoti_load_package(path), or pass grt train's best.pt or "
+                                  f"last.pt") from None
         raise CheckpointError(f"checkpoint {str(path)!r} is corrupt ({type(exc).__name__}: "
                               f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+
+
+def _is_pt2_package(path: Path) -> bool:
+    """Whether ``path`` is a PT2 archive (``torch.export.save`` / AOTInductor): a zip whose top folder
+    holds an ``archive_format`` entry."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any(n.count("/") == 1 and n.endswith("/archive_format") for n in z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
 
 
 def load_checkpoint(path, map_location="cpu") -> Dict[str, Any]:

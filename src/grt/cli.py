@@ -30,6 +30,8 @@ import time
 from pathlib import Path
 from typing import List, Optional
 
+from ._args import int_in as _int_in
+
 __all__ = ["main", "build_parser", "train_config_from_args"]
 
 # grt train flags that set fields of the model config (TrainConfig.model)
@@ -47,20 +49,6 @@ def _int_list(text: str):
     if not vals or any(v <= 0 for v in vals):
         raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
     return vals
-
-
-def _int_in(lo: int, hi: Optional[int] = None):
-    """argparse type: an int in ``[lo, hi]`` (no upper bound without ``hi``)."""
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if v < lo or (hi is not None and v > hi):
-            bound = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
-            raise argparse.ArgumentTypeError(f"expected an integer {bound}, got {v}")
-        return v
-    return parse
 
 
 def _positive_float(text: str) -> float:
@@ -268,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                    help="auto = CUDA if available, else CPU (default: %(default)s)")
     p.add_argument("--workers", type=_int_in(0), default=0, help="DataLoader worker processes (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of data generation and training (default: %(default)s)")
+    p.add_argument("--seed", type=_int_in(0), default=0, help="seed of data generation and training (default: %(default)s)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm progress bars")
 
     p = sub.add_parser("export", help="export a checkpoint as a .pt2 program (torch.export / AOTInductor)",
@@ -448,7 +436,7 @@ def cmd_demo(args) -> int:
             print(f"[demo] 1/4 the synthetic data in {data_root} was made with {made}; "
                   f"--sequences {args.sequences} --seed {args.seed} asks for other data: writing it over")
         print(f"[demo] 1/4 generating {args.sequences} synthetic sequences in {data_root} ...", flush=True)
-        synthetic.generate(data_root, sequences=args.sequences, seed=args.seed)
+        synthetic.generate(data_root, sequences=args.sequences, seed=args.seed, overwrite=True)  # its own folder
     t_data = time.perf_counter() - t_start
 
     print(f"[demo] 2/4 training a small GRT (widths {','.join(map(str, args.widths))}) for {args.epochs} epochs ...",

@@ -2,6 +2,9 @@
 
 :func:`export_model` turns a checkpoint into a ``torch.export`` program saved
 as ``.pt2`` (or, with ``aoti=True``, an AOTInductor package, also ``.pt2``).
+An ``out_path`` that is the checkpoint itself (a symbolic link to it too) is
+refused, and a ``.pt2`` given where a checkpoint is expected (``grt eval
+--checkpoint model.pt2``) is named as such, not as a corrupt checkpoint.
 
 The exported program
 --------------------
@@ -41,6 +44,7 @@ What the loading side needs
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -115,9 +119,12 @@ def export_model(checkpoint, out_path, *, aoti: bool = False, device="cpu") -> P
     from ._io import atomic_path
     from .predict import load_model
 
+    out_path = Path(out_path)
+    if out_path.resolve() == Path(checkpoint).resolve() or (
+            out_path.exists() and Path(checkpoint).exists() and os.path.samefile(out_path, checkpoint)):
+        raise ValueError(f"out_path {str(out_path)!r} is the checkpoint itself: writing there would destroy it")
     model, normalizer, _ = load_model(checkpoint, "cpu")
     program = export_program(ExportableGRT(model, normalizer), device)
-    out_path = Path(out_path)
     with atomic_path(out_path) as tmp:
         if aoti:
             with tempfile.TemporaryDirectory() as build:  # the package path must end in .pt2

@@ -76,6 +76,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._args import int_in
 from .._io import atomic_path, atomic_write_text
 from .labels import DEFAULT_MOUNTINGS, VAL_SEQUENCES
 
@@ -1139,7 +1140,8 @@ def read_generation_settings(out_dir) -> dict | None:
 
 
 def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | None = None,
-             workers: int | None = None, effects: Effects | None = None, verbose: bool = False) -> Path:
+             workers: int | None = None, effects: Effects | None = None, verbose: bool = False,
+             overwrite: bool = False) -> Path:
     """Write a synthetic RadarScenes tree under ``<out_dir>/data`` and return ``Path(out_dir)``.
 
     Args:
@@ -1149,16 +1151,26 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
         duration: seconds per sequence; default: drawn per sequence in 20-30 s.
         workers: processes used (default: ``min(2, cpu count)``).
         effects: the radar effects to simulate (default :class:`Effects`: all of them).
+        overwrite: write over a data set that this generator did not make (``data/sequences.json``
+            without ``data/synthetic.json``; refused otherwise, since that may be the real one).
+            A tree this generator made is always written over.
     """
     effects = Effects() if effects is None else effects
     if not isinstance(effects, Effects):
         raise TypeError(f"effects must be a grt.data.synthetic.Effects, got {type(effects).__name__}")
-    if sequences < 1:
-        raise ValueError(f"sequences must be >= 1, got {sequences}")
+    for name, value, low in (("sequences", sequences, 1), ("seed", seed, 0), ("workers", workers, 1)):
+        if value is None and name == "workers":
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     if duration is not None and not 1.0 <= duration <= 3600:
         raise ValueError(f"duration must be in [1, 3600] seconds, got {duration}")
     out = Path(out_dir)
     data = out / "data"
+    if (data / "sequences.json").exists() and read_generation_settings(out) is None and not overwrite:
+        raise FileExistsError(f"out_dir={str(out)!r}: {data} holds a data set that grt.data.synthetic did not "
+                              f"make (no {GENERATION_RECORD}); choose another folder, or write over it with "
+                              f"overwrite=True (grt synth --overwrite)")
     data.mkdir(parents=True, exist_ok=True)
     plan = sequence_plan(sequences)
     root = np.random.SeedSequence(seed)
@@ -1202,11 +1214,14 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``grt synth`` options to ``parser``."""
     parser.add_argument("--out", required=True, help="output folder (data/ is written inside)")
-    parser.add_argument("--sequences", type=int, default=12, help="number of sequences (default 12)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--sequences", type=int_in(1), default=12, help="number of sequences (default 12)")
+    parser.add_argument("--seed", type=int_in(0), default=0, help="random seed (default 0)")
     parser.add_argument("--duration", type=float, default=None,
                         help="seconds per sequence (default: 20-30 s drawn per sequence)")
-    parser.add_argument("--workers", type=int, default=None, help="processes (default min(2, cores))")
+    parser.add_argument("--workers", type=int_in(1), default=None, help="processes (default min(2, cores))")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="write over a data set in --out that grt synth did not make (refused without it; "
+                             "one it made is always written over)")
     parser.add_argument("--plot", action="store_true",
                         help="also render a bird's-eye view of one cloud to <out>/synth_cloud.png")
     return add_effect_arguments(parser)
@@ -1227,7 +1242,8 @@ def effects_from_args(args) -> Effects:
 def run(args) -> Path:
     """Run ``grt synth`` with parsed ``args`` (see :func:`add_arguments`)."""
     out = generate(args.out, sequences=args.sequences, seed=args.seed, duration=args.duration,
-                   workers=args.workers, effects=effects_from_args(args), verbose=True)
+                   workers=args.workers, effects=effects_from_args(args), verbose=True,
+                   overwrite=getattr(args, "overwrite", False))
     if getattr(args, "plot", False):
         path = plot_example(out)
         print(f"plot: {path}")
