@@ -452,3 +452,20 @@ def test_fps_cpu_vector_paths_agree(tmp_path):
         results.append(torch.load(path))
     for a, b in zip(*results):
         assert torch.equal(a, b)
+
+
+def test_offsets_given_as_lists_or_small_int_arrays():
+    """A list new_offset takes the dtype of a tensor offset (a list has none to mismatch); numpy
+    offsets of any integer dtype are read as their values; values beyond the offset's dtype raise."""
+    g = torch.Generator().manual_seed(5)
+    points = torch.rand(8, 2, generator=g)
+    want = grt.ops.fps(points, torch.tensor([3, 8]), torch.tensor([2, 4]))
+    assert torch.equal(grt.ops.fps(points, torch.tensor([3, 8], dtype=torch.int32), [2, 4]), want)
+    for dt in (np.uint8, np.int16, np.uint32):
+        assert torch.equal(grt.ops.fps(points, np.array([3, 8], dtype=dt), np.array([2, 4], dtype=dt)), want)
+    idx, _ = grt.ops.knn(points, np.array([3, 8], dtype=np.uint16), points, np.array([3, 8], dtype=np.int8), 2)
+    assert torch.equal(idx, grt.ops.knn(points, [3, 8], points, [3, 8], 2)[0])
+    with pytest.raises(ValueError, match="does not fit the torch.int32"):
+        grt.ops.fps(points, torch.tensor([3, 8], dtype=torch.int32), [2, 2**40])
+    with pytest.raises(TypeError, match="new_offset must have the dtype of offset"):  # two tensors: still checked
+        grt.ops.fps(points, torch.tensor([3, 8], dtype=torch.int32), torch.tensor([2, 4]))

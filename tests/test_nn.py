@@ -224,6 +224,10 @@ def test_gtl_rejects_bad_input():
         layer(points, features, offset.float())
     with pytest.raises(ValueError, match="D >= 2"):
         layer(points[:, :1], features, offset)
+    for dtype in (torch.float16, torch.bfloat16, torch.int64):  # named at the layer, not inside knn
+        with pytest.raises(TypeError, match=f"^GaussianTransformerLayer: points must be float32 or float64, got "
+                                            f"{dtype}"):
+            layer(points.to(dtype), features, offset)
     with pytest.raises(ValueError, match="mode"):
         GaussianTransformerLayer(8, mode="cosine")
     with pytest.raises(ValueError, match="neighbors"):

@@ -292,8 +292,8 @@ def check_packed(name: str, points: torch.Tensor, features: torch.Tensor | None,
     if point_dim is not None and points.shape[1] != point_dim:
         raise ValueError(f"{name}: points has D={points.shape[1]} coordinates but the module was built "
                          f"with point_dim={point_dim}")
-    if not points.is_floating_point():
-        raise TypeError(f"{name}: points must be a float tensor, got {points.dtype}")
+    if points.dtype not in (torch.float32, torch.float64):  # what fps and knn take (also under autocast)
+        raise TypeError(f"{name}: points must be float32 or float64, got {points.dtype}")
     if features is not None:
         _check_packed_features(name, points, features, channels)
     try:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import operator
 from typing import Iterable, Optional, Sequence
 
+import numpy as np
 import torch
 
 from grt import _C
@@ -173,12 +174,19 @@ def check_int(name: str, value, minimum: Optional[int] = None, maximum: Optional
     return value
 
 
-def as_offset(name: str, offset, like: torch.Tensor) -> torch.Tensor:
-    """``offset`` as a tensor: tensors pass unchanged; a list / tuple / numpy array
-    of ints becomes an int64 (numpy: its own int dtype) tensor on ``like``'s device."""
+def as_offset(name: str, offset, like: torch.Tensor, dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+    """``offset`` as a tensor: tensors pass unchanged; a list / tuple / numpy array of ints
+    becomes a tensor on ``like``'s device, of ``dtype`` when given (the dtype of an offset it
+    must match), else int32/int64 numpy arrays keep theirs and the rest become int64."""
     if isinstance(offset, torch.Tensor):
         return offset
     if isinstance(offset, (list, tuple)) or type(offset).__module__ == "numpy":
+        array = np.asarray(offset) if type(offset).__module__ == "numpy" else None
+        if array is not None and array.dtype.kind in "iu" and array.dtype not in (np.int32, np.int64):
+            # uint8, int16, ...: torch has no such index dtype; the values checks see them in int64
+            if array.size and array.max(initial=0) > np.iinfo(np.int64).max:
+                raise ValueError(f"{name} has values beyond int64: {array.max()}")
+            offset = array.astype(np.int64)
         try:
             t = torch.as_tensor(offset)
         except (TypeError, ValueError, RuntimeError):
@@ -186,6 +194,10 @@ def as_offset(name: str, offset, like: torch.Tensor) -> torch.Tensor:
         if t is not None and t.dim() == 1 and t.numel() == 0:
             t = t.long()  # [] has no dtype: no clouds
         if t is not None and t.dtype in INDEX_DTYPES and t.dim() == 1:
+            if dtype is not None and dtype in INDEX_DTYPES and t.dtype != dtype:
+                if t.numel() and int(t.max()) > torch.iinfo(dtype).max:
+                    raise ValueError(f"{name}: {int(t.max())} does not fit the {dtype} of the offset it goes with")
+                t = t.to(dtype)
             return t.to(like.device)
     raise TypeError(
         f"{name} must be a 1-D int32/int64 tensor (or a list / numpy array of ints) of the cumulative end row "

@@ -84,7 +84,7 @@ def fps(
     """
     check_tensor("points", points)
     offset = as_offset("offset", offset, points)
-    new_offset = as_offset("new_offset", new_offset, points)
+    new_offset = as_offset("new_offset", new_offset, points, dtype=offset.dtype)  # a list takes its dtype
     if reference_enabled():
         total = _total_samples(new_offset) if num_samples is None else check_int("num_samples", num_samples)
         return _ref.fps(points, offset, new_offset, total)
