@@ -249,3 +249,18 @@ def test_twin_of_an_empty_cloud_stays_in_the_graph():
         assert w.requires_grad
         (g,) = torch.autograd.grad(w.sum(), x)
         assert g.shape == x.shape
+
+
+def test_segment_ids_must_name_existing_segments():
+    """grt.nn.segment_softmax: ids outside [0, num_segments) are refused on the CPU, also for one
+    segment, which reduces over all rows without the ids (ids 0, 1, 0, 1 were ignored)."""
+    from grt.nn import segment_softmax as by_ids
+
+    scores = torch.randn(6, 3, generator=torch.Generator().manual_seed(2))
+    ids = torch.tensor([0, 1, 0, 1, 0, 1])
+    w = by_ids(scores, ids, 2)
+    assert torch.allclose(w[ids == 0].sum(0), torch.ones(3)) and torch.allclose(w[ids == 1].sum(0), torch.ones(3))
+    assert torch.allclose(by_ids(scores, torch.zeros(6, dtype=torch.int64), 1), by_ids(scores, None, 1))
+    for bad, segments in ((ids, 1), (ids - 1, 2), (ids + 1, 2)):
+        with pytest.raises(ValueError, match=rf"ids must be in \[0, num_segments={segments}\)"):
+            by_ids(scores, bad, segments)

@@ -72,6 +72,13 @@ def segment_softmax_ids(
         raise ValueError(f"segment_softmax: ids may be None only for one segment, got num_segments={num_segments}")
     if ids is not None and ids.shape != scores.shape[:1]:
         raise ValueError(f"segment_softmax: ids must be ({scores.shape[0]},), got {tuple(ids.shape)}")
+    if ids is not None and ids.numel() and ids.device.type == "cpu" and not torch.compiler.is_compiling():
+        # where the values are readable without a device sync: one segment takes no ids at all, so
+        # ids naming others would otherwise be ignored, not refused
+        lo, hi = int(ids.min()), int(ids.max())
+        if lo < 0 or hi >= num_segments:
+            raise ValueError(f"segment_softmax: ids must be in [0, num_segments={num_segments}), got values "
+                             f"in [{lo}, {hi}]")
     if mask is not None and scores.dim() != 3:
         raise ValueError("segment_softmax: mask is only for (N, K, C) scores")
     # Accumulate in at least float32 (sums run over whole clouds).
