@@ -545,8 +545,13 @@ def test_model_num_samples_given_or_read():
     torch.testing.assert_close(model(points, features, offset, num_samples=counts), model(points, features, offset))
     with pytest.raises(ValueError, match="num_samples"):
         model(points, features, offset, num_samples=counts[:2])
-    with pytest.raises(ValueError, match="new_offset"):  # a wrong total is caught on the CPU
-        model(points, features, offset, num_samples=[counts[0] + 1] + counts[1:])
+    with pytest.raises(ValueError, match=r"num_samples \[40, .* must be the totals of the levels, \[39, "):
+        model(points, features, offset, num_samples=[counts[0] + 1] + counts[1:])  # caught on the CPU, named
+    for bad in (1e20, -math.inf):  # the kernels' coordinate range, named for the model's argument
+        far = points.clone()
+        far[3, 1] = bad
+        with pytest.raises(ValueError, match="^GaussianRadarTransformer: points has a coordinate of magnitude"):
+            model(far, features, offset)
 
 
 @pytest.mark.parametrize("config", sorted(TABLE_II))

@@ -15,7 +15,7 @@ from torch import nn
 
 from .. import ops
 from ..ops.knn import MAX_K
-from ..ops._ref_sampling import ratio_fraction
+from ..ops._ref_sampling import check_coordinate_range, ratio_fraction
 from ..packed import check_packed, cloud_prefix_rows, filler_points, host_readable, relative_positions
 from .attention import GaussianTransformerBlock, norm_gelu
 from .linear import NarrowLinear
@@ -486,6 +486,8 @@ class GaussianRadarTransformer(nn.Module):
                 num_samples: Sequence[int] | None = None,
                 level_offsets: torch.Tensor | Sequence[torch.Tensor] | None = None) -> torch.Tensor:
         offset = check_packed("GaussianRadarTransformer", points, features, offset, self.point_dim, self.in_channels)
+        if host_readable(points):  # the kernels' range rule, named for this argument (inside, knn says "query")
+            check_coordinate_range("GaussianRadarTransformer: points", points)
         stages = len(self.widths) - 1
         if level_offsets is None:
             offsets = self.level_offsets(offset)
@@ -497,11 +499,12 @@ class GaussianRadarTransformer(nn.Module):
             num_samples = self.sample_counts(offset, offsets)  # the forward's one device->host sync
         elif len(num_samples) != stages:
             raise ValueError(f"GaussianRadarTransformer: num_samples needs {stages} ints, got {len(num_samples)}")
-        elif level_offsets is not None and host_readable(offsets[-1]):
-            ends = [int(o[-1]) if o.numel() else 0 for o in offsets[1:]]
+        elif host_readable(offsets[-1]):
+            ends = [o.tolist()[-1] if o.numel() else 0 for o in offsets[1:]]
             if list(num_samples) != ends:
                 raise ValueError(f"GaussianRadarTransformer: num_samples {list(num_samples)} must be the totals "
-                                 f"of level_offsets, {ends}")
+                                 f"of {'level_offsets' if level_offsets is not None else 'the levels'}, {ends} "
+                                 f"(model.sample_counts(offset))")
         x = self.stem(self.input_norm(features))
         if points.shape[0] == 0:  # nothing to segment (every cloud empty)
             return self.head(x)

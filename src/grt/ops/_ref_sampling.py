@@ -24,6 +24,7 @@ import numbers
 from fractions import Fraction
 from typing import Optional, Tuple
 
+import numpy as np
 import torch
 
 from ._checks import as_offset, check_int, check_offset, check_offset_values, check_tensor, is_tracing
@@ -123,7 +124,11 @@ def check_coordinate_range(name: str, points: torch.Tensor) -> None:
     if points.numel() == 0:
         return
     limit = math.sqrt(torch.finfo(points.dtype).max / (8 * points.shape[1]))
-    largest = float(torch.nan_to_num(points.detach().abs(), nan=0.0, posinf=math.inf).max())
+    if points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64):
+        a = np.abs(points.detach().numpy())  # numpy: no operator of the model's forward on the CPU
+        largest = float(a.max(initial=0.0, where=~np.isnan(a)))
+    else:
+        largest = float(torch.nan_to_num(points.detach().abs(), nan=0.0, posinf=math.inf).max())
     if largest > limit:
         raise ValueError(
             f"{name} has a coordinate of magnitude {largest:g}; {str(points.dtype).replace('torch.', '')} squared "
