@@ -174,6 +174,7 @@ def test_foreign_files_are_not_grt_checkpoints(tmp_path):
     (dict(amp="no"), "--amp must be true or false"), (dict(augment="false"), "--augment must be true or false"),
     (dict(cuda_graphs=1), "--cuda-graphs must be true or false"), (dict(quiet=None), "--quiet"),
     (dict(resume=True, overwrite=True), "--overwrite must be off with --resume"),
+    (dict(compile_mode="reduce-overhead"), "--compile-mode must be default without --compile"),
 ])
 def test_train_config_refuses_bad_values(bad, flag):
     with pytest.raises(ValueError, match=flag):

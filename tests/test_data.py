@@ -916,6 +916,9 @@ def test_scale_and_jitter(moving_item):
         transforms.RandomRotation(np.inf)
     with pytest.raises(ValueError, match="RandomJitter"):
         transforms.train_transform(jitter=np.nan)
+    for bad in (np.nan, -0.1, 1.5):  # NaN turned instance pasting off without a word
+        with pytest.raises(ValueError, match=r"train_transform: instance_prob must be in \[0, 1\]"):
+            transforms.train_transform(None, instance_prob=bad)
 
 
 def test_instance_augmentation(moving_item):

@@ -234,6 +234,10 @@ def test_push_scan_time_order_holds_across_frames():
         pred.push_scan(1, x, y, features[:, 2], features[:, 3], (0.0, 0.0, 0.0), timestamp=5)
     pred.reset()  # starts over
     assert pred.push_scan(1, x, y, features[:, 2], features[:, 3], (0.0, 0.0, 0.0), timestamp=5) is None
+    assert pred.push_scan(2, x, y, features[:, 2], features[:, 3], (0.0, 0.0, 0.0), timestamp=6.0) is None
+    for bad in (7.9, "8", True, float("nan")):  # 7.9 was stored as 7
+        with pytest.raises(ValueError, match="timestamp must be an int"):
+            pred.push_scan(3, x, y, features[:, 2], features[:, 3], (0.0, 0.0, 0.0), timestamp=bad)
 
 
 def test_cli_eval_and_predict_refuse_non_finite_checkpoints(tmp_path, capsys):

@@ -124,6 +124,8 @@ class TrainConfig:
                "a finite number >= 0")
         _check(self.amp_dtype in ("bf16", "fp16"), "--amp-dtype", self.amp_dtype, "bf16 or fp16")
         _check(self.compile_mode in COMPILE_MODES, "--compile-mode", self.compile_mode, " or ".join(COMPILE_MODES))
+        _check(self.compile or self.compile_mode == "default", "--compile-mode", self.compile_mode,
+               "default without --compile (it is torch.compile's mode; without --compile it would be ignored)")
         _check(_is_int(self.bucket_points) and self.bucket_points >= 0, "--bucket-points", self.bucket_points,
                "an int >= 0 (0: no size buckets)")
         for f in dataclasses.fields(self):  # a config file's "no" or "false" is a true string: refused

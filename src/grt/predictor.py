@@ -551,6 +551,10 @@ class Predictor:
         pose = np.asarray(pose, dtype=np.float64).reshape(-1)
         if pose.shape != (3,):
             raise ValueError(f"pose must be (x_seq, y_seq, yaw_seq), got {pose.shape[0]} values")
+        if timestamp is not None:
+            if isinstance(timestamp, bool) or not isinstance(timestamp, (int, np.integer, float, np.floating)) or \
+                    (isinstance(timestamp, (float, np.floating)) and not float(timestamp).is_integer()):
+                raise ValueError(f"timestamp must be an int (microseconds, as in RadarScenes), got {timestamp!r}")
         if timestamp is not None and self._last_timestamp is not None and int(timestamp) < self._last_timestamp:
             raise ValueError(f"timestamp {timestamp} is older than the previous scan's "
                              f"({self._last_timestamp}); scans must be pushed in time order (reset() starts over)")

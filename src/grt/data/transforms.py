@@ -334,6 +334,8 @@ def train_transform(dataset_or_bank=None, *, scale=(0.95, 1.05), rotation=np.pi,
             ``FEATURE_NAMES``) -- to find the x/y columns.
         seed: fixed seed (tests); default: from ``torch.initial_seed()`` per process.
     """
+    if not 0 <= instance_prob <= 1:  # NaN too: "NaN > 0" is False, and pasting went off unsaid
+        raise ValueError(f"train_transform: instance_prob must be in [0, 1], got {instance_prob}")
     ts = []
     bank = None
     if isinstance(dataset_or_bank, InstanceBank):
