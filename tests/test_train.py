@@ -1190,3 +1190,20 @@ def test_synth_refuses_to_write_over_a_data_set_it_did_not_make(tmp_path, capsys
     from grt.data import synthetic
     with pytest.raises(ValueError, match="seed must be an integer >= 0"):
         synthetic.generate(tmp_path / "y", sequences=1, seed=-1)
+
+
+def test_cli_eval_and_predict_check_out_before_the_work(tmp_path, capsys):
+    """An --out that cannot be written is one error line naming --out, before the checkpoint is
+    read or a cloud evaluated (it was found only when the results were written)."""
+    root = tmp_path / "rs"
+    (root / "data").mkdir(parents=True)
+    (root / "data" / "sequences.json").write_text('{"sequences": {}}')
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    for cmd, out in (("eval", a_file), ("predict", a_file), ("eval", a_file / "sub")):
+        rc, _, err = _main(capsys, cmd, "--data", str(root), "--checkpoint", str(tmp_path / "missing.pt"),
+                           "--out", str(out))
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert rc == 2 and len(lines) == 1, err
+        assert lines[0].startswith(f"grt {cmd}: error: --out {str(out)!r}: cannot write there"), err
+    assert a_file.read_text() == "x" and not list(tmp_path.glob("**/.grt-write-check-*"))

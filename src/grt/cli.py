@@ -336,9 +336,11 @@ def cmd_eval(args) -> int:
     from .checkpoint import load_model
     from .data import IGNORE_INDEX
     from .evaluate import evaluate_model, format_table, majority_baseline, plot_confusion_matrix, write_metrics
-    from .runs import check_data_root, make_loader, run_device
+    from .runs import check_data_root, make_loader, run_device, writable_folder
 
     check_data_root(args.data)
+    out = Path(args.out) if args.out else Path(args.checkpoint).resolve().parent / f"eval_{args.split}"
+    writable_folder("--out", out)  # before the split is evaluated, not after
     device = run_device(args.device)
     info = gdist.setup(device.type)
     try:
@@ -359,7 +361,6 @@ def cmd_eval(args) -> int:
             return 0
         metrics = cm.compute(names)
         base = majority_baseline(cm.matrix, names)
-        out = Path(args.out) if args.out else Path(args.checkpoint).resolve().parent / f"eval_{args.split}"
         metrics.update({"split": args.split, "checkpoint": str(args.checkpoint), "num_clouds": len(ds),
                         "clouds_per_s": len(ds) / dt if dt > 0 else None,
                         "majority_baseline": {"miou": base["miou"], "f1": base["f1"]}})
@@ -379,15 +380,15 @@ def cmd_predict(args) -> int:
     from .evaluate import format_table
     from .predict import predict_split, write_viewer_predictions
     from .predictor import Predictor
-    from .runs import check_data_root, make_loader, run_device
+    from .runs import check_data_root, make_loader, run_device, writable_folder
 
     check_data_root(args.data)
+    out = writable_folder("--out", args.out)  # before the split is predicted, not after
     device = run_device(args.device)
     predictor = Predictor.from_checkpoint(args.checkpoint, device, tf32=args.tf32)
     names = list(predictor.class_names)
     ds = _open_eval_data(args, list(predictor.feature_names))
     loader = make_loader(ds, args.batch_size, workers=args.workers, pin=device.type == "cuda")
-    out = Path(args.out)
     every = max(1, len(ds) // max(1, args.num_plots))
     preds, cm, pngs = predict_split(predictor, loader, device=device, num_classes=len(names),
                                     ignore_index=IGNORE_INDEX, plot_dir=out / "bev", num_plots=args.num_plots,

@@ -85,6 +85,23 @@ def run_device(name: str) -> torch.device:
     return dev
 
 
+def writable_folder(flag: str, path) -> Path:
+    """Create the output folder ``path`` of option ``flag`` and make sure a file can be written
+    there, before the work whose results go there (an evaluation of a whole split) starts;
+    raises :class:`DataError` in one line naming ``flag``."""
+    import tempfile
+
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".grt-write-check-"):
+            pass
+    except OSError as e:
+        raise DataError(f"{flag} {str(path)!r}: cannot write there ({type(e).__name__}: "
+                        f"{e.strerror or e})") from None
+    return path
+
+
 def check_data_root(path) -> Path:
     """Fail early, in one line, when ``path`` is not a RadarScenes-style root
     (``<path>/data/sequences.json`` or ``<path>/sequences.json``)."""
