@@ -113,7 +113,8 @@ inline void check_offset_values(const at::Tensor& host, const char* name, int64_
                                 int64_t rows, const char* op = "") {
   const int64_t* p = host.data_ptr<int64_t>();
   const int64_t b = host.numel();
-  const std::string hint = batch_vector_hint(name, b, rows);
+  // a batch vector starts at cloud 0 (the rule of grt.packed's Python check too)
+  const std::string hint = b > 1 && p[0] == 0 ? batch_vector_hint(name, b, rows) : std::string();
   if (b == 0) {
     TORCH_CHECK_VALUE(last == 0, op, name, " is empty (no clouds) but ", what, " is ", last);
     return;

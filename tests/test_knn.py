@@ -332,6 +332,10 @@ def test_knn_batch_vector_as_offset():
         grt.ops.knn(q, qo, r, rbatch, 4)
     with pytest.raises(ValueError, match=r"query_offset\[-1\].*per-point batch vector"):
         grt.ops.knn(r, rbatch, r, rbatch, 4)  # same B: found from the values
+    three = torch.rand(3, 2, generator=torch.Generator().manual_seed(1))
+    with pytest.raises(ValueError, match="ref_offset must be non-decreasing") as err:  # ends, not cloud ids
+        grt.ops.knn(three, [1, 2, 3], three, [1, 3, 2], 1)
+    assert "batch vector" not in str(err.value)
 
 
 @pytest.mark.parametrize("dtype, big", [(torch.float32, 1e19), (torch.float32, -math.inf), (torch.float64, 1e160)])
