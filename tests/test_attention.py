@@ -825,3 +825,32 @@ def test_cuda_nan_input_propagates():
         out = gva(q, k, v, pe, idx, mode).cpu()
         assert torch.isnan(out[2, 1]), mode
         assert torch.isfinite(out[torch.arange(10) != 2]).all()
+
+
+def test_softmax_backward_error_follows_the_documented_lse_bound():
+    """docs/ops.md: the softmax backward recomputes the weights from a log-sum-exp rounded to the
+    accumulation type, so its error grows like |lse| * eps, the order of the rounding of z itself.
+    In float32 against the float64 twin on the same (rounded) inputs, at |z| up to 1e2 and 1e4."""
+    q, k, v, pe, idx = make_inputs(64, 64, 8, 6, seed=3)
+    weight = torch.randn(64, 6, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    eps = torch.finfo(torch.float32).eps
+    for shift in (1e2, 1e4):
+        inputs = [t.float() for t in (q + shift, k, v, pe)]  # the float32 values both sides see
+
+        def grads(dtype, reference_twin):
+            leaves = [t.detach().to(dtype).requires_grad_() for t in inputs]
+            fn = reference.gaussian_vector_attention if reference_twin else gva
+            (fn(*leaves, idx, mode="softmax") * weight.to(dtype)).sum().backward()
+            return [t.grad.double() for t in leaves]
+
+        got, want = grads(torch.float32, False), grads(torch.float64, True)
+        # q's gradient is 0 up to rounding (the softmax is shift invariant over j): every error is
+        # measured against the largest gradient of k, v and pe
+        scale = max(float(w.abs().max()) for w in want[1:])
+        err = max(float((g - w).abs().max()) for g, w in zip(got, want)) / scale
+        assert err <= 4 * shift * eps, (shift, err)  # measured: 0.2-0.3 x shift * eps
+    # exactly representable scores, where the rounded lse is all the error: 4 equal z = 1e8
+    q1 = torch.full((1, 1), 1e8, requires_grad=True)
+    v1 = torch.randn(4, 1, generator=torch.Generator().manual_seed(5)).requires_grad_()
+    gva(q1, torch.zeros(4, 1), v1, torch.zeros(1, 4, 1), torch.arange(4)[None], mode="softmax").sum().backward()
+    assert torch.allclose(v1.grad, torch.ones(4, 1))  # 4x the exact 0.25, as documented
