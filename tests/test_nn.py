@@ -559,11 +559,13 @@ def test_table_ii_configurations_forward_backward(config):
     """Every Table II configuration, default widths, runs forward and backward; every parameter
     gets a finite gradient, and the configuration switches the modules it names."""
     points, features, offset = make_batch([60, 12, 0, 33], seed=9)
+    points.requires_grad_()  # the points' gradient too (rows A, B: coarse points coincide with fine ones)
     model = seeded(lambda: GaussianRadarTransformer(**TABLE_II[config]))
     logits = model(points, features, offset)
     assert logits.shape == (105, 6)
     labels = torch.randint(0, 6, (105,), generator=torch.Generator().manual_seed(0))
     F.cross_entropy(logits, labels).backward()
+    assert torch.isfinite(points.grad).all(), f"{config}: the points' gradient is not finite"
     for name, p in model.named_parameters():
         assert p.grad is not None, f"{config}: {name} got no gradient"
         assert torch.isfinite(p.grad).all(), f"{config}: {name} has a non-finite gradient"

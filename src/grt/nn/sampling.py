@@ -329,8 +329,10 @@ class AttentiveUpsampling(nn.Module):
             return self.out_proj(y, residual=skip)
 
         # inverse-distance weighted average of the 3 nearest coarse features
-        # (padding neighbours: dist2 = +inf, so their weight 1 / (inf + 1e-8) is 0)
-        inv = (dist2.sqrt() + 1e-8).reciprocal()
+        # (padding neighbours: dist2 = +inf, so their weight 1 / (inf + 1e-8) is 0); the clamp keeps the
+        # gradient of a coincident pair (dist2 = 0, where sqrt's is infinite) at 0, not 0 * inf = NaN,
+        # and changes no weight: sqrt(tiny) is far below the 1e-8 it is added to
+        inv = (dist2.clamp_min(torch.finfo(dist2.dtype).tiny).sqrt() + 1e-8).reciprocal()
         w = inv / inv.sum(dim=1, keepdim=True).clamp_min(torch.finfo(inv.dtype).tiny)
         return skip + (w.unsqueeze(-1).to(f.dtype) * gather_rows(f, idx, rows)).sum(dim=1)
 
