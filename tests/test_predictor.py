@@ -128,6 +128,10 @@ def test_bad_input_names_the_argument():
         pred.predict(points, bad)
     with pytest.raises(ValueError, match="points holds NaN or inf"):
         pred.predict(points.astype(np.float64) * 1e39, features)  # beyond float32
+    far = points.copy()
+    far[7, 0] = 1e30  # finite, beyond the kernels' range: named "points", not knn's "query"
+    with pytest.raises(ValueError, match="^points has a coordinate of magnitude 1e\\+30; float32 squared"):
+        pred.predict(far, features)
     with pytest.raises(ValueError, match=r"features must have shape \(n, 4\)"):
         pred.predict(points, features[:, :3])
     with pytest.raises(ValueError, match="features has 19 rows but points has 20"):

@@ -84,6 +84,7 @@ layout (``offset`` = cumulative END row of each cloud).
 
 from __future__ import annotations
 
+import math
 import traceback
 import warnings
 from dataclasses import dataclass
@@ -96,6 +97,7 @@ from .data.labels import CLASS_NAMES, FEATURE_NAMES
 from .data.radarscenes import SENSOR_IDS, _implausible, build_clouds
 from .graphs import capture
 from .ops._checks import check_offset_values
+from .ops._ref_sampling import check_coordinate_range
 from .nn.model import bucket_plan
 from .packed import filler_points
 from .runs import cuda_tf32
@@ -156,8 +158,10 @@ def _car_frame(x_seq: np.ndarray, y_seq: np.ndarray, pose: np.ndarray):
         return (c * dx + s * dy).astype(np.float32), (-s * dx + c * dy).astype(np.float32)
 
 
-def _float_rows(name: str, x, cols: int, rows: Optional[int] = None) -> torch.Tensor:
-    """``x`` as a float32 ``(n, cols)`` tensor (on its own device), finite, or a clear error."""
+def _float_rows(name: str, x, cols: int, rows: Optional[int] = None, coordinates: bool = False) -> torch.Tensor:
+    """``x`` as a float32 ``(n, cols)`` tensor (on its own device), finite (``coordinates``: also within
+    the kernels' range, :func:`grt.ops._ref_sampling.check_coordinate_range`), or a clear error; one
+    device->host read of the largest magnitude on CUDA."""
     if isinstance(x, torch.Tensor):
         t = x.detach()
     elif isinstance(x, (np.ndarray, list, tuple)):
@@ -175,10 +179,12 @@ def _float_rows(name: str, x, cols: int, rows: Optional[int] = None) -> torch.Te
     if rows is not None and t.shape[0] != rows:
         raise ValueError(f"{name} has {t.shape[0]} rows but points has {rows}")
     t = t.to(torch.float32)
-    finite = torch.isfinite(t).all(dim=1)
-    if not bool(finite.all()):
-        row = int((~finite).nonzero()[0])
+    largest = float(t.abs().max()) if t.numel() else 0.0  # NaN and inf propagate
+    if not math.isfinite(largest):
+        row = int((~torch.isfinite(t).all(dim=1)).nonzero()[0])
         raise ValueError(f"{name} holds NaN or inf values (first in row {row}); predictions need finite inputs")
+    if coordinates and largest > math.sqrt(torch.finfo(torch.float32).max / (8 * cols)):
+        check_coordinate_range(name, t)  # raises, with the rule in its message
     return t
 
 
@@ -454,7 +460,7 @@ class Predictor:
 
     @torch.inference_mode()
     def _predict(self, points, features, offset, return_probs: bool):
-        pts = _float_rows("points", points, self.point_dim)
+        pts = _float_rows("points", points, self.point_dim, coordinates=True)
         feats = _float_rows("features", features, len(self.feature_names), rows=pts.shape[0])
         offset = _host_offset([pts.shape[0]] if offset is None else offset, pts.shape[0])
         with cuda_tf32(self.tf32):
