@@ -1207,3 +1207,51 @@ def test_cli_eval_and_predict_check_out_before_the_work(tmp_path, capsys):
         assert rc == 2 and len(lines) == 1, err
         assert lines[0].startswith(f"grt {cmd}: error: --out {str(out)!r}: cannot write there"), err
     assert a_file.read_text() == "x" and not list(tmp_path.glob("**/.grt-write-check-*"))
+
+
+def test_amp_run_validates_in_float32_like_grt_eval(tmp_path, monkeypatch):
+    """--amp trains under autocast, but the validation forward stays float32 (docs/model.md): the
+    logged val mIoU and F1 are grt eval's numbers for best.pt, on which best.pt is chosen."""
+    from grt.checkpoint import load_model
+    from grt.data import IGNORE_INDEX
+    from grt.evaluate import evaluate_model
+    from grt.runs import make_loader
+    import grt.train
+    from grt.train import train
+
+    seen = []
+
+    def spy(*args, **kwargs):  # the validation forward's autocast dtype
+        seen.append(kwargs.get("amp_dtype"))
+        return evaluate_model(*args, **kwargs)
+
+    monkeypatch.setattr(grt.train, "evaluate_model", spy)
+    tr, va = _Clouds(8, seed=1, points=24), _Clouds(4, seed=2, points=24)
+    res = train(_cfg(tmp_path, "amp", epochs=1, amp=True, amp_dtype="bf16"), train_set=tr, val_set=va)
+    assert seen == [None] and res.epochs_done == 1
+    log = [json.loads(line) for line in (tmp_path / "amp" / "log.jsonl").read_text().splitlines()]
+    model, state = load_model(tmp_path / "amp" / "best.pt", "cpu")
+    loader = make_loader(va, 4, workers=0)
+    want = evaluate_model(model, loader, num_classes=6, device="cpu", ignore_index=IGNORE_INDEX).compute(
+        list(state["class_names"]))
+    assert log[-1]["val_miou"] == want["miou"] and log[-1]["val_f1"] == want["f1"], (log[-1], want)
+
+
+def test_validation_without_a_labelled_point_keeps_best_and_a_strict_log(tmp_path, capsys):
+    """A validation split whose every label is ignored has no mIoU: best.pt follows the last
+    epoch (it was never written), with a warning, and log.jsonl holds null, not a bare NaN."""
+    from grt.train import train
+
+    tr, va = _Clouds(8, seed=1, points=24), _Clouds(4, seed=2, points=24)
+    for item in va.items:
+        item["labels"] = np.full_like(item["labels"], -100)
+    cfg = _cfg(tmp_path, "unlabelled", epochs=2, quiet=False)
+    train(cfg, train_set=tr, val_set=va)
+    assert (tmp_path / "unlabelled" / "best.pt").is_file()
+    assert load_checkpoint(tmp_path / "unlabelled" / "best.pt")["epoch"] == 2
+    text = (tmp_path / "unlabelled" / "log.jsonl").read_text()
+    lines = [json.loads(line, parse_constant=lambda c: pytest.fail(f"bare {c} in log.jsonl")) for line in
+             text.splitlines()]
+    assert len(lines) == 2 and all(r["val_miou"] is None for r in lines)
+    out = capsys.readouterr()
+    assert (out.out + out.err).count("has no labelled point") == 1

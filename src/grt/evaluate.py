@@ -265,19 +265,21 @@ def plot_confusion_matrix(cm, class_names: Sequence[str], path, title: Optional[
     return path
 
 
-def _json_clean(x):
-    if isinstance(x, float) and math.isnan(x):
+def json_clean(x):
+    """``x`` with every NaN or infinite float (in dicts, lists, tuples) as ``None``: JSON has no
+    such numbers, and strict readers refuse Python's ``NaN`` / ``Infinity``."""
+    if isinstance(x, float) and not math.isfinite(x):
         return None
     if isinstance(x, dict):
-        return {k: _json_clean(v) for k, v in x.items()}
+        return {k: json_clean(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_json_clean(v) for v in x]
+        return [json_clean(v) for v in x]
     return x
 
 
 def write_metrics(metrics: dict, path) -> Path:
-    """Write ``metrics`` as JSON (NaN -> null), atomically."""
-    return atomic_write_text(path, json.dumps(_json_clean(metrics), indent=2))
+    """Write ``metrics`` as JSON (NaN and inf -> null), atomically."""
+    return atomic_write_text(path, json.dumps(json_clean(metrics), indent=2))
 
 
 class NonFiniteOutputError(RuntimeError):

@@ -98,7 +98,7 @@ from .config import RUN_DEFINING, TrainConfig
 from .data.collate import BucketCollate, PackedBatch, collate_packed
 from .data.labels import CLASS_NAMES, IGNORE_INDEX, STATIC
 from .denormals import auto_flush_denormals, denormals_flushed, flush_denormals
-from .evaluate import amp_context, amp_enabled, cpu_has_native_bf16, evaluate_model
+from .evaluate import amp_context, amp_enabled, cpu_has_native_bf16, evaluate_model, json_clean
 from .graphs import GraphedTrainStep
 from .losses import GRTLoss, class_weights
 from .nn.model import GaussianRadarTransformer
@@ -278,6 +278,7 @@ class Trainer:
         self.tensorboard = self._open_tensorboard_module()
         self.state, self.history, self.stop_reason, self.signals = RunState(), [], None, StopSignals()
         self.ddp = self.train_loader = self.val_loader = self.writer = None
+        self._warned_unlabelled = False  # a validation split without a labelled point: said once
         self._resume_sums: Optional[List[float]] = None  # an interrupted epoch's loss sums (last.pt)
         self._scoped, self.denormals_flushed = contextlib.ExitStack(), None
         try:  # a set-up that fails still gives back the process-wide switches below (close())
@@ -726,7 +727,8 @@ class Trainer:
                     continue
                 if isinstance(old, dict) and isinstance(old.get("epoch"), int) and old["epoch"] < record["epoch"]:
                     lines.append(line)
-        atomic_write_text(path, "".join(f"{line}\n" for line in lines + [json.dumps(record)]))
+        # NaN (a metric of nothing) as null: strict JSON readers refuse a bare NaN
+        atomic_write_text(path, "".join(f"{line}\n" for line in lines + [json.dumps(json_clean(record))]))
 
     def _validate(self, record: dict) -> bool:
         """Validation metrics into ``record`` when due; whether best.pt should follow this epoch."""
@@ -740,13 +742,22 @@ class Trainer:
         if not due:
             return False
         t = time.perf_counter()
+        # float32 also under --amp: the metrics grt eval gives for the same checkpoint (it has no
+        # autocast), and the ones best.pt and --patience are decided on
         cm = evaluate_model(self.model, self.val_loader, num_classes=len(CLASS_NAMES), device=self.device,
-                            ignore_index=IGNORE_INDEX, amp_dtype=self.amp_dtype if self.use_amp else None)
+                            ignore_index=IGNORE_INDEX)
         dt = time.perf_counter() - t
         st.metrics = metrics = cm.compute(CLASS_NAMES)
         record.update(val_miou=metrics["miou"], val_f1=metrics["f1"],
                       val_iou={k: v["iou"] for k, v in metrics["per_class"].items()},
                       val_clouds_per_s=len(self.val_set) / dt if dt > 0 else None)
+        if not math.isfinite(metrics["miou"]):  # no labelled point in the split: no metric to choose by
+            if not self._warned_unlabelled:
+                self._warned_unlabelled = True
+                _log(f"[grt] warning: validation split {cfg.val_split!r} has no labelled point (val mIoU is "
+                     f"undefined); best.pt follows the last epoch", cfg.quiet)
+            st.best_epoch = st.epoch + 1
+            return True
         if metrics["miou"] > st.best_miou:
             st.best_miou, st.best_epoch, st.stale_validations = metrics["miou"], st.epoch + 1, 0
             return True
