@@ -97,7 +97,7 @@ from .data.labels import CLASS_NAMES, FEATURE_NAMES
 from .data.radarscenes import SENSOR_IDS, _implausible, build_clouds
 from .graphs import capture
 from .ops._checks import check_offset_values
-from .ops._ref_sampling import check_coordinate_range
+from .ops._ref_sampling import check_coordinate_range, coordinate_limit
 from .nn.model import bucket_plan
 from .packed import filler_points
 from .runs import cuda_tf32
@@ -183,7 +183,7 @@ def _float_rows(name: str, x, cols: int, rows: Optional[int] = None, coordinates
     if not math.isfinite(largest):
         row = int((~torch.isfinite(t).all(dim=1)).nonzero()[0])
         raise ValueError(f"{name} holds NaN or inf values (first in row {row}); predictions need finite inputs")
-    if coordinates and largest > math.sqrt(torch.finfo(torch.float32).max / (8 * cols)):
+    if coordinates and largest > coordinate_limit(torch.float32, cols):
         check_coordinate_range(name, t)  # raises, with the rule in its message
     return t
 

@@ -118,12 +118,18 @@ def _host_offsets(offset) -> list:
     return values
 
 
+def coordinate_limit(dtype: torch.dtype, dims: int) -> float:
+    """The largest ``|x|`` of the compiled kernels' range rule, ``sqrt(finfo.max / (8 D))``: no
+    squared distance of ``D``-dimensional points within it overflows to ``+inf``."""
+    return math.sqrt(torch.finfo(dtype).max / (8 * dims))
+
+
 def check_coordinate_range(name: str, points: torch.Tensor) -> None:
-    """The range rule of the compiled kernels: ``|x| <= sqrt(finfo.max / (8 D))``
-    (NaN ignored), so that no squared distance overflows to ``+inf``."""
+    """The range rule of the compiled kernels: ``|x| <=`` :func:`coordinate_limit` (NaN
+    ignored), so that no squared distance overflows to ``+inf``."""
     if points.numel() == 0:
         return
-    limit = math.sqrt(torch.finfo(points.dtype).max / (8 * points.shape[1]))
+    limit = coordinate_limit(points.dtype, points.shape[1])
     if points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64):
         a = np.abs(points.detach().numpy())  # numpy: no operator of the model's forward on the CPU
         largest = float(a.max(initial=0.0, where=~np.isnan(a)))
