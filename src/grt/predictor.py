@@ -94,7 +94,7 @@ import numpy as np
 import torch
 
 from .data.labels import CLASS_NAMES, FEATURE_NAMES
-from .data.radarscenes import SENSOR_IDS, _implausible, build_clouds
+from .data.radarscenes import SENSOR_IDS, _implausible, build_clouds, is_whole_number
 from .graphs import capture
 from .ops._checks import check_offset_values
 from .ops._ref_sampling import check_coordinate_range, coordinate_limit
@@ -557,10 +557,8 @@ class Predictor:
         pose = np.asarray(pose, dtype=np.float64).reshape(-1)
         if pose.shape != (3,):
             raise ValueError(f"pose must be (x_seq, y_seq, yaw_seq), got {pose.shape[0]} values")
-        if timestamp is not None:
-            if isinstance(timestamp, bool) or not isinstance(timestamp, (int, np.integer, float, np.floating)) or \
-                    (isinstance(timestamp, (float, np.floating)) and not float(timestamp).is_integer()):
-                raise ValueError(f"timestamp must be an int (microseconds, as in RadarScenes), got {timestamp!r}")
+        if timestamp is not None and not is_whole_number(timestamp):
+            raise ValueError(f"timestamp must be an int (microseconds, as in RadarScenes), got {timestamp!r}")
         if timestamp is not None and self._last_timestamp is not None and int(timestamp) < self._last_timestamp:
             raise ValueError(f"timestamp {timestamp} is older than the previous scan's "
                              f"({self._last_timestamp}); scans must be pushed in time order (reset() starts over)")

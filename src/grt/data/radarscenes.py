@@ -314,10 +314,20 @@ def _index_sequence(seq_dir: Path, name: str) -> dict:
     }
 
 
+def is_whole_number(value) -> bool:
+    """Whether ``value`` is an int or a float of a whole value (Python's or numpy's; ``3.0`` is,
+    ``3.7``, NaN, ``True`` and text are not): what a cast to int would keep unchanged."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    if isinstance(value, (int, np.integer)):
+        return True
+    return isinstance(value, (float, np.floating)) and float(value).is_integer()
+
+
 def _whole(value, field: str, scan: str) -> int:
-    """A whole number of a scan's entry in ``scenes.json`` (``3.0`` is 3; ``3.7``, ``true`` and
-    text raise ``ValueError``: a cast would silently pick another row)."""
-    if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
+    """A whole number of a scan's entry in ``scenes.json`` (:func:`is_whole_number`; else
+    ``ValueError``: a cast would silently pick another row)."""
+    if not is_whole_number(value):
         raise ValueError(f"scan {scan}: {field} must hold whole numbers, got {value!r}")
     return int(value)
 

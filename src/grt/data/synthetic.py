@@ -1158,9 +1158,9 @@ def generate(out_dir, sequences: int = 12, seed: int = 0, *, duration: float | N
     effects = Effects() if effects is None else effects
     if not isinstance(effects, Effects):
         raise TypeError(f"effects must be a grt.data.synthetic.Effects, got {type(effects).__name__}")
-    for name, value, low in (("sequences", sequences, 1), ("seed", seed, 0), ("workers", workers, 1)):
-        if value is None and name == "workers":
-            continue
+    counts = [("sequences", sequences, 1), ("seed", seed, 0)]
+    counts += [("workers", workers, 1)] if workers is not None else []  # None: the default
+    for name, value, low in counts:
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     if duration is not None and not 1.0 <= duration <= 3600:
