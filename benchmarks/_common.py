@@ -26,6 +26,19 @@ def device_name(device: torch.device | str) -> str:
     return f"CPU {platform.processor() or platform.machine()} ({torch.get_num_threads()} threads)"
 
 
+def host_setup(device: torch.device | str) -> bool:
+    """On the CPU, :func:`grt.host_memory.tune_cpu_allocator` for the whole process, as ``grt train``
+    does; returns whether it took effect.  Every implementation a benchmark times then runs on the
+    same tuned heap: with glibc's default, each tensor above 32 MB (the ``(N, k, C)`` tensors of the
+    eager baselines most of all) is faulted in afresh on every call, which slowed eager attention
+    forward+backward at (20k, 32, 16) on 2 threads by 4x and grt's by 2x (benchmarks/RESULTS.md,
+    twentieth session), and so overstated grt's ratio to it."""
+    if torch.device(device).type != "cpu":
+        return False
+    from grt.host_memory import tune_cpu_allocator
+    return tune_cpu_allocator()
+
+
 def radar_batch(num_clouds: int, lo: int, hi: int, device, seed: int = 0, in_channels: int = 4):
     """Packed seeded random clouds of ``lo..hi`` points (x, y within +-60 m; features x, y, v, rcs):
     ``[points (N, 2), features (N, in_channels), offset (B,) int64, labels (N,)]`` on ``device``."""

@@ -61,7 +61,8 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import copy_bandwidth, device_name, peak_memory, print_table, time_fn, write_json  # noqa: E402
+from _common import (copy_bandwidth, device_name, host_setup, peak_memory, print_table, time_fn,  # noqa: E402
+                     write_json)
 
 import grt  # noqa: E402
 from grt.ops import gaussian_vector_attention as gva  # noqa: E402
@@ -465,6 +466,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     device = torch.device(args.device)
+    host_setup(device)  # the CPU: grt train's tuned heap, for every implementation alike
     if args.smoke:
         smoke(device)
         return

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import device_name, print_table, time_fn, write_json  # noqa: E402
+from _common import device_name, host_setup, print_table, time_fn, write_json  # noqa: E402
 
 #: (rows M = points x 16, channels C) of the positional encodings at the five levels of the
 #: paper's network on a 32-cloud batch of about 24k points
@@ -44,6 +44,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = ap.parse_args(argv)
     device = torch.device(args.device)
+    host_setup(device)  # the CPU: grt train's tuned heap, for every implementation alike
     reps = args.reps or (30 if device.type == "cuda" else 5)
     print(f"device: {device_name(device)}; torch {torch.__version__}")
     g = torch.Generator().manual_seed(0)

@@ -62,8 +62,8 @@ from grt.nn import TABLE_II, GaussianRadarTransformer  # noqa: E402
 from grt.predictor import CompiledForward  # noqa: E402
 from grt.runs import cuda_tf32  # noqa: E402
 
-from _common import (device_name, load_torch_cluster, median, peak_memory, print_table, radar_batch,  # noqa: E402
-                     report_compile_error, time_cpu, time_cuda, write_json)
+from _common import (device_name, host_setup, load_torch_cluster, median, peak_memory, print_table,  # noqa: E402
+                     radar_batch, report_compile_error, time_cpu, time_cuda, write_json)
 from bench_attention import plain as plain_attention  # noqa: E402
 
 CASES = ("train_b32", "train_b32_tf32", "train_b32_bf16", "forward_b32", "infer_1", "forward_b32_tf32",
@@ -276,6 +276,7 @@ def main(argv=None):
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    host_setup(device)  # the CPU: grt train's tuned heap, for every implementation alike
     cuda = device.type == "cuda"
     reps = args.reps or (30 if cuda else 3)
     name = device_name(device)

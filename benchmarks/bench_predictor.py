@@ -29,7 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import grt  # noqa: E402
 from grt.nn import GaussianRadarTransformer  # noqa: E402
 
-from _common import device_name, median, print_table, report_compile_error, write_json  # noqa: E402
+from _common import device_name, host_setup, median, print_table, report_compile_error, write_json  # noqa: E402
 
 
 def wall_ms(fn, reps: int, sync) -> float:
@@ -54,6 +54,7 @@ def main() -> None:
     args = ap.parse_args()
     reps = 50 if args.quick else args.reps
     device = torch.device(args.device)
+    host_setup(device)  # the CPU: grt train's tuned heap, for every implementation alike
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
     model = GaussianRadarTransformer().eval()

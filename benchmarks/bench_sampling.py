@@ -32,7 +32,8 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import copy_bandwidth, device_name, load_torch_cluster, median, print_table, time_cpu, time_cuda, write_json  # noqa: E402
+from _common import (copy_bandwidth, device_name, host_setup, load_torch_cluster, median, print_table,  # noqa: E402
+                     time_cpu, time_cuda, write_json)
 
 grt = reference = None  # imported in run(), so --build-torch-cluster-only works before grt is built
 
@@ -155,6 +156,7 @@ def make_batch(clouds, n, ratio, device, seed=0):
 def run(args):
     global grt, reference
     device = torch.device(args.device)
+    host_setup(device)  # the CPU: grt train's tuned heap, for every implementation alike
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.build_torch_cluster_only:

@@ -62,7 +62,7 @@ from grt.graphs import capture  # noqa: E402
 from grt.nn import TABLE_II, GaussianRadarTransformer  # noqa: E402
 from grt.predictor import CompiledForward  # noqa: E402
 
-from _common import device_name, print_table, radar_batch, write_json  # noqa: E402
+from _common import device_name, host_setup, print_table, radar_batch, write_json  # noqa: E402
 
 CASES = ("train_b32", "infer_b32", "train_1", "infer_1")
 GPU_CATEGORIES = ("kernel", "gpu_memcpy", "gpu_memset")
@@ -275,6 +275,7 @@ def main(argv=None):
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    host_setup(device)  # the CPU: grt train's tuned heap, for every implementation alike
     name = device_name(device)
     amp = {"bf16": torch.bfloat16, "fp16": torch.float16, None: None}[args.amp]
     torch.manual_seed(0)

@@ -42,12 +42,13 @@ GRT_HD bool valid_index(int64_t m, int64_t M) { return m >= 0 && m < M; }
 // reduction by ln 2, degree-5 polynomial, 2^n assembled in the exponent bits;
 // ~2 ulp) that the compiler vectorises, unlike std::exp; exact 0 below -87.
 // Host double: std::exp (float64 is the accuracy path).
-GRT_HD float gexp(float x) {
-#if defined(__CUDA_ARCH__)
-  return expf(x);
-#else
-  float xc = x < -87.0f ? -87.0f : x;
-  xc = xc > 88.0f ? 88.0f : xc;
+// gexp_nonpos: the same for arguments that are <= 0 (or NaN), as every exp of
+// the attention is (-z^2/2, and z - max or z - lse in the softmax mode): it
+// leaves out the clamp at the top (on the 2-core EPYC, that clamp and the one
+// of z, also left out, took a third of the Gaussian CPU forward).
+#if !defined(__CUDA_ARCH__)
+// The host float exp of xc, already clamped into [-87, 88].
+inline float gexp_clamped(float xc) {
   const float t = xc * 1.44269504088896341f + 12582912.0f;  // round(x / ln2) via 1.5 * 2^23
   const float fn = t - 12582912.0f;
   const float r = (xc - fn * 0.693359375f) + fn * 2.12194440e-4f;
@@ -61,7 +62,26 @@ GRT_HD float gexp(float x) {
   const int32_t bits = (static_cast<int32_t>(fn) + 127) << 23;
   float scale;
   std::memcpy(&scale, &bits, sizeof(scale));
-  const float res = y * scale;  // computed unconditionally, so the select below if-converts
+  return y * scale;
+}
+#endif
+
+GRT_HD float gexp(float x) {
+#if defined(__CUDA_ARCH__)
+  return expf(x);
+#else
+  float xc = x < -87.0f ? -87.0f : x;
+  xc = xc > 88.0f ? 88.0f : xc;
+  const float res = gexp_clamped(xc);  // computed unconditionally, so the select below if-converts
+  return x < -87.0f ? 0.0f : res;
+#endif
+}
+
+GRT_HD float gexp_nonpos(float x) {
+#if defined(__CUDA_ARCH__)
+  return expf(x);
+#else
+  const float res = gexp_clamped(x < -87.0f ? -87.0f : x);
   return x < -87.0f ? 0.0f : res;
 #endif
 }
@@ -73,6 +93,8 @@ GRT_HD double gexp(double x) {
   return std::exp(x);
 #endif
 }
+
+GRT_HD double gexp_nonpos(double x) { return gexp(x); }
 
 GRT_HD float glog(float x) {
 #if defined(__CUDA_ARCH__)
@@ -102,11 +124,11 @@ GRT_HD T pair_value(T vc, T pc) {
   return PIV ? vc + pc : vc;
 }
 
-// Gaussian weight exp(-z^2/2) of a (clamped) z.
+// Gaussian weight exp(-z^2/2).  No clamp of z is needed: beyond |z| = 1e4 the
+// weight is 0 either way, and z = +-inf gives exp(-inf) = 0, as clampz(z) would.
 template <typename T>
 GRT_HD T gaussian_weight(T z) {
-  const T zc = clampz(z);
-  return gexp(T(-0.5) * zc * zc);
+  return gexp_nonpos(T(-0.5) * z * z);
 }
 
 // Backward of one (n, j, c) pair: dz = dL/dz and ga = dL/d(value) = g * a.
@@ -116,14 +138,24 @@ template <typename T, bool SOFTMAX, bool PIV>
 GRT_HD void pair_grad(T qc, T kc, T vc, T pc, T gc, T oc, T lc, T& dz, T& ga) {
   const T val = pair_value<T, PIV>(vc, pc);
   if (SOFTMAX) {
-    const T a = gexp(pair_z(qc, kc, pc) - lc);
+    const T a = gexp_nonpos(pair_z(qc, kc, pc) - lc);  // lc >= the row's largest z
     ga = gc * a;
     dz = ga * (val - oc);
   } else {
-    const T z = clampz(pair_z(qc, kc, pc));
-    const T a = gexp(T(-0.5) * z * z);
+    // The host float exp is exactly 0 below -87 (|z| > 13.2): there z's factor in dz is
+    // taken as a zero of z's sign.  The same bits as with clampz(z), infinite z included,
+    // from one select on exp's own comparison instead of the two-sided clamp.
+#if defined(__CUDA_ARCH__)
+    constexpr bool kHostFloat = false;
+#else
+    constexpr bool kHostFloat = std::is_same_v<T, float>;
+#endif
+    const T z = kHostFloat ? pair_z(qc, kc, pc) : clampz(pair_z(qc, kc, pc));
+    const T x = T(-0.5) * z * z;
+    const T a = kHostFloat ? gexp_nonpos(x) : gexp(x);
     ga = gc * a;
-    dz = -z * ga * val;
+    const T zf = kHostFloat && x < T(-87) ? (z < T(0) ? T(-0.0) : T(0)) : z;  // z is not NaN there
+    dz = -zf * ga * val;
   }
 }
 

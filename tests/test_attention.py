@@ -601,6 +601,30 @@ def test_nan_input_propagates():
         assert torch.isfinite(out[torch.arange(10) != 2]).all()
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16], ids=str)
+def test_gaussian_far_and_infinite_z_weigh_zero_with_zero_gradients(dtype, monkeypatch):
+    """A pair with an infinite z (an infinite query entry) or a finite z far beyond the Gaussian's
+    reach (|z| from 13.3, where the float exp is exactly 0, to 1e5) weighs 0, and its z passes no
+    gradient: every gradient stays finite and the pairs' grad_pe is 0, in every instruction-set copy
+    (the float kernels take z's factor as 0 where the weight is 0, the double kernels clamp z)."""
+    q, k, v, pe, idx = make_inputs(8, 8, 4, 5, dtype=torch.float64, p_missing=0.0, seed=26)
+    q[0, 1], q[1, 2] = float("inf"), -float("inf")
+    pe[2, 1, 3], pe[3, 0, 0], pe[4, 2, 4] = 13.3 + k[idx[2, 1], 3] - q[2, 3], 40.0, -1e5
+    q, k, v, pe = (t.to(dtype) for t in (q, k, v, pe))
+    for isa in _cpu_isas():
+        monkeypatch.setenv("GRT_CPU_ISA", isa)
+        leaves = [t.clone().requires_grad_(True) for t in (q, k, v, pe)]
+        out = gva(*leaves, idx)
+        grads = torch.autograd.grad(out.sum(), leaves)
+        assert out[0, 1] == 0 and out[1, 2] == 0, isa
+        assert all(gr.isfinite().all() for gr in grads), isa
+        assert grads[0][0, 1] == 0 and grads[0][1, 2] == 0, isa
+        assert grads[3][3, 0, 0] == 0 and grads[3][4, 2, 4] == 0, isa
+        # |z| = 13.3: exactly 0 in the float kernels; exp(-88.4) ~ 4e-39 in double
+        assert grads[3][2, 1, 3] == 0 if dtype != torch.float64 else 0 < abs(grads[3][2, 1, 3]) < 1e-35, isa
+        assert grads[3][2, 1, 2] != 0, isa  # a near pair of the same row still passes its gradient
+
+
 # --------------------------------------------------------------------------- CUDA
 
 

@@ -56,7 +56,7 @@ bool forward_rows(const T* __restrict q, const T* __restrict k, const T* __restr
 #pragma omp simd
           for (int64_t c = 0; c < C; ++c) {
             const A pc = up(pj[c]);
-            const A e = gexp(pair_z(up(qn[c]), up(km[c]), pc) - mx[c]);
+            const A e = gexp_nonpos(pair_z(up(qn[c]), up(km[c]), pc) - mx[c]);  // z <= mx
             s[c] += e;
             acc[c] += e * pair_value<A, PIV>(up(vm[c]), pc);
           }
