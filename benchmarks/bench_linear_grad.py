@@ -8,8 +8,11 @@ at each level of a 32-cloud batch) this times, on one device:
 
 * ``gemm t(g)@x`` / ``gemm t(t(x)@g)``: the two products alone;
 * ``linear`` / ``contiguous``: forward + backward of the layer written as ``F.linear`` and as
-  ``addmm(bias, x, weight.t().contiguous())`` (what NarrowLinear runs on the CPU; on CUDA it
-  runs ``F.linear``, and this row says what the other form would give there).
+  ``addmm(bias, x, weight.t().contiguous())`` (what NarrowLinear ran on the CPU until the
+  twentieth session; on CUDA it runs ``F.linear``, and this row says what the other form would
+  give there);
+* ``grt`` (CPU): forward + backward of :func:`grt.ops.narrow_linear`, what NarrowLinear runs on
+  the CPU now (``grt ratio``: ``linear``'s time over it).
 
 Medians of ``--reps`` calls (CUDA events on a GPU, after a warm-up), the device's name printed::
 
@@ -29,6 +32,8 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import device_name, host_setup, print_table, time_fn, write_json  # noqa: E402
+
+import grt.ops  # noqa: E402
 
 #: (rows M = points x 16, channels C) of the positional encodings at the five levels of the
 #: paper's network on a 32-cloud batch of about 24k points
@@ -58,7 +63,12 @@ def main(argv=None) -> int:
 
             def step(form):
                 weight.grad = bias.grad = None
-                y = F.linear(x, weight, bias) if form == "linear" else torch.addmm(bias, x, weight.t().contiguous())
+                if form == "grt":
+                    y = grt.ops.narrow_linear(x, weight, bias)
+                elif form == "linear":
+                    y = F.linear(x, weight, bias)
+                else:
+                    y = torch.addmm(bias, x, weight.t().contiguous())
                 y.backward(grad)
 
             t = {
@@ -67,9 +77,12 @@ def main(argv=None) -> int:
                 "linear": time_fn(lambda: step("linear"), device, reps=reps),
                 "contiguous": time_fn(lambda: step("contiguous"), device, reps=reps),
             }
+            if device.type == "cpu":
+                t["grt"] = time_fn(lambda: step("grt"), device, reps=reps)
             rows.append({"D": d, "M": m, "C": c, **{k: round(v, 4) for k, v in t.items()},
                          "gemm ratio": round(t["gemm t(g)@x"] / t["gemm t(t(x)@g)"], 2),
-                         "layer ratio": round(t["linear"] / t["contiguous"], 2)})
+                         "layer ratio": round(t["linear"] / t["contiguous"], 2),
+                         **({"grt ratio": round(t["linear"] / t["grt"], 2)} if "grt" in t else {})})
     print("milliseconds (ratio: the nn.Linear form's time over the other's)")
     print_table(rows, list(rows[0]))
     if args.json:

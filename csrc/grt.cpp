@@ -80,6 +80,13 @@ TORCH_LIBRARY(grt, m) {
   m.def(
       "layer_norm_gelu_backward(Tensor grad, Tensor x, Tensor weight, Tensor bias, Tensor mean, Tensor rstd) "
       "-> (Tensor, Tensor, Tensor)");
+
+  // x (M, D) @ weight.t() + bias for few input features D (grt.nn.NarrowLinear), CPU only
+  // (csrc/cpu/narrow_linear.cpp); the autograd formula is registered in src/grt/ops/narrow.py.
+  m.def("narrow_linear(Tensor x, Tensor weight, Tensor? bias) -> Tensor");
+  //   -> (grad_x (M, D) if input_grad else (0, D), grad_weight (C, D), grad_bias (C,) if bias else (0,))
+  m.def("narrow_linear_backward(Tensor grad, Tensor x, Tensor weight, bool bias, bool input_grad) "
+        "-> (Tensor, Tensor, Tensor)");
 }
 
 namespace grt {

@@ -989,11 +989,13 @@ class _MatmulShapes(torch.utils._python_dispatch.TorchDispatchMode):
 
 @pytest.mark.parametrize("bias", [True, False])
 @pytest.mark.parametrize("lead", [(300,), (40, 7)])
-def test_narrow_linear_is_nn_linear_with_the_fast_weight_gradient(bias, lead):
+def test_narrow_linear_is_nn_linear_by_grt_kernel(bias, lead):
     """NarrowLinear: nn.Linear's parameters, keys, output and gradients (to float32 rounding), on
-    2-D and 3-D input; its CPU backward forms the weight gradient as (D, M) x (M, C), never the
-    (C, M) x (M, D) product MKL runs slowly; over NARROW_FEATURES inputs it is nn.Linear."""
-    from grt.nn.linear import NARROW_FEATURES, NarrowLinear
+    2-D and 3-D input, in training and inference; on the CPU it runs grt.ops.narrow_linear and
+    dispatches no mm / addmm (the slow GEMMs of inner or outer size 2); over
+    grt.ops.narrow.MAX_FEATURES inputs it is nn.Linear."""
+    from grt.nn.linear import NarrowLinear
+    from grt.ops.narrow import MAX_FEATURES
 
     g = torch.Generator().manual_seed(3)
     torch.manual_seed(0)
@@ -1002,7 +1004,6 @@ def test_narrow_linear_is_nn_linear_with_the_fast_weight_gradient(bias, lead):
     assert list(narrow.state_dict()) == list(plain.state_dict())
     x = torch.randn(*lead, 2, generator=g)
     grad = torch.randn(*lead, 24, generator=g)
-    rows = math.prod(lead)
     outs = []
     for module in (narrow, plain):
         with _MatmulShapes() as mode:
@@ -1013,16 +1014,14 @@ def test_narrow_linear_is_nn_linear_with_the_fast_weight_gradient(bias, lead):
     torch.testing.assert_close(outs[0][1], outs[1][1], rtol=1e-5, atol=1e-5)
     if bias:
         torch.testing.assert_close(narrow.bias.grad, plain.bias.grad, rtol=1e-5, atol=1e-5)
-    assert ((2, rows), (rows, 24)) in outs[0][2] and ((24, rows), (rows, 2)) not in outs[0][2]
-    assert ((24, rows), (rows, 2)) in outs[1][2]  # what nn.Linear does (the case being avoided)
-    # inference, and wider inputs, are F.linear itself
+    assert outs[0][2] == [] and outs[1][2] != []  # no GEMM for NarrowLinear; nn.Linear's are there
     with torch.no_grad():
-        torch.testing.assert_close(narrow(x), plain(x), rtol=0, atol=0)
-    wide = NarrowLinear(NARROW_FEATURES + 1, 4)
-    xw = torch.randn(5, NARROW_FEATURES + 1, generator=g)
+        torch.testing.assert_close(narrow(x), plain(x), rtol=1e-6, atol=1e-6)
+    wide = NarrowLinear(MAX_FEATURES + 1, 4)
+    xw = torch.randn(5, MAX_FEATURES + 1, generator=g)
     with _MatmulShapes() as mode:
         wide(xw).sum().backward()
-    assert ((4, 5), (5, NARROW_FEATURES + 1)) in mode.shapes
+    assert ((4, 5), (5, MAX_FEATURES + 1)) in mode.shapes
 
 
 def test_network_narrow_layers_are_narrow_linear():

@@ -511,14 +511,15 @@ def test_count_ops_launch_budget(capsys):
     budget was set (243 / 258 / 260 / 313: each AUS gathers its coarse points apart from the
     features since the positions-only work moved to its own chain, 1 operator more in the
     forward and 2 fewer in the backward, where those positions now need no gradient; in training
-    on the CPU, each of the 14 NarrowLinear layers adds a weight copy, 1 operator in the forward
-    and 2 in the backward: 274 / 341); of the eval forward's operators, 143 are left outside the
-    positions-only chain; the twins' count is larger, and grt.ops is restored."""
+    on the CPU, the 14 NarrowLinear layers run grt.ops.narrow_linear, one operator each way; with
+    a weight copy and addmm instead, the budget was 274 / 341, now 260 / 303); of the eval forward's
+    operators, 143 are left outside the positions-only chain; the twins' count is larger, and
+    grt.ops is restored."""
     count_ops = _benchmark_script("count_ops")
     fused_norm = grt.ops.layer_norm_gelu
     rows = {r["case"]: r for r in count_ops.main(["--top", "3"])}
     assert {c: rows[c]["ops"] <= b for c, b in
-            {"infer_1": 243, "infer_b4": 258, "train_b4_forward": 274, "train_b4_backward": 341}.items()} \
+            {"infer_1": 243, "infer_b4": 258, "train_b4_forward": 260, "train_b4_backward": 303}.items()} \
         == dict.fromkeys(rows, True), {c: r["ops"] for c, r in rows.items()}
     # the eval forward's feature chain (what is left when grt.nn.streams runs the geometry beside it)
     assert {c: rows[c]["ops"] - rows[c]["geometry_ops"] for c in ("infer_1", "infer_b4")} == \

@@ -16,6 +16,7 @@ from .knn import knn
 from .attention import gaussian_vector_attention
 from .segment import segment_softmax
 from .norm import layer_norm_gelu
+from .narrow import narrow_linear
 from . import reference
 
 __all__ = [
@@ -25,6 +26,7 @@ __all__ = [
     "gaussian_vector_attention",
     "segment_softmax",
     "layer_norm_gelu",
+    "narrow_linear",
     "use_reference",
     "reference_enabled",
     "set_check_device_values",

@@ -1,0 +1,85 @@
+"""``narrow_linear``: ``x @ weight.t() + bias`` for layers with a few input features (op semantics:
+docs/ops.md, section 8).
+
+``grt.nn.NarrowLinear`` (the first layer of every positional encoding, ``2-3 -> C`` over all
+``(N, k)`` neighbour pairs, and the position term of the upsampling scores) calls it.  On the CPU,
+for float32/float64 inputs of up to :data:`MAX_FEATURES` features outside autocast, it runs
+``torch.ops.grt.narrow_linear`` (``csrc/cpu/narrow_linear.cpp``): the forward writes each output
+row once, and the backward reads ``grad`` once for the weight's and the bias's gradients,
+where PyTorch's ``addmm`` and its backward run a GEMM of inner size 2 behind a copy of the bias
+into every row, a GEMM of outer size 2 and a separate sum (on a 2-core AMD EPYC: 16-20 ms forward
++ backward for ``(334,736, 2) -> 32`` against about 5 ms; benchmarks/RESULTS.md, twentieth session).
+Everything else (CUDA, half types, autocast, wider inputs, :func:`grt.ops.use_reference`) runs
+``F.linear``, the twin.  The autograd formula is registered here (once differentiable; under
+``create_graph=True`` the backward is computed from differentiable PyTorch ops, so second-order
+gradients are exact).  The CPU backward's sums are bit-identical run to run for a fixed
+``torch.get_num_threads()``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from ._state import reference_enabled
+
+__all__ = ["narrow_linear", "MAX_FEATURES"]
+
+#: input widths up to which the CPU kernel runs (wider layers are GEMM-shaped: F.linear)
+MAX_FEATURES = 8
+
+_FWD = torch.ops.grt.narrow_linear.default
+_BWD = torch.ops.grt.narrow_linear_backward.default
+
+
+@torch.library.register_fake("grt::narrow_linear")
+def _fwd_fake(x, weight, bias):
+    return x.new_empty((x.shape[0], weight.shape[0]))
+
+
+@torch.library.register_fake("grt::narrow_linear_backward")
+def _bwd_fake(grad, x, weight, bias, input_grad):
+    return (x.new_empty((x.shape[0] if input_grad else 0, x.shape[1])), weight.new_empty(weight.shape),
+            weight.new_empty((weight.shape[0] if bias else 0,)))
+
+
+def _setup_context(ctx, inputs, output):
+    x, weight, bias = inputs
+    ctx.save_for_backward(x, weight)
+    ctx.has_bias = bias is not None
+
+
+def _backward(ctx, grad):
+    x, weight = ctx.saved_tensors
+    need_x, need_w, need_b = ctx.needs_input_grad
+    if torch.is_grad_enabled():  # create_graph=True: the same gradients from differentiable ops
+        gx = grad @ weight if need_x else None
+        gw = grad.t() @ x if need_w else None
+        gb = grad.sum(0) if need_b and ctx.has_bias else None
+        return gx, gw, gb
+    gx, gw, gb = _BWD(grad, x, weight, ctx.has_bias, need_x)
+    return gx if need_x else None, gw if need_w else None, gb if need_b and ctx.has_bias else None
+
+
+torch.library.register_autograd("grt::narrow_linear", _backward, setup_context=_setup_context)
+
+
+def narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``F.linear(x, weight, bias)`` (``x`` ``(..., D)``, ``weight`` ``(C, D)``, ``bias`` ``(C,)`` or
+    None), by the CPU kernel where it applies (see the module's docstring), else by ``F.linear``.
+
+    The CPU kernel's forward sums ``bias[c] + x[r, 0] w[c, 0] + x[r, 1] w[c, 1] + ...`` in that
+    order in ``x``'s dtype; its backward sums over rows in blocks of 128 rows, the blocks in
+    float64.  So results agree with ``F.linear``'s to rounding, not bit for bit."""
+    if (reference_enabled() or not isinstance(x, torch.Tensor) or not isinstance(weight, torch.Tensor)
+            or x.device.type != "cpu" or x.dim() < 1 or weight.dim() != 2 or x.shape[-1] != weight.shape[1]
+            or weight.shape[1] > MAX_FEATURES or x.dtype not in (torch.float32, torch.float64)
+            or weight.dtype != x.dtype or weight.device != x.device
+            or (bias is not None and (not isinstance(bias, torch.Tensor) or bias.dtype != x.dtype
+                                      or bias.device != x.device or bias.shape != (weight.shape[0],)))
+            or torch.is_autocast_enabled("cpu")):
+        return F.linear(x, weight, bias)
+    # (rows, D) without a size inference (-1), so data-dependent row counts trace without a guard
+    rows = x if x.dim() == 2 else (x.flatten(0, -2) if x.dim() > 2 else x.unsqueeze(0))
+    y = _FWD(rows, weight, bias)
+    return y if x.dim() == 2 else y.view(*x.shape[:-1], weight.shape[0])
