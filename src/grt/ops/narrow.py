@@ -7,8 +7,8 @@ for float32/float64 inputs of up to :data:`MAX_FEATURES` features outside autoca
 ``torch.ops.grt.narrow_linear`` (``csrc/cpu/narrow_linear.cpp``): the forward writes each output
 row once, and the backward reads ``grad`` once for the weight's and the bias's gradients,
 where PyTorch's ``addmm`` and its backward run a GEMM of inner size 2 behind a copy of the bias
-into every row, a GEMM of outer size 2 and a separate sum (on a 2-core AMD EPYC: 16-20 ms forward
-+ backward for ``(334,736, 2) -> 32`` against about 5 ms; benchmarks/RESULTS.md, twentieth session).
+into every row, a GEMM of outer size 2 and a separate sum (on a 2-core AMD EPYC, forward + backward
+per layer of the paper's network: 15-20 ms against 5-8 ms; benchmarks/RESULTS.md, twentieth session).
 Everything else (CUDA, half types, autocast, wider inputs, :func:`grt.ops.use_reference`) runs
 ``F.linear``, the twin.  The autograd formula is registered here (once differentiable; under
 ``create_graph=True`` the backward is computed from differentiable PyTorch ops, so second-order
