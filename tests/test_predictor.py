@@ -512,14 +512,16 @@ def test_count_ops_launch_budget(capsys):
     features since the positions-only work moved to its own chain, 1 operator more in the
     forward and 2 fewer in the backward, where those positions now need no gradient; in training
     on the CPU, the 14 NarrowLinear layers run grt.ops.narrow_linear, one operator each way; with
-    a weight copy and addmm instead, the budget was 274 / 341, now 260 / 303); of the eval forward's
+    a weight copy and addmm instead, the budget was 274 / 341, then 260 / 303; each AUS gathers its
+    coarse features and their score term apart, not as one tensor split in two: 1 operator more in
+    its backward, 260 / 307); of the eval forward's
     operators, 143 are left outside the positions-only chain; the twins' count is larger, and
     grt.ops is restored."""
     count_ops = _benchmark_script("count_ops")
     fused_norm = grt.ops.layer_norm_gelu
     rows = {r["case"]: r for r in count_ops.main(["--top", "3"])}
     assert {c: rows[c]["ops"] <= b for c, b in
-            {"infer_1": 243, "infer_b4": 258, "train_b4_forward": 260, "train_b4_backward": 303}.items()} \
+            {"infer_1": 243, "infer_b4": 258, "train_b4_forward": 260, "train_b4_backward": 307}.items()} \
         == dict.fromkeys(rows, True), {c: r["ops"] for c, r in rows.items()}
     # the eval forward's feature chain (what is left when grt.nn.streams runs the geometry beside it)
     assert {c: rows[c]["ops"] - rows[c]["geometry_ops"] for c in ("infer_1", "infer_b4")} == \

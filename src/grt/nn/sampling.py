@@ -314,13 +314,13 @@ class AttentiveUpsampling(nn.Module):
         idx, dist2, pos, rows, valid = areas
 
         if self.mode == "attentive":
-            # one gather of [f_j, W_f f_j] for all pairs, in the wider of the feature and point dtypes
-            # (padding neighbours are masked below)
-            d = f.shape[1]
-            both = torch.cat([f, self.score_feat(f)], dim=-1)
-            if both.dtype != coarse_points.dtype:
-                both = both.to(torch.promote_types(both.dtype, coarse_points.dtype))
-            f_j, score_j = gather_rows(both, idx, rows).split([d, d], dim=-1)  # backward: one cat
+            # f_j and its score term W_f f_j for all pairs, in the wider of the feature and point dtypes
+            # (padding neighbours are masked below); two gathers rather than one of [f, W_f f] split
+            # in two: contiguous pair tensors for the products below, and no cat in the backward
+            # (7-13 ms less per level on a 2-core CPU; benchmarks/RESULTS.md, twentieth session)
+            wide = f.dtype if f.dtype == coarse_points.dtype else torch.promote_types(f.dtype, coarse_points.dtype)
+            f_j = gather_rows(f.to(wide), idx, rows)
+            score_j = gather_rows(self.score_feat(f).to(wide), idx, rows)
             # attention weights from W [f_j, p_i - p_j], normalised over all pairs of the cloud
             scores = score_j + pos
             weights = ops.segment_softmax(scores, fine_offset, mask=valid, mean_one=True)
