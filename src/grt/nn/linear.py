@@ -1,5 +1,6 @@
 """``NarrowLinear``: ``nn.Linear`` for layers with a few input features (the 2-3 coordinates
-of relative positions), whose CPU forward and backward take grt's own kernel.
+of relative positions, the radar's 4-5 raw features), whose CPU forward and backward take grt's
+own kernel.
 
 The positional encodings' first layers map every ``(N, k)`` neighbour pair's relative position
 to ``C`` channels: the network's largest tensors (``(334,736, 32)`` floats at the first level of
