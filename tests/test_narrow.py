@@ -93,18 +93,40 @@ def test_bit_identical_run_to_run_and_in_every_instruction_set_copy(monkeypatch)
 
 
 def test_other_inputs_take_f_linear():
-    """Half types, autocast, wide inputs, mixed dtypes and the reference mode are F.linear itself."""
+    """Half types, wide inputs, mixed dtypes and the reference mode are F.linear itself."""
     x, w, b = _inputs(30, 2, 6, torch.float32)
     for args in [(x.bfloat16(), w.bfloat16(), b.bfloat16()), _inputs(30, MAX_FEATURES + 1, 6, torch.float32)]:
         torch.testing.assert_close(ops.narrow_linear(*args), F.linear(*args), rtol=0, atol=0)
     with pytest.raises(RuntimeError, match="same dtype"):  # F.linear's own refusal of mixed dtypes
         ops.narrow_linear(x.double(), w, b)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        got, want = ops.narrow_linear(x, w, b), F.linear(x, w, b)
-    assert got.dtype == want.dtype == torch.bfloat16 and torch.equal(got, want)
     with ops.use_reference():
         assert torch.equal(ops.narrow_linear(x, w, b), F.linear(x, w, b))
     assert ops.reference.narrow_linear is F.linear
+
+
+def test_cpu_autocast_runs_the_float32_kernel_and_rounds_once():
+    """Under CPU autocast: autocast's dtype out, the float32 result rounded once, gradients in
+    the parameters' float32, and no GEMM (autocast's bf16 linear is the slow path it replaces)."""
+    x, w, b = _inputs(300, 2, 16, torch.float32, seed=8)
+    w.requires_grad_(True)
+    seen = []
+
+    class Record(torch.utils._python_dispatch.TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            seen.append(str(func.overloadpacket))
+            return func(*args, **(kwargs or {}))
+
+    with Record():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = ops.narrow_linear(x, w, b)
+        got.float().sum().backward()
+    assert got.dtype == torch.bfloat16 and w.grad.dtype == torch.float32
+    assert not {"aten.mm", "aten.addmm", "aten.linear"} & set(seen), seen
+    torch.testing.assert_close(got, F.linear(x, w, b).bfloat16(), rtol=8e-3, atol=1e-6)
+    torch.testing.assert_close(w.grad, (x.t() @ torch.ones(300, 16)).t(), rtol=1e-5, atol=1e-4)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # float64 keeps F.linear's own handling
+        assert torch.equal(ops.narrow_linear(x.double(), w.double(), b.double()),
+                           F.linear(x.double(), w.double(), b.double()))
 
 
 def test_direct_calls_are_checked():

@@ -9,9 +9,9 @@ the paper's network on a 32-cloud batch), made by a product of inner size 2.  Py
 ``(2, M) x (M, C)`` GEMM and a separate sum for the bias: at a fraction of the memory bandwidth.
 :func:`grt.ops.narrow_linear` writes each output row once and reads the gradient once (on a
 2-core AMD EPYC, forward + backward 5-8 ms per layer against 15-20 ms; the network has 14 such
-layers; benchmarks/RESULTS.md, twentieth session).  It takes float32/float64 CPU tensors
-outside autocast with up to ``grt.ops.narrow.MAX_FEATURES`` input features; everything else,
-CUDA included, runs ``F.linear`` as before.  The parameters and ``state_dict`` keys are
+layers; benchmarks/RESULTS.md, twentieth session).  It takes float32/float64 CPU tensors with
+up to ``grt.ops.narrow.MAX_FEATURES`` input features, under CPU autocast too (in float32, the
+result rounded to autocast's dtype); everything else, CUDA included, runs ``F.linear`` as before.  The parameters and ``state_dict`` keys are
 ``nn.Linear``'s.
 """
 
