@@ -12,7 +12,7 @@ at each level of a 32-cloud batch) this times, on one device:
   twentieth session; on CUDA it runs ``F.linear``, and this row says what the other form would
   give there);
 * ``grt`` (CPU): forward + backward of :func:`grt.ops.narrow_linear`, what NarrowLinear runs on
-  the CPU now (``grt ratio``: ``linear``'s time over it).
+  the CPU now (``grt ratio``: the faster of ``linear`` and ``contiguous`` over it).
 
 Medians of ``--reps`` calls (CUDA events on a GPU, after a warm-up), the device's name printed::
 
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
             rows.append({"D": d, "M": m, "C": c, **{k: round(v, 4) for k, v in t.items()},
                          "gemm ratio": round(t["gemm t(g)@x"] / t["gemm t(t(x)@g)"], 2),
                          "layer ratio": round(t["linear"] / t["contiguous"], 2),
-                         **({"grt ratio": round(t["linear"] / t["grt"], 2)} if "grt" in t else {})})
+                         **({"grt ratio": round(min(t["linear"], t["contiguous"]) / t["grt"], 2)} if "grt" in t else {})})
     print("milliseconds (ratio: the nn.Linear form's time over the other's)")
     print_table(rows, list(rows[0]))
     if args.json:

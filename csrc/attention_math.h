@@ -42,13 +42,15 @@ GRT_HD bool valid_index(int64_t m, int64_t M) { return m >= 0 && m < M; }
 // reduction by ln 2, degree-5 polynomial, 2^n assembled in the exponent bits;
 // ~2 ulp) that the compiler vectorises, unlike std::exp; exact 0 below -87.
 // Host double: std::exp (float64 is the accuracy path).
-// gexp_nonpos: the same for arguments that are <= 0 (or NaN), as every exp of
-// the attention is (-z^2/2, and z - max or z - lse in the softmax mode): it
-// leaves out the clamp at the top (on the 2-core EPYC, that clamp and the one
-// of z, also left out, took a third of the Gaussian CPU forward).
-#if !defined(__CUDA_ARCH__)
-// The host float exp of xc, already clamped into [-87, 88].
-inline float gexp_clamped(float xc) {
+// gexp_nonpos is that exp for arguments <= 0 (or NaN), as every exp of the
+// attention is (-z^2/2, and z - max or z - lse in the softmax mode); gexp adds
+// the clamp at the top for any argument (on the 2-core EPYC, that clamp and the
+// one of z, both left out of the attention, took a third of its Gaussian CPU forward).
+GRT_HD float gexp_nonpos(float x) {
+#if defined(__CUDA_ARCH__)
+  return expf(x);
+#else
+  const float xc = x < -87.0f ? -87.0f : x;
   const float t = xc * 1.44269504088896341f + 12582912.0f;  // round(x / ln2) via 1.5 * 2^23
   const float fn = t - 12582912.0f;
   const float r = (xc - fn * 0.693359375f) + fn * 2.12194440e-4f;
@@ -62,27 +64,17 @@ inline float gexp_clamped(float xc) {
   const int32_t bits = (static_cast<int32_t>(fn) + 127) << 23;
   float scale;
   std::memcpy(&scale, &bits, sizeof(scale));
-  return y * scale;
-}
+  const float res = y * scale;  // computed unconditionally, so the select below if-converts
+  return x < -87.0f ? 0.0f : res;
 #endif
+}
 
+// Any argument: the top clamped at 88 first (e^88 for larger x).
 GRT_HD float gexp(float x) {
 #if defined(__CUDA_ARCH__)
   return expf(x);
 #else
-  float xc = x < -87.0f ? -87.0f : x;
-  xc = xc > 88.0f ? 88.0f : xc;
-  const float res = gexp_clamped(xc);  // computed unconditionally, so the select below if-converts
-  return x < -87.0f ? 0.0f : res;
-#endif
-}
-
-GRT_HD float gexp_nonpos(float x) {
-#if defined(__CUDA_ARCH__)
-  return expf(x);
-#else
-  const float res = gexp_clamped(x < -87.0f ? -87.0f : x);
-  return x < -87.0f ? 0.0f : res;
+  return gexp_nonpos(x > 88.0f ? 88.0f : x);
 #endif
 }
 
@@ -152,7 +144,7 @@ GRT_HD void pair_grad(T qc, T kc, T vc, T pc, T gc, T oc, T lc, T& dz, T& ga) {
 #endif
     const T z = kHostFloat ? pair_z(qc, kc, pc) : clampz(pair_z(qc, kc, pc));
     const T x = T(-0.5) * z * z;
-    const T a = kHostFloat ? gexp_nonpos(x) : gexp(x);
+    const T a = gexp_nonpos(x);
     ga = gc * a;
     const T zf = kHostFloat && x < T(-87) ? (z < T(0) ? T(-0.0) : T(0)) : z;  // z is not NaN there
     dz = -zf * ga * val;

@@ -63,11 +63,8 @@ at::Tensor narrow_linear_cpu(const at::Tensor& x_, const at::Tensor& weight_, co
   if (M == 0 || C == 0) return y;
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "narrow_linear", [&] {
     const scalar_t* b = has_bias ? bias.data_ptr<scalar_t>() : nullptr;
-    auto run = [&]() {
-      GRT_CALL_ISA_COPY(linear_forward<scalar_t>, x.data_ptr<scalar_t>(), wt.data_ptr<scalar_t>(), b,
-                        y.data_ptr<scalar_t>(), M, D, C);
-    };
-    run();
+    GRT_CALL_ISA_COPY(linear_forward<scalar_t>, x.data_ptr<scalar_t>(), wt.data_ptr<scalar_t>(), b,
+                      y.data_ptr<scalar_t>(), M, D, C);
   });
   return y;
 }
@@ -95,12 +92,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> narrow_linear_backward_cpu(const 
     return {gx, gw, gb};
   }
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "narrow_linear_backward", [&] {
-    auto run = [&]() {
-      GRT_CALL_ISA_COPY(linear_backward<scalar_t>, g.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
-                        w.data_ptr<scalar_t>(), gw.data_ptr<scalar_t>(), bias ? gb.data_ptr<scalar_t>() : nullptr,
-                        input_grad ? gx.data_ptr<scalar_t>() : nullptr, M, D, C);
-    };
-    run();
+    GRT_CALL_ISA_COPY(linear_backward<scalar_t>, g.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
+                      w.data_ptr<scalar_t>(), gw.data_ptr<scalar_t>(), bias ? gb.data_ptr<scalar_t>() : nullptr,
+                      input_grad ? gx.data_ptr<scalar_t>() : nullptr, M, D, C);
   });
   return {gx, gw, gb};
 }
