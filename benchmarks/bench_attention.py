@@ -28,7 +28,8 @@ reports each with the fraction of the roofline: the minimal bytes
 * forward+backward: that pass twice (the backward re-reads the inputs, and
   grad_out in place of out) plus writing the four gradients,
 
-divided by the device's measured device-to-device copy bandwidth; ``x`` = the
+divided by the device's measured copy bandwidth (on the CPU: a 256 MiB copy
+at torch's thread count); ``x`` = the
 time over grt's (how many times slower than grt).  Index patterns: ``knn`` =
 exact K nearest neighbours of uniformly random 2-D points stored in Morton
 (Z-curve) order, what a real model sees; ``random`` = uniform random rows.
@@ -473,7 +474,8 @@ def main(argv=None):
     cuda = device.type == "cuda"
     sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
     impls = args.impls.split(",")
-    copy_bw = copy_bandwidth(device) if cuda else 0.0
+    # the CPU too: 256 MiB (2 x 256 MiB moved) is well past its caches and quick on 2 cores
+    copy_bw = copy_bandwidth(device, nbytes=(1 << 30) if cuda else (1 << 28))
     baselines = compiled_baselines()
     name = device_name(device)
     print(f"device: {name}; copy bandwidth {copy_bw / 1e12:.3f} TB/s; torch {torch.__version__}", flush=True)
