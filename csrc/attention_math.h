@@ -38,29 +38,50 @@ GRT_HD T clampz(T z) {
 // take no part: the kernels never read out of range.
 GRT_HD bool valid_index(int64_t m, int64_t M) { return m >= 0 && m < M; }
 
+// a * b + c.  With FMA (the host copies built for an FMA unit, csrc/cpu/isa_copies.inc), fused
+// with one rounding: IEEE defines that result exactly, so every such copy gives the same bits.
+// Without, a product and a sum, each rounded (-ffp-contract=off keeps them apart).  Device code
+// always takes the second form in source (nvcc contracts it as it sees fit).
+template <bool FMA, typename T>
+GRT_HD T madd(T a, T b, T c) {
+#if !defined(__CUDA_ARCH__)
+  if constexpr (FMA) {
+    if constexpr (std::is_same_v<T, float>) {
+      return __builtin_fmaf(a, b, c);
+    } else {
+      return __builtin_fma(a, b, c);
+    }
+  }
+#endif
+  return a * b + c;
+}
+
 // exp.  Device: expf / exp.  Host float: a branch-free Cephes-style exp (range
 // reduction by ln 2, degree-5 polynomial, 2^n assembled in the exponent bits;
 // ~2 ulp) that the compiler vectorises, unlike std::exp; exact 0 below -87.
+// Its multiply-adds are fused under FMA (about a fifth off the attention's CPU time on
+// an AVX2 machine); without, the same operations as before that option existed.
 // Host double: std::exp (float64 is the accuracy path).
 // gexp_nonpos is that exp for arguments <= 0 (or NaN), as every exp of the
 // attention is (-z^2/2, and z - max or z - lse in the softmax mode); gexp adds
 // the clamp at the top for any argument (on the 2-core EPYC, that clamp and the
 // one of z, both left out of the attention, took a third of its Gaussian CPU forward).
+template <bool FMA = false>
 GRT_HD float gexp_nonpos(float x) {
 #if defined(__CUDA_ARCH__)
   return expf(x);
 #else
   const float xc = x < -87.0f ? -87.0f : x;
-  const float t = xc * 1.44269504088896341f + 12582912.0f;  // round(x / ln2) via 1.5 * 2^23
+  const float t = madd<FMA>(xc, 1.44269504088896341f, 12582912.0f);  // round(x / ln2) via 1.5 * 2^23
   const float fn = t - 12582912.0f;
-  const float r = (xc - fn * 0.693359375f) + fn * 2.12194440e-4f;
+  const float r = madd<FMA>(fn, 2.12194440e-4f, madd<FMA>(fn, -0.693359375f, xc));  // xc - fn * ln2, in two parts
   float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  const float y = p * r * r + r + 1.0f;
+  p = madd<FMA>(p, r, 1.3981999507e-3f);
+  p = madd<FMA>(p, r, 8.3334519073e-3f);
+  p = madd<FMA>(p, r, 4.1665795894e-2f);
+  p = madd<FMA>(p, r, 1.6666665459e-1f);
+  p = madd<FMA>(p, r, 5.0000001201e-1f);
+  const float y = madd<FMA>(p * r, r, r) + 1.0f;  // p r^2 + r + 1
   const int32_t bits = (static_cast<int32_t>(fn) + 127) << 23;
   float scale;
   std::memcpy(&scale, &bits, sizeof(scale));
@@ -86,7 +107,10 @@ GRT_HD double gexp(double x) {
 #endif
 }
 
-GRT_HD double gexp_nonpos(double x) { return gexp(x); }
+template <bool FMA = false>
+GRT_HD double gexp_nonpos(double x) {
+  return gexp(x);
+}
 
 GRT_HD float glog(float x) {
 #if defined(__CUDA_ARCH__)
@@ -118,19 +142,19 @@ GRT_HD T pair_value(T vc, T pc) {
 
 // Gaussian weight exp(-z^2/2).  No clamp of z is needed: beyond |z| = 1e4 the
 // weight is 0 either way, and z = +-inf gives exp(-inf) = 0, as clampz(z) would.
-template <typename T>
+template <typename T, bool FMA = false>
 GRT_HD T gaussian_weight(T z) {
-  return gexp_nonpos(T(-0.5) * z * z);
+  return gexp_nonpos<FMA>(T(-0.5) * z * z);
 }
 
 // Backward of one (n, j, c) pair: dz = dL/dz and ga = dL/d(value) = g * a.
 // gc = grad_out[n,c]; softmax needs oc = out[n,c] and lc = lse[n,c] (the
 // forward's log-sum-exp), the Gaussian mode neither.
-template <typename T, bool SOFTMAX, bool PIV>
+template <typename T, bool SOFTMAX, bool PIV, bool FMA = false>
 GRT_HD void pair_grad(T qc, T kc, T vc, T pc, T gc, T oc, T lc, T& dz, T& ga) {
   const T val = pair_value<T, PIV>(vc, pc);
   if (SOFTMAX) {
-    const T a = gexp_nonpos(pair_z(qc, kc, pc) - lc);  // lc >= the row's largest z
+    const T a = gexp_nonpos<FMA>(pair_z(qc, kc, pc) - lc);  // lc >= the row's largest z
     ga = gc * a;
     dz = ga * (val - oc);
   } else {
@@ -144,7 +168,7 @@ GRT_HD void pair_grad(T qc, T kc, T vc, T pc, T gc, T oc, T lc, T& dz, T& ga) {
 #endif
     const T z = kHostFloat ? pair_z(qc, kc, pc) : clampz(pair_z(qc, kc, pc));
     const T x = T(-0.5) * z * z;
-    const T a = gexp_nonpos(x);
+    const T a = gexp_nonpos<FMA>(x);
     ga = gc * a;
     const T zf = kHostFloat && x < T(-87) ? (z < T(0) ? T(-0.0) : T(0)) : z;  // z is not NaN there
     dz = -zf * ga * val;

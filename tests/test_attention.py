@@ -313,26 +313,40 @@ def _cpu_isas() -> list:
     return order[: order.index(torch.ops.grt.cpu_isa()) + 1]
 
 
+# max |copy - baseline| over the scale of the pair terms, per dtype: one rounding of each fused
+# multiply-add apart (the outputs and gradients of half types are rounded to that type once)
+_ISA_TOL = {torch.float32: 2e-6, torch.float64: 1e-14, torch.float16: 2e-3, torch.bfloat16: 1.6e-2}
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16], ids=str)
 @pytest.mark.parametrize("mode,pe_in_value", [("gaussian", True), ("gaussian", False), ("softmax", True),
                                               ("softmax", False)])
-def test_cpu_instruction_set_copies_are_bit_identical(dtype, mode, pe_in_value, cpu_backward_path, monkeypatch):
-    # the SSE2 / AVX2 / AVX-512 copies of the kernels: same scalar sequence per element, so the
-    # same bits; C = 37 leaves a vector tail, empty rows and -1 padding take the masked paths
-    inp = make_inputs(70, 50, 16, 37, dtype=dtype, p_missing=0.15, empty_rows=2, seed=21, scale=1.5)
+def test_cpu_instruction_set_copies_agree(dtype, mode, pe_in_value, cpu_backward_path, monkeypatch):
+    """The AVX2 and AVX-512 copies fuse the exp's and the sum's multiply-adds (an exactly defined
+    IEEE operation), so they give the same bits; the baseline copy rounds every product and agrees
+    with them up to that rounding.  C = 37 leaves a vector tail, empty rows and -1 padding take the
+    masked paths; scale 3 spreads z over the exp's whole range."""
+    inp = make_inputs(70, 50, 16, 37, dtype=dtype, p_missing=0.15, empty_rows=2, seed=21, scale=3.0)
     g = randn(70, 37, seed=22, dtype=dtype)
     fn = lambda *a: gva(*a, mode=mode, pe_in_value=pe_in_value)  # noqa: E731
     results = {}
     for isa in _cpu_isas():
         monkeypatch.setenv("GRT_CPU_ISA", isa)
         assert torch.ops.grt.cpu_isa() == isa
-        results[isa] = grads_of(fn, inp, g)
-    out0, grads0 = results["default"]
-    assert torch.isfinite(out0).all() and out0.abs().max() > 0
-    for isa, (out, grads) in results.items():
-        assert torch.equal(out, out0), isa
-        for a, b in zip(grads, grads0):
-            assert torch.equal(a, b), isa
+        results[isa] = [t.double() for t in (lambda r: [r[0], *r[1]])(grads_of(fn, inp, g))]
+    base = results.pop("default")
+    assert torch.isfinite(base[0]).all() and base[0].abs().max() > 0
+    # the pair terms' scale: softmax's grad_q is a sum of terms that cancel to 0 (shift invariance),
+    # so each tensor is compared on the scale of the largest output or gradient
+    scale = max(t.abs().max().item() for t in base)
+    for isa, ts in results.items():
+        for name, a, b in zip(("out", "grad_q", "grad_k", "grad_v", "grad_pe"), ts, base):
+            assert (a - b).abs().max().item() <= _ISA_TOL[dtype] * scale, (isa, name)
+            assert torch.equal(a == 0, b == 0) or dtype in (torch.float16, torch.bfloat16) or name == "grad_q", \
+                (isa, name)  # the masked entries are exact zeros in every copy
+    if len(results) == 2:
+        for a, b in zip(results["avx2"], results["avx512"]):
+            assert torch.equal(a, b)
 
 
 def test_cpu_instruction_set_override(monkeypatch):

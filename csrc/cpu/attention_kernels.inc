@@ -2,12 +2,19 @@
 // (inside namespace grt::<isa>, under a matching "#pragma GCC target"), so the
 // channel loops are vectorised for SSE2, AVX2 and AVX-512 from one source.  The
 // arithmetic is the same scalar IEEE sequence per (n, j, c) in every copy (no
-// FMA contraction: -ffp-contract=off; sums over neighbours in the same order),
-// so all copies give bit-identical results; tests/test_attention.py checks it.
+// implicit FMA contraction: -ffp-contract=off; sums over neighbours in the same
+// order).  The AVX2 and AVX-512 copies (kFma) fuse the multiply-adds of the exp
+// polynomial and of the forward's sum explicitly (madd, attention_math.h), which
+// IEEE defines exactly, so those two give bit-identical results; the baseline
+// copy, without an FMA unit, rounds each product and differs from them by
+// rounding.  tests/test_attention.py checks both.
 // T is the storage type of the tensors, acc_t<T> (float for float16/bfloat16)
 // the type every value is computed and summed in; outputs are rounded to T
 // once, at the end.
 // No include guard: meant to be included several times.
+
+// GRT_ISA_FMA: set by csrc/cpu/isa_copies.inc for the copy being compiled.
+constexpr bool kFma = GRT_ISA_FMA;
 
 // ----------------------------------------------------------------- forward
 
@@ -56,15 +63,16 @@ bool forward_rows(const T* __restrict q, const T* __restrict k, const T* __restr
 #pragma omp simd
           for (int64_t c = 0; c < C; ++c) {
             const A pc = up(pj[c]);
-            const A e = gexp_nonpos(pair_z(up(qn[c]), up(km[c]), pc) - mx[c]);  // z <= mx
+            const A e = gexp_nonpos<kFma>(pair_z(up(qn[c]), up(km[c]), pc) - mx[c]);  // z <= mx
             s[c] += e;
-            acc[c] += e * pair_value<A, PIV>(up(vm[c]), pc);
+            acc[c] = madd<kFma>(e, pair_value<A, PIV>(up(vm[c]), pc), acc[c]);
           }
         } else {
 #pragma omp simd
           for (int64_t c = 0; c < C; ++c) {
             const A pc = up(pj[c]);
-            acc[c] += gaussian_weight(pair_z(up(qn[c]), up(km[c]), pc)) * pair_value<A, PIV>(up(vm[c]), pc);
+            acc[c] = madd<kFma>(gaussian_weight<A, kFma>(pair_z(up(qn[c]), up(km[c]), pc)),
+                                pair_value<A, PIV>(up(vm[c]), pc), acc[c]);
           }
         }
       }
@@ -117,7 +125,7 @@ void backward_rows(const T* __restrict go, const T* __restrict q, const T* __res
 #pragma omp simd
       for (int64_t c = 0; c < C; ++c) {
         A dz, ga;
-        pair_grad<A, SOFTMAX, PIV>(up(qn[c]), up(km[c]), up(vm[c]), up(pj[c]), up(gn[c]), SOFTMAX ? up(on[c]) : A(0),
+        pair_grad<A, SOFTMAX, PIV, kFma>(up(qn[c]), up(km[c]), up(vm[c]), up(pj[c]), up(gn[c]), SOFTMAX ? up(on[c]) : A(0),
                                     SOFTMAX ? ln[c] : A(0), dz, ga);
         acc[c] += dz;
         gp[c] = down<T>(PIV ? dz + ga : dz);
@@ -243,7 +251,7 @@ void backward_impl(const T* __restrict go, const T* __restrict q, const T* __res
 #pragma omp simd
         for (int64_t c = 0; c < C; ++c) {
           A dz, ga;
-          pair_grad<A, SOFTMAX, PIV>(up(qn[c]), up(km[c]), up(vm[c]), up(pj[c]), up(gn[c]), SOFTMAX ? up(on[c]) : A(0),
+          pair_grad<A, SOFTMAX, PIV, kFma>(up(qn[c]), up(km[c]), up(vm[c]), up(pj[c]), up(gn[c]), SOFTMAX ? up(on[c]) : A(0),
                                       SOFTMAX ? ln[c] : A(0), dz, ga);
           gkm[c] -= dz;
           gvm[c] += ga;

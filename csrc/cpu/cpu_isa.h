@@ -27,6 +27,8 @@ inline Isa best_isa() {
 #if GRT_CPU_MULTI_ISA
   static const Isa best = [] {
     __builtin_cpu_init();
+    // the two wide copies are also built for the FMA unit (csrc/cpu/isa_copies.inc)
+    if (!__builtin_cpu_supports("fma")) return Isa::kDefault;
     if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
         __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq"))
       return Isa::kAvx512;
