@@ -98,6 +98,20 @@ def time_cpu(fn: Callable[[], object], warmup: int = 2, reps: int = 10) -> list[
     return times
 
 
+def time_round_robin(fns: list[Callable[[], object]], reps: int = 20) -> list[float]:
+    """Median milliseconds of each of ``fns`` on the CPU (wall clock), called in turn, one of each
+    per round, ``reps`` rounds, after the caller's warm-up.  On a shared machine whose speed
+    swings by a quarter within minutes, timing one function after another lets a slow spell fall
+    on one of them only; in turn, every function sees the same spells, so their ratios hold."""
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(reps):
+        for fn, ts in zip(fns, times):
+            t0 = time.perf_counter()
+            fn()
+            ts.append((time.perf_counter() - t0) * 1e3)
+    return [median(ts) for ts in times]
+
+
 def time_fn(fn: Callable[[], object], device: torch.device | str, warmup: int = 3, reps: int = 20, flush_l2: bool = True) -> float:
     """Median milliseconds of ``fn`` on ``device`` (CUDA events on a GPU, wall clock on the CPU)."""
     if torch.device(device).type == "cuda":

@@ -21,7 +21,10 @@ Implementations (``--impls``):
 
 For each (N, C, K), dtype and index pattern it times the forward (under
 ``no_grad``) and the forward+backward (``autograd.grad`` of q, k, v, pe), with
-CUDA events, warm-up, L2 flushed between repetitions and the median taken, and
+CUDA events, warm-up, L2 flushed between repetitions and the median taken (on
+the CPU: wall clock, every implementation warmed up and then all called in
+turn, one call of each per round, so that a slow spell of a shared machine
+falls on all of them alike), and
 reports each with the fraction of the roofline: the minimal bytes
 
 * forward: q, k, v, pe, idx read once, out written once;
@@ -63,7 +66,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import (copy_bandwidth, device_name, host_setup, peak_memory, print_table, time_fn,  # noqa: E402
-                     write_json)
+                     time_round_robin, write_json)
 
 import grt  # noqa: E402
 from grt.ops import gaussian_vector_attention as gva  # noqa: E402
@@ -282,52 +285,61 @@ def impl_fn(impl, baselines):
     return baselines[impl]
 
 
-def time_impl(impl, f, tensors, idx, device, reps, with_backward):
-    """(forward ms, forward+backward ms or None, peak bytes of forward+backward or 0)."""
+def impl_calls(impl, f, tensors, idx):
+    """The forward (under ``no_grad``) and forward+backward (``autograd.grad`` of q, k, v, pe) calls
+    of one implementation, each under its forward schedule (``grt:VARIANT``)."""
     q, k, v, pe, gout = tensors
     leaves = [t.detach().clone().requires_grad_(True) for t in (q, k, v, pe)]
 
     def fwd():
-        with torch.no_grad():
+        with torch.no_grad(), fwd_variant(impl):
             return f(q, k, v, pe, idx)
 
     def fwdbwd():
         prev = torch.are_deterministic_algorithms_enabled()
         torch.use_deterministic_algorithms(impl == "grt_det" or prev)
         try:
-            return torch.autograd.grad(f(*leaves, idx), leaves, gout)
+            with fwd_variant(impl):
+                return torch.autograd.grad(f(*leaves, idx), leaves, gout)
         finally:
             torch.use_deterministic_algorithms(prev)
 
-    tf = time_fn(fwd, device, warmup=3, reps=reps)
-    if not with_backward:
-        return tf, None, 0
-    return tf, time_fn(fwdbwd, device, warmup=3, reps=reps), peak_memory(fwdbwd, device)
+    return fwd, fwdbwd
 
 
 def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, baselines):
+    """One row per implementation.  CUDA: each timed on its own (events, L2 flushed).  CPU: all
+    warmed up first, then timed in turn (``_common.time_round_robin``), so that a slow spell of
+    a shared machine falls on every implementation alike and the ratios to grt hold."""
+    cuda = torch.device(device).type == "cuda"
     tensors = inputs(n, c, kk, dtype, device)
     fbytes, fbbytes, gbytes = min_bytes(n, n, kk, c, torch.finfo(dtype).bits // 8)
     roof = lambda nbytes, ms: nbytes / (ms * 1e-3) / copy_bw if copy_bw else float("nan")  # noqa: E731
-    rows = []
+    rows, deferred = [], []  # deferred: (row, forward, forward+backward or None), timed at the end on the CPU
     with torch.no_grad():
         expect = gva(*tensors[:4], idx, check_idx=False)
     for impl in impls:
         row = dict(N=n, C=c, K=kk, dtype=str(dtype).replace("torch.", ""), idx=pattern, impl=impl)
         try:
             if impl == "triton":
-                f, row["config"] = triton_forward(*tensors[:4], idx, device)
-                if f is None:
+                fwd, row["config"] = triton_forward(*tensors[:4], idx, device)
+                if fwd is None:
                     rows.append({**row, "fwd_ms": float("nan"), "note": row.pop("config")})
                     continue
-                tf, tfb, mem = time_fn(f, device, warmup=3, reps=reps), None, 0
+                fwdbwd = None
             else:
-                fn = impl_fn(impl, baselines)
-                f = lambda fn=fn: fn(*tensors[:4], idx)  # noqa: E731
-                with fwd_variant(impl):
-                    tf, tfb, mem = time_impl(impl, fn, tensors, idx, device, reps, True)
-            with torch.no_grad(), fwd_variant(impl):
-                row["max_abs_err_vs_grt"] = float((f() - expect).abs().max())
+                fwd, fwdbwd = impl_calls(impl, impl_fn(impl, baselines), tensors, idx)
+            if cuda:
+                tf = time_fn(fwd, device, warmup=3, reps=reps)
+                tfb = time_fn(fwdbwd, device, warmup=3, reps=reps) if fwdbwd else None
+                mem = peak_memory(fwdbwd, device) if fwdbwd else 0
+            else:
+                for _ in range(3):  # warm-up (and compilation) here, where a failing baseline is caught
+                    fwd()
+                    if fwdbwd:
+                        fwdbwd()
+                deferred.append((row, fwd, fwdbwd))
+            row["max_abs_err_vs_grt"] = float((fwd() - expect).abs().max())
         except torch.OutOfMemoryError:
             torch.cuda.empty_cache()
             rows.append({**row, "fwd_ms": float("nan"), "note": "out of memory"})
@@ -338,10 +350,20 @@ def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, base
             rows.append({**row, "fwd_ms": float("nan"), "note": f"{type(exc).__name__}: {str(exc)[:200]}"})
             print(f"  {impl} failed: {rows[-1]['note']}", flush=True)
             continue
-        row.update(fwd_ms=tf, fwd_roof=roof(fbytes, tf))
-        if tfb is not None:
-            row.update(fb_ms=tfb, fb_roof=roof(fbbytes, tfb), fb_peak_MB=mem / 2**20, peak_over_grads=mem / gbytes)
+        if cuda:
+            row.update(fwd_ms=tf, fwd_roof=roof(fbytes, tf))
+            if tfb is not None:
+                row.update(fb_ms=tfb, fb_roof=roof(fbbytes, tfb), fb_peak_MB=mem / 2**20,
+                           peak_over_grads=mem / gbytes)
         rows.append(row)
+    if deferred:
+        ms = iter(time_round_robin([f for _, fwd, fb in deferred for f in (fwd, fb) if f is not None], reps))
+        for row, _, fb in deferred:
+            tf = next(ms)
+            row.update(fwd_ms=tf, fwd_roof=roof(fbytes, tf))
+            if fb is not None:
+                tfb = next(ms)
+                row.update(fb_ms=tfb, fb_roof=roof(fbbytes, tfb), fb_peak_MB=0.0, peak_over_grads=0.0)
     grt_row = next((r for r in rows if r["impl"] == "grt" and "fwd_ms" in r), None)
     for r in rows:
         if grt_row:
