@@ -112,6 +112,18 @@ def time_round_robin(fns: list[Callable[[], object]], reps: int = 20) -> list[fl
     return [median(ts) for ts in times]
 
 
+def time_many(fns: dict[str, Callable[[], object]], device: torch.device | str, warmup: int = 3,
+              reps: int = 20) -> dict[str, float]:
+    """Median milliseconds of each of ``fns``: on CUDA each timed on its own (:func:`time_fn`); on
+    the CPU all warmed up, then timed in turn (:func:`time_round_robin`)."""
+    if torch.device(device).type == "cuda":
+        return {name: time_fn(fn, device, warmup=warmup, reps=reps) for name, fn in fns.items()}
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    return dict(zip(fns, time_round_robin(list(fns.values()), reps)))
+
+
 def time_fn(fn: Callable[[], object], device: torch.device | str, warmup: int = 3, reps: int = 20, flush_l2: bool = True) -> float:
     """Median milliseconds of ``fn`` on ``device`` (CUDA events on a GPU, wall clock on the CPU)."""
     if torch.device(device).type == "cuda":

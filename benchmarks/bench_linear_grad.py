@@ -14,7 +14,9 @@ at each level of a 32-cloud batch) this times, on one device:
 * ``grt`` (CPU): forward + backward of :func:`grt.ops.narrow_linear`, what NarrowLinear runs on
   the CPU now (``grt ratio``: the faster of ``linear`` and ``contiguous`` over it).
 
-Medians of ``--reps`` calls (CUDA events on a GPU, after a warm-up), the device's name printed::
+Medians of ``--reps`` calls after a warm-up (CUDA events on a GPU; on the CPU the forms called
+in turn, one call of each per round, so a slow spell of the machine falls on all alike), the
+device's name printed::
 
     OMP_NUM_THREADS=2 python benchmarks/bench_linear_grad.py --device cpu
     python benchmarks/bench_linear_grad.py --device cuda --dims 2,3
@@ -31,7 +33,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import device_name, host_setup, print_table, time_fn, write_json  # noqa: E402
+from _common import device_name, host_setup, print_table, time_many, write_json  # noqa: E402
 
 import grt.ops  # noqa: E402
 
@@ -71,14 +73,15 @@ def main(argv=None) -> int:
                     y = torch.addmm(bias, x, weight.t().contiguous())
                 y.backward(grad)
 
-            t = {
-                "gemm t(g)@x": time_fn(lambda: grad.t() @ x, device, reps=reps),
-                "gemm t(t(x)@g)": time_fn(lambda: (x.t() @ grad).t(), device, reps=reps),
-                "linear": time_fn(lambda: step("linear"), device, reps=reps),
-                "contiguous": time_fn(lambda: step("contiguous"), device, reps=reps),
+            calls = {
+                "gemm t(g)@x": lambda: grad.t() @ x,
+                "gemm t(t(x)@g)": lambda: (x.t() @ grad).t(),
+                "linear": lambda: step("linear"),
+                "contiguous": lambda: step("contiguous"),
             }
             if device.type == "cpu":
-                t["grt"] = time_fn(lambda: step("grt"), device, reps=reps)
+                calls["grt"] = lambda: step("grt")
+            t = time_many(calls, device, reps=reps)  # the CPU: in turn, so the ratios see the same spells
             rows.append({"D": d, "M": m, "C": c, **{k: round(v, 4) for k, v in t.items()},
                          "gemm ratio": round(t["gemm t(g)@x"] / t["gemm t(t(x)@g)"], 2),
                          "layer ratio": round(t["linear"] / t["contiguous"], 2),
