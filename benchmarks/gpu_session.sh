@@ -18,6 +18,8 @@
 #                segment_softmax) and of the network (with its geometry side stream, grt.nn.streams,
 #                not yet run on a GPU), predictor and trainer that call them, and the FPS-prefix
 #                property (grt.packed.cloud_prefix_rows) on CUDA
+#   tests-att    the CUDA cases of tests/test_attention.py but the 384 of every width and chunk: the
+#                forward schedules against the reference, float64 references, edge cases (~430 tests)
 #   tests-fps    the CUDA cases of tests/test_fps_small_cuda.py, test_fps.py and test_knn.py
 #   ncu          Nsight Compute's throughput, occupancy and warp-stall sections of one launch of each
 #                attention forward schedule, the Triton reference and a forward+backward
@@ -227,6 +229,8 @@ for spec in "$@"; do
                        "$REPO/tests/test_norm.py" "$REPO/tests/test_segment.py" "$REPO/tests/test_properties_segment.py" \
                        "$REPO/tests/test_properties_sampling.py" "$REPO/tests/test_nn.py" \
                        "$REPO/tests/test_predictor.py" "$REPO/tests/test_train.py" "$REPO/tests/test_losses.py" ;;
+        tests-att) run_stage tests-att python3 -m pytest -q -k "cuda and not every_width" "${args[@]}" \
+                       "$REPO/tests/test_attention.py" ;;
         tests-all) run_stage tests-all python3 -m pytest -q -x "${args[@]}" "$REPO/tests" ;;
         tests-fps) run_stage tests-fps python3 -m pytest -q "${args[@]}" "$REPO/tests/test_fps_small_cuda.py" \
                        "$REPO/tests/test_fps.py" "$REPO/tests/test_knn.py" -k cuda ;;
