@@ -501,6 +501,29 @@ def test_use_reference_dispatches_to_twin():
     torch.testing.assert_close(out, ref_gva(q, k, v, pe, idx))
 
 
+def test_twin_follows_the_ops_autocast_rule():
+    """Under grt.ops.use_reference() and CPU autocast the twin casts as the op's autocast kernel
+    does: the autocast dtype out, mixed input dtypes accepted, four float64 inputs kept; its
+    values are the twin's on the cast inputs, and near the kernel's."""
+    q, k, v, pe, idx = make_inputs(30, 30, 8, 5, dtype=torch.float32, seed=3)
+    for dtype in (torch.bfloat16, torch.float16):
+        with torch.autocast("cpu", dtype=dtype):
+            kernel = gva(q.bfloat16(), k, v, pe, idx, "softmax")
+            with grt.ops.use_reference():
+                twin = gva(q.bfloat16(), k, v, pe, idx, "softmax")
+        assert twin.dtype == kernel.dtype == dtype
+        cast = [t.to(dtype) for t in (q.bfloat16(), k, v, pe)]
+        with grt.ops.use_reference():
+            assert torch.equal(twin, gva(*cast, idx, "softmax"))
+        assert (twin.float() - kernel.float()).abs().max() <= 0.05 * kernel.float().abs().max()
+    q64, k64, v64, pe64, idx = make_inputs(10, 10, 4, 3, seed=1)
+    with torch.autocast("cpu", dtype=torch.bfloat16), grt.ops.use_reference():
+        assert gva(q64, k64, v64, pe64, idx).dtype == torch.float64
+        assert gva(q64, k64, v64, pe64.float(), idx).dtype == torch.bfloat16  # not all four: cast
+    with grt.ops.use_reference(), pytest.raises(TypeError, match="q, k, v and pe must share one dtype"):
+        gva(q.bfloat16(), k, v, pe, idx)  # no autocast: mixed dtypes are refused
+
+
 def test_cpu_autocast_runs_the_autocast_dtype():
     """Under CPU autocast the inputs are cast to the autocast dtype and its kernel runs (float64
     inputs stay float64), as on CUDA."""

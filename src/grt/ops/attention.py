@@ -123,11 +123,32 @@ def gaussian_vector_attention(
     (bfloat16 by default; float64 inputs stay float64 there).
     """
     if reference_enabled():
+        q, k, v, pe = _autocast_for_twin(q, k, v, pe)
         _check_for_twin(q, k, v, pe, idx, check_idx)
+        if isinstance(q, torch.Tensor) and torch.is_autocast_enabled(q.device.type):
+            with torch.autocast(q.device.type, enabled=False):  # the op's own casts only, as in C++
+                return _ref_attention.gaussian_vector_attention(q, k, v, pe, idx, mode, pe_in_value)
         return _ref_attention.gaussian_vector_attention(q, k, v, pe, idx, mode, pe_in_value)
     if _device_check_due(idx, check_idx):
         _CHECK_IDX(idx, k)
     return _FWD(q, k, v, pe, idx, mode, pe_in_value)[0]
+
+
+def _autocast_for_twin(q, k, v, pe):
+    """The op's autocast rule (its C++ autocast kernel, csrc/cpu/attention_autograd.cpp), applied
+    for the twin: under autocast of the inputs' device the floating inputs are cast to autocast's
+    dtype (on the CPU, four float64 inputs stay float64).  So the twin returns the op's dtype and
+    takes the mixed dtypes the op takes there."""
+    ts = (q, k, v, pe)
+    if not all(isinstance(t, torch.Tensor) for t in ts):
+        return ts
+    device = q.device.type
+    if device not in ("cpu", "cuda") or not torch.is_autocast_enabled(device):
+        return ts
+    if device == "cpu" and all(t.dtype == torch.float64 for t in ts):
+        return ts
+    dtype = torch.get_autocast_dtype(device)
+    return tuple(t.to(dtype) if t.is_floating_point() else t for t in ts)
 
 
 def _check_for_twin(q, k, v, pe, idx, check_idx) -> None:
