@@ -352,7 +352,8 @@ def test_cpu_instruction_set_copies_agree(dtype, mode, pe_in_value, cpu_backward
 def test_cpu_instruction_set_override(monkeypatch):
     best = torch.ops.grt.cpu_isa()
     if platform.machine() in ("x86_64", "AMD64") and platform.system() == "Linux":
-        assert best in ("avx2", "avx512") or "avx2" not in Path("/proc/cpuinfo").read_text()
+        flags = Path("/proc/cpuinfo").read_text()
+        assert best in ("avx2", "avx512") or "avx2" not in flags or " fma" not in flags  # wide copies: + FMA
     monkeypatch.setenv("GRT_CPU_ISA", "avx512")  # never above what the CPU has
     assert torch.ops.grt.cpu_isa() == best
     monkeypatch.setenv("GRT_CPU_ISA", "default")
