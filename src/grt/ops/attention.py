@@ -14,6 +14,9 @@ forward and backward.
 
 from __future__ import annotations
 
+import contextlib
+from typing import Optional
+
 import torch
 
 from grt import _C
@@ -123,28 +126,32 @@ def gaussian_vector_attention(
     (bfloat16 by default; float64 inputs stay float64 there).
     """
     if reference_enabled():
-        q, k, v, pe = _autocast_for_twin(q, k, v, pe)
+        autocast_device = _autocast_device(q, k, v, pe)
+        if autocast_device is not None:
+            q, k, v, pe = _autocast_for_twin(autocast_device, q, k, v, pe)
         _check_for_twin(q, k, v, pe, idx, check_idx)
-        if isinstance(q, torch.Tensor) and torch.is_autocast_enabled(q.device.type):
-            with torch.autocast(q.device.type, enabled=False):  # the op's own casts only, as in C++
-                return _ref_attention.gaussian_vector_attention(q, k, v, pe, idx, mode, pe_in_value)
-        return _ref_attention.gaussian_vector_attention(q, k, v, pe, idx, mode, pe_in_value)
+        # under autocast, the op's own casts only (above), as its C++ autocast kernel does
+        with torch.autocast(autocast_device, enabled=False) if autocast_device else contextlib.nullcontext():
+            return _ref_attention.gaussian_vector_attention(q, k, v, pe, idx, mode, pe_in_value)
     if _device_check_due(idx, check_idx):
         _CHECK_IDX(idx, k)
     return _FWD(q, k, v, pe, idx, mode, pe_in_value)[0]
 
 
-def _autocast_for_twin(q, k, v, pe):
+def _autocast_device(*tensors) -> Optional[str]:
+    """``"cpu"`` or ``"cuda"`` when all are tensors of that device type and autocast is on for
+    it, else ``None``."""
+    if not all(isinstance(t, torch.Tensor) for t in tensors):
+        return None
+    device = tensors[0].device.type
+    return device if device in ("cpu", "cuda") and torch.is_autocast_enabled(device) else None
+
+
+def _autocast_for_twin(device: str, q, k, v, pe):
     """The op's autocast rule (its C++ autocast kernel, csrc/cpu/attention_autograd.cpp), applied
-    for the twin: under autocast of the inputs' device the floating inputs are cast to autocast's
-    dtype (on the CPU, four float64 inputs stay float64).  So the twin returns the op's dtype and
-    takes the mixed dtypes the op takes there."""
+    for the twin: the floating inputs cast to autocast's dtype, except four float64 CPU inputs.
+    So the twin returns the op's dtype and takes the mixed dtypes the op takes there."""
     ts = (q, k, v, pe)
-    if not all(isinstance(t, torch.Tensor) for t in ts):
-        return ts
-    device = q.device.type
-    if device not in ("cpu", "cuda") or not torch.is_autocast_enabled(device):
-        return ts
     if device == "cpu" and all(t.dtype == torch.float64 for t in ts):
         return ts
     dtype = torch.get_autocast_dtype(device)
