@@ -18,9 +18,10 @@
 //
 // CPU (csrc/cpu/segment_kernels.inc, one copy per instruction set as for the
 // attention, csrc/cpu/cpu_isa.h): at::parallel_for over (cloud, 16-channel
-// chunk) tasks; three passes (max, sum, write) over the cloud's entries, the
-// channel loop innermost and contiguous so the compiler vectorises it (gexp,
-// attention_math.h, is the branch-free host exp).  No atomics: bitwise
+// chunk) tasks; three passes over the cloud's entries (max; the exps, written
+// to the output, and their sum; the scaling), the channel loop innermost and
+// contiguous so the compiler vectorises it (gexp_nonpos, attention_math.h, is
+// the branch-free host exp; one per entry).  No atomics: bitwise
 // repeatable.
 
 #include <ATen/ATen.h>

@@ -38,7 +38,12 @@ void forward(const scalar_t* x, const bool* mask, const int64_t* off, acc_t* w, 
         for (int64_t e = b0, b1 = std::min(b0 + kBlock, e1); e < b1; ++e) {
           if (mask && !mask[e]) continue;
           const scalar_t* xe = x + e * C + c0;
-          for (int64_t c = 0; c < cw; ++c) p[c] += gexp(static_cast<acc_t>(xe[c]) - m[c]);
+          acc_t* we = w + e * C + c0;  // the exp kept in the output, scaled in the last pass
+          for (int64_t c = 0; c < cw; ++c) {
+            const acc_t ex = gexp_nonpos(static_cast<acc_t>(xe[c]) - m[c]);  // x <= m, or NaN
+            we[c] = ex;
+            p[c] += ex;
+          }
         }
         for (int64_t c = 0; c < cw; ++c) s[c] += p[c];
       }
@@ -47,13 +52,12 @@ void forward(const scalar_t* x, const bool* mask, const int64_t* off, acc_t* w, 
         s[c] = mean_one ? static_cast<acc_t>(n) / sum : sum;  // s is now the factor (mean_one) or the divisor
       }
       for (int64_t e = e0; e < e1; ++e) {
-        const scalar_t* xe = x + e * C + c0;
         acc_t* we = w + e * C + c0;
-        const bool valid = !mask || mask[e];
-        for (int64_t c = 0; c < cw; ++c) {
-          const acc_t ex = valid ? gexp(static_cast<acc_t>(xe[c]) - m[c]) : acc_t(0);
-          we[c] = mean_one ? ex * s[c] : ex / s[c];
+        if (mask && !mask[e]) {  // a masked entry: 0 (NaN where the cloud's sum is, like the others)
+          for (int64_t c = 0; c < cw; ++c) we[c] = mean_one ? acc_t(0) * s[c] : acc_t(0) / s[c];
+          continue;
         }
+        for (int64_t c = 0; c < cw; ++c) we[c] = mean_one ? we[c] * s[c] : we[c] / s[c];
       }
     }
   });
