@@ -59,8 +59,8 @@ GRT_HD T madd(T a, T b, T c) {
 // exp.  Device: expf / exp.  Host float: a branch-free Cephes-style exp (range
 // reduction by ln 2, degree-5 polynomial, 2^n assembled in the exponent bits;
 // ~2 ulp) that the compiler vectorises, unlike std::exp; exact 0 below -87.
-// Its multiply-adds are fused under FMA (about a fifth off the attention's CPU time on
-// an AVX2 machine); without, the same operations as before that option existed.
+// Under FMA its multiply-adds are fused (a quarter off the attention's float32 CPU forward on
+// the 2-core AVX2 EPYC); without, each product and each sum is rounded on its own.
 // Host double: std::exp (float64 is the accuracy path).
 // gexp_nonpos is that exp for arguments <= 0 (or NaN), as every exp of the
 // attention is (-z^2/2, and z - max or z - lse in the softmax mode); gexp adds

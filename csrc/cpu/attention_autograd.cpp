@@ -17,9 +17,9 @@
 //
 // Autocast kernels of grt::gaussian_vector_attention (so the Python wrapper
 // does no autocast work per call): under torch.autocast("cuda") the floating
-// inputs are cast to the autocast dtype; under torch.autocast("cpu") to
-// float32, or kept in float64 when all four are float64 (the CPU kernels
-// have no reduced-precision path).
+// inputs are cast to the autocast dtype; under torch.autocast("cpu") too
+// (bfloat16 by default), but kept in float64 when all four are float64.
+// grt.ops.gaussian_vector_attention applies the same rule for its twin.
 //
 // grt::gaussian_vector_attention_check_idx(idx, k): -1 <= idx < k.size(0),
 // else IndexError (one host sync on CUDA); the Python wrapper calls it for
