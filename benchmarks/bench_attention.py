@@ -287,20 +287,20 @@ def impl_fn(impl, baselines):
 
 def impl_calls(impl, f, tensors, idx):
     """The forward (under ``no_grad``) and forward+backward (``autograd.grad`` of q, k, v, pe) calls
-    of one implementation, each under its forward schedule (``grt:VARIANT``)."""
+    of one implementation.  A ``grt:VARIANT`` schedule is set around the timing (``fwd_variant``),
+    not inside the timed calls (CUDA only reads it; the CPU kernels have no schedules)."""
     q, k, v, pe, gout = tensors
     leaves = [t.detach().clone().requires_grad_(True) for t in (q, k, v, pe)]
 
     def fwd():
-        with torch.no_grad(), fwd_variant(impl):
+        with torch.no_grad():
             return f(q, k, v, pe, idx)
 
     def fwdbwd():
         prev = torch.are_deterministic_algorithms_enabled()
         torch.use_deterministic_algorithms(impl == "grt_det" or prev)
         try:
-            with fwd_variant(impl):
-                return torch.autograd.grad(f(*leaves, idx), leaves, gout)
+            return torch.autograd.grad(f(*leaves, idx), leaves, gout)
         finally:
             torch.use_deterministic_algorithms(prev)
 
@@ -329,17 +329,18 @@ def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, base
                 fwdbwd = None
             else:
                 fwd, fwdbwd = impl_calls(impl, impl_fn(impl, baselines), tensors, idx)
-            if cuda:
-                tf = time_fn(fwd, device, warmup=3, reps=reps)
-                tfb = time_fn(fwdbwd, device, warmup=3, reps=reps) if fwdbwd else None
-                mem = peak_memory(fwdbwd, device) if fwdbwd else 0
-            else:
-                for _ in range(3):  # warm-up (and compilation) here, where a failing baseline is caught
-                    fwd()
-                    if fwdbwd:
-                        fwdbwd()
-                deferred.append((row, fwd, fwdbwd))
-            row["max_abs_err_vs_grt"] = float((fwd() - expect).abs().max())
+            with fwd_variant(impl):
+                if cuda:
+                    tf = time_fn(fwd, device, warmup=3, reps=reps)
+                    tfb = time_fn(fwdbwd, device, warmup=3, reps=reps) if fwdbwd else None
+                    mem = peak_memory(fwdbwd, device) if fwdbwd else 0
+                else:
+                    for _ in range(3):  # warm-up (and compilation) here, where a failing baseline is caught
+                        fwd()
+                        if fwdbwd:
+                            fwdbwd()
+                    deferred.append((row, fwd, fwdbwd))
+                row["max_abs_err_vs_grt"] = float((fwd() - expect).abs().max())
         except torch.OutOfMemoryError:
             torch.cuda.empty_cache()
             rows.append({**row, "fwd_ms": float("nan"), "note": "out of memory"})
