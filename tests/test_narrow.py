@@ -139,6 +139,15 @@ def test_direct_calls_are_checked():
         torch.ops.grt.narrow_linear(x, w, b[:2])
     with pytest.raises(TypeError, match="narrow_linear: x must be float32 or float64"):
         torch.ops.grt.narrow_linear(x.half(), w.half(), None)
+    # the wrapper words shape faults the same way on every path, F.linear's included
+    for xs in (x, x.half(), torch.zeros(4, 20)):  # kernel, F.linear for a half type, F.linear for a wide x
+        d = xs.shape[1]
+        with pytest.raises(ValueError, match=rf"narrow_linear: weight must be \(C, {d}\)"):
+            ops.narrow_linear(xs, torch.zeros(3, d + 1, dtype=xs.dtype), None)
+        with pytest.raises(ValueError, match=r"narrow_linear: bias must be \(3,\)"):
+            ops.narrow_linear(xs, torch.zeros(3, d, dtype=xs.dtype), torch.zeros(2, dtype=xs.dtype))
+    with pytest.raises(ValueError, match="narrow_linear: x must have at least one dimension"):
+        ops.narrow_linear(torch.tensor(1.0), w[:, :1], b)
     with pytest.raises(ValueError, match=r"narrow_linear: grad must be \(4, 3\)"):
         torch.ops.grt.narrow_linear_backward(torch.zeros(4, 2), x, w, True, False)
 

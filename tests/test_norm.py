@@ -159,6 +159,19 @@ def test_bad_inputs_raise_clear_errors():
         fused(x, w, b.double(), 1e-5, None)
     with pytest.raises(ValueError, match="layer_norm_gelu: residual must have the shape of x"):
         fused(x, w, b, 1e-5, torch.zeros(4, 7))
+    # the wrapper's inputs that go to the twin get the same kind of message, naming the argument
+    with pytest.raises(ValueError, match="layer_norm_gelu: residual must have the shape of x"):
+        grt.ops.layer_norm_gelu(x, w, b, residual=torch.zeros(4, 7))
+    with pytest.raises(ValueError, match="layer_norm_gelu: residual must have the shape of x"):
+        grt.ops.layer_norm_gelu(x, w, b, residual=torch.zeros(3, 4, 8))  # would widen the result
+    torch.testing.assert_close(grt.ops.layer_norm_gelu(x, w, b, residual=torch.ones(1, 8)),
+                               grt.ops.layer_norm_gelu(x, w, b) + 1)  # broadcasting to x's shape is kept
+    with pytest.raises(ValueError, match="layer_norm_gelu: x must have at least one dimension"):
+        grt.ops.layer_norm_gelu(torch.tensor(1.0), w[:1], b[:1])
+    with pytest.raises(TypeError, match="layer_norm_gelu: x must be a floating"):
+        grt.ops.layer_norm_gelu(x.long(), w, b)
+    with pytest.raises(TypeError, match="layer_norm_gelu: x must be a tensor"):
+        grt.ops.layer_norm_gelu(x.tolist(), w, b)
     with pytest.raises(ValueError, match="layer_norm_gelu: eps must be finite"):
         fused(x, w, b, float("nan"), None)
     with pytest.raises(ValueError, match="layer_norm_gelu: eps must be finite"):

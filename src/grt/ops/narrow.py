@@ -69,6 +69,21 @@ def _backward(ctx, grad):
 torch.library.register_autograd("grt::narrow_linear", _backward, setup_context=_setup_context)
 
 
+def _check_shapes(x, weight, bias) -> None:
+    """The shape faults every path would meet, as the kernel words them (``F.linear``'s own message
+    names no argument); dtype and device faults keep ``F.linear``'s behaviour off the kernel."""
+    if not (isinstance(x, torch.Tensor) and isinstance(weight, torch.Tensor)):
+        return
+    if x.dim() < 1:
+        raise ValueError("narrow_linear: x must have at least one dimension (..., D), got a 0-d tensor")
+    if weight.dim() != 2 or weight.shape[1] != x.shape[-1]:
+        raise ValueError(f"narrow_linear: weight must be (C, {x.shape[-1]}) for x of {x.shape[-1]} features, "
+                         f"got shape {list(weight.shape)}")
+    if isinstance(bias, torch.Tensor) and tuple(bias.shape) != (weight.shape[0],):
+        raise ValueError(f"narrow_linear: bias must be ({weight.shape[0]},) like weight's rows, "
+                         f"got shape {list(bias.shape)}")
+
+
 def narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
     """``F.linear(x, weight, bias)`` (``x`` ``(..., D)``, ``weight`` ``(C, D)``, ``bias`` ``(C,)`` or
     None), by the CPU kernel where it applies (see the module's docstring), else by ``F.linear``.
@@ -78,6 +93,7 @@ def narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | No
     The CPU kernel's forward sums ``bias[c] + x[r, 0] w[c, 0] + x[r, 1] w[c, 1] + ...`` in that
     order in ``x``'s dtype; its backward sums over rows in blocks of 128 rows, the blocks in
     float64.  So results agree with ``F.linear``'s to rounding, not bit for bit."""
+    _check_shapes(x, weight, bias)
     if (reference_enabled() or not isinstance(x, torch.Tensor) or not isinstance(weight, torch.Tensor)
             or x.device.type != "cpu" or x.dim() < 1 or weight.dim() != 2 or x.shape[-1] != weight.shape[1]
             or weight.shape[1] > MAX_FEATURES or weight.device != x.device

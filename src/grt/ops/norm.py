@@ -53,7 +53,8 @@ def layer_norm_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, e
         weight, bias: ``(C,)`` affine parameters of the norm (``torch.nn.LayerNorm``'s),
             of ``x``'s dtype.
         eps: added to the variance (``LayerNorm.eps``).
-        residual: optional tensor of ``x``'s shape added to the result.
+        residual: optional tensor of ``x``'s shape (or one that broadcasts to it) added to the
+            result; one that would change the result's shape raises a ValueError naming it.
 
     Returns:
         ``F.gelu(F.layer_norm(x, (C,), weight, bias, eps)) (+ residual)``, in ``x``'s dtype
@@ -82,6 +83,8 @@ def layer_norm_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, e
             weight.dtype != x.dtype or bias.dtype != x.dtype or not isinstance(eps, (int, float)):
         return _ref_norm.layer_norm_gelu(x, weight, bias, eps, residual)
     fuse_residual = isinstance(residual, torch.Tensor) and residual.dtype == x.dtype and residual.shape == x.shape
+    if not fuse_residual:
+        _ref_norm.check_residual(x, residual)
     # (rows, C) without a size inference (-1), so data-dependent row counts trace without a guard
     flat = (lambda t: t) if x.dim() == 2 else (lambda t: t.flatten(0, -2) if t.dim() > 2 else t.unsqueeze(0))
     y, _, _ = _FWD(flat(x), weight, bias, float(eps), flat(residual) if fuse_residual else None)
