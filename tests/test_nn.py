@@ -234,6 +234,42 @@ def test_gtl_rejects_bad_input():
         layer(points, features, offset, neighbors=torch.zeros(5, 3, dtype=torch.int32))
 
 
+def test_modules_name_bad_widths_and_feature_dtypes():
+    for make, arg, bad in ((lambda v: GaussianTransformerLayer(v), "dim", 8.0),
+                           (lambda v: GaussianTransformerBlock(v), "dim", True),
+                           (lambda v: AttentiveDownsampling(8, v), "out_dim", 16.5),
+                           (lambda v: AttentiveUpsampling(8, v, 8), "skip_dim", torch.tensor(4))):
+        with pytest.raises(TypeError, match=f": {arg} must be an int, got"):
+            make(bad)
+        with pytest.raises(ValueError, match=f": {arg} must be >= 1, got 0"):
+            make(0)
+    with pytest.raises(ValueError, match="AttentiveUpsampling: point_dim must be >= 2, got 1"):
+        AttentiveUpsampling(8, 8, 8, point_dim=1)
+    points, features, offset = make_batch([12, 20], channels=8)
+    modules = {"GaussianTransformerLayer": GaussianTransformerLayer(8), "GaussianTransformerBlock":
+               GaussianTransformerBlock(8), "AttentiveDownsampling": AttentiveDownsampling(8, 16)}
+    for name, module in modules.items():
+        with pytest.raises(TypeError, match=f"^{name}: features has dtype torch.float64 but the module's "
+                                            f"parameters are torch.float32"):
+            module(points, features.double(), offset)
+        # the points may have either float dtype; features of the parameters' dtype run
+        out = module(points.double(), features, offset)
+        assert (out[1] if isinstance(out, tuple) else out).dtype == torch.float32  # ADS: (points, features, offset)
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # autocast casts for the layers, except float64
+            module(points, features.bfloat16(), offset)
+            with pytest.raises(TypeError, match=f"^{name}: features has dtype torch.float64"):
+                module(points, features.double(), offset)
+    up = AttentiveUpsampling(8, 4, 16)
+    coarse, coarse_offset = points[[0, 1, 12, 13]], torch.tensor([2, 4])
+    with pytest.raises(TypeError, match="^AttentiveUpsampling: fine_features has dtype torch.float16"):
+        up(coarse, torch.randn(4, 8), coarse_offset, points, features[:, :4].half(), offset)
+    net = GaussianRadarTransformer(in_channels=8, num_classes=3)
+    with pytest.raises(TypeError, match="^GaussianRadarTransformer: features has dtype torch.float64"):
+        net(points, features.double(), offset)
+    with pytest.raises(TypeError, match="^GaussianRadarTransformer: num_samples must be a sequence of 4 ints"):
+        net(points, features, offset, num_samples="abcd")
+
+
 @pytest.mark.parametrize("point_dim", [2, 3])
 def test_gtb_residual_shape_and_grad(point_dim):
     points, features, offset = make_batch([30, 0, 7], point_dim=point_dim, channels=16)

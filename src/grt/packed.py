@@ -275,9 +275,11 @@ def _check_offset_values(name: str, vals: list, n: int) -> None:
 
 def check_packed(name: str, points: torch.Tensor, features: torch.Tensor | None, offset,
                  point_dim: int | None = None, channels: int | None = None, *,
-                 offset_name: str = "offset") -> torch.Tensor:
+                 offset_name: str = "offset", dtype: torch.dtype | None = None) -> torch.Tensor:
     """Check a packed input at a module boundary; returns ``offset`` as a tensor on the points' device.
-    ``features=None``: the points and offset only (a module's geometry step).
+    ``features=None``: the points and offset only (a module's geometry step).  ``dtype``: the
+    module's parameters' dtype, which ``features`` must have (:func:`check_feature_dtype`; the
+    points may have either float dtype: the modules cast the geometry they feed to a layer).
 
     Shapes, dtypes and devices always; the offset values (non-negative,
     non-decreasing, ``offset[-1] == N``) where host-readable (CPU tensors,
@@ -295,14 +297,15 @@ def check_packed(name: str, points: torch.Tensor, features: torch.Tensor | None,
     if points.dtype not in (torch.float32, torch.float64):  # what fps and knn take (also under autocast)
         raise TypeError(f"{name}: points must be float32 or float64, got {points.dtype}")
     if features is not None:
-        _check_packed_features(name, points, features, channels)
+        _check_packed_features(name, points, features, channels, dtype)
     try:
         return _check_offset_arg(offset_name, offset, points.shape[0], points.device)
     except (TypeError, ValueError) as e:
         raise type(e)(f"{name}: {e}") from None
 
 
-def _check_packed_features(name: str, points: torch.Tensor, features: torch.Tensor, channels: int | None) -> None:
+def _check_packed_features(name: str, points: torch.Tensor, features: torch.Tensor, channels: int | None,
+                           dtype: torch.dtype | None) -> None:
     if features.dim() != 2 or features.shape[0] != points.shape[0]:
         raise ValueError(f"{name}: features must be (N, C) with N={points.shape[0]} rows like points, "
                          f"got shape {tuple(features.shape)}")
@@ -312,6 +315,17 @@ def _check_packed_features(name: str, points: torch.Tensor, features: torch.Tens
         raise TypeError(f"{name}: features must be a float tensor, got {features.dtype}")
     if features.device != points.device:
         raise ValueError(f"{name}: points ({points.device}) and features ({features.device}) must be on one device")
+    check_feature_dtype(name, features, dtype)
+
+
+def check_feature_dtype(name: str, features: torch.Tensor, dtype: torch.dtype | None, arg: str = "features") -> None:
+    """``features`` must have the module's parameter ``dtype`` (if given), unless autocast is on for its
+    device and neither is float64 (autocast casts every other float dtype, but leaves float64 as it is)."""
+    if dtype is not None and features.dtype != dtype and (
+            not torch.is_autocast_enabled(features.device.type) or torch.float64 in (features.dtype, dtype)):
+        raise TypeError(f"{name}: {arg} has dtype {features.dtype} but the module's parameters are {dtype} "
+                        f"(convert one to the other, e.g. {arg}.to({dtype}); autocast casts any other "
+                        f"float dtype but float64)")
 
 
 def check_neighbors(name: str, neighbors, offset: torch.Tensor, num_rows: int, *, check_values: bool = True) -> None:

@@ -36,10 +36,25 @@ class FCNormGELU(nn.Sequential):
     """
 
     def __init__(self, in_dim: int, out_dim: int):
+        in_dim, out_dim = check_dims(type(self).__name__, in_dim=in_dim, out_dim=out_dim)
         super().__init__(nn.Linear(in_dim, out_dim, bias=False), nn.LayerNorm(out_dim), nn.GELU())
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         return norm_gelu(self[1], self[0](x), residual)
+
+
+def check_dims(name: str, *, minimum: int = 1, **dims) -> tuple:
+    """Each keyword (a width, or ``point_dim`` with ``minimum=2``) as an int ``>= minimum``: a Python or
+    numpy integer; bools, floats and tensors raise TypeError, smaller values ValueError, naming it."""
+    out = []
+    for arg, value in dims.items():
+        if isinstance(value, (bool, torch.Tensor)) or not hasattr(type(value), "__index__"):
+            raise TypeError(f"{name}: {arg} must be an int, got {type(value).__name__}")
+        value = operator.index(value)
+        if value < minimum:
+            raise ValueError(f"{name}: {arg} must be >= {minimum}, got {value}")
+        out.append(value)
+    return tuple(out)
 
 
 def check_neighbor_count(name: str, num_neighbors) -> int:
@@ -93,9 +108,7 @@ class GaussianTransformerLayer(nn.Module):
         if mode not in _MODES:
             raise ValueError(f"{name}: mode must be one of {_MODES}, got {mode!r}")
         num_neighbors = check_neighbor_count(name, num_neighbors)
-        dim, point_dim = operator.index(dim), operator.index(point_dim)
-        if dim <= 0 or point_dim < 2:
-            raise ValueError(f"{name}: need dim > 0 and point_dim >= 2, got dim={dim}, point_dim={point_dim}")
+        (dim,), (point_dim,) = check_dims(name, dim=dim), check_dims(name, minimum=2, point_dim=point_dim)
         self.dim, self.num_neighbors, self.mode, self.point_dim = dim, num_neighbors, mode, point_dim
         self.to_qkv = nn.Linear(dim, 3 * dim)
         self.pos_enc = nn.Sequential(NarrowLinear(point_dim, dim), nn.GELU(), nn.Linear(dim, dim))
@@ -118,7 +131,8 @@ class GaussianTransformerLayer(nn.Module):
                 neighbors: torch.Tensor | None = None, *, check_neighbors: bool = True,
                 relative: torch.Tensor | None = None, pe: torch.Tensor | None = None) -> torch.Tensor:
         name = type(self).__name__
-        offset = check_packed(name, points, features, offset, self.point_dim, self.dim)
+        offset = check_packed(name, points, features, offset, self.point_dim, self.dim,
+                              dtype=self.to_qkv.weight.dtype)
         if pe is not None:
             _check_per_neighbour(name, "pe", pe, neighbors, features,
                                  "positional encoding of neighbors (position_encoding)")
@@ -173,6 +187,7 @@ class GaussianTransformerBlock(nn.Module):
 
     def __init__(self, dim: int, num_neighbors: int = 16, mode: str = "gaussian", *, point_dim: int = 2):
         super().__init__()
+        (dim,) = check_dims(type(self).__name__, dim=dim)
         self.fc_in = nn.Linear(dim, dim, bias=False)
         self.norm_in = nn.LayerNorm(dim)
         self.attn = GaussianTransformerLayer(dim, num_neighbors, mode, point_dim=point_dim)
@@ -186,6 +201,8 @@ class GaussianTransformerBlock(nn.Module):
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor,
                 neighbors: torch.Tensor | None = None, *, check_neighbors: bool = True,
                 relative: torch.Tensor | None = None, pe: torch.Tensor | None = None) -> torch.Tensor:
+        if isinstance(features, torch.Tensor):  # the rest is checked by the layer
+            packed.check_feature_dtype(type(self).__name__, features, self.fc_in.weight.dtype)
         # FC - Norm - GELU on the way in (the norm and GELU as one op: grt.ops.layer_norm_gelu)
         h = norm_gelu(self.norm_in, self.fc_in(features))
         # Gaussian transformer layer

@@ -485,7 +485,8 @@ class GaussianRadarTransformer(nn.Module):
     def forward(self, points: torch.Tensor, features: torch.Tensor, offset: torch.Tensor, *,
                 num_samples: Sequence[int] | None = None,
                 level_offsets: torch.Tensor | Sequence[torch.Tensor] | None = None) -> torch.Tensor:
-        offset = check_packed("GaussianRadarTransformer", points, features, offset, self.point_dim, self.in_channels)
+        offset = check_packed("GaussianRadarTransformer", points, features, offset, self.point_dim, self.in_channels,
+                              dtype=self.stem.weight.dtype)
         if host_readable(points):  # the kernels' range rule, named for this argument (inside, knn says "query")
             check_coordinate_range("GaussianRadarTransformer: points", points)
         stages = len(self.widths) - 1
@@ -497,6 +498,9 @@ class GaussianRadarTransformer(nn.Module):
             num_samples = [None] * stages  # each fps reads its total: data-dependent sizes, no graph break
         elif num_samples is None:
             num_samples = self.sample_counts(offset, offsets)  # the forward's one device->host sync
+        elif isinstance(num_samples, (str, bytes, torch.Tensor)) or not hasattr(num_samples, "__len__"):
+            raise TypeError(f"GaussianRadarTransformer: num_samples must be a sequence of {stages} ints "
+                            f"(model.sample_counts(offset)), got {type(num_samples).__name__}")
         elif len(num_samples) != stages:
             raise ValueError(f"GaussianRadarTransformer: num_samples needs {stages} ints, got {len(num_samples)}")
         elif host_readable(offsets[-1]):

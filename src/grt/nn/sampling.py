@@ -18,8 +18,8 @@ import torch
 from torch import nn
 
 from .. import ops
-from ..packed import check_neighbors as check_neighbors_index, check_packed, flat_rows, gather_rows, host_readable
-from .attention import FCNormGELU, check_neighbor_count
+from ..packed import check_feature_dtype, check_neighbors as check_neighbors_index, check_packed, flat_rows, gather_rows, host_readable
+from .attention import FCNormGELU, check_dims, check_neighbor_count
 from .linear import NarrowLinear
 
 __all__ = ["AttentiveDownsampling", "AttentiveUpsampling", "LocalAreas", "UpAreas"]
@@ -123,8 +123,8 @@ class AttentiveDownsampling(nn.Module):
         if not 0.0 < ratio <= 1.0:
             raise ValueError(f"AttentiveDownsampling: ratio must be in (0, 1], got {ratio}")
         num_neighbors = check_neighbor_count("AttentiveDownsampling", num_neighbors)
-        if point_dim < 2:
-            raise ValueError(f"AttentiveDownsampling: need point_dim >= 2, got {point_dim}")
+        in_dim, out_dim = check_dims("AttentiveDownsampling", in_dim=in_dim, out_dim=out_dim)
+        (point_dim,) = check_dims("AttentiveDownsampling", minimum=2, point_dim=point_dim)
         self.in_dim, self.out_dim, self.num_neighbors = in_dim, out_dim, num_neighbors
         self.ratio, self.mode, self.point_dim = ratio, mode, point_dim
         if mode == "attentive":
@@ -181,7 +181,8 @@ class AttentiveDownsampling(nn.Module):
                 sample_idx: torch.Tensor | None = None, neighbors: torch.Tensor | None = None,
                 check_neighbors: bool = True, areas: LocalAreas | None = None):
         name = "AttentiveDownsampling"
-        offset = check_packed(name, points, features, offset, self.point_dim, self.in_dim)
+        offset = check_packed(name, points, features, offset, self.point_dim, self.in_dim,
+                              dtype=self.proj[0].weight.dtype)
         if areas is None:
             areas = self._areas(points, offset, new_offset, num_samples, sample_idx, neighbors, check_neighbors)
         elif not isinstance(areas, LocalAreas) or areas.idx.shape[1:] != (self.num_neighbors,):
@@ -245,8 +246,9 @@ class AttentiveUpsampling(nn.Module):
         if mode not in ("attentive", "interpolate"):
             raise ValueError(f"AttentiveUpsampling: mode must be 'attentive' or 'interpolate', got {mode!r}")
         num_neighbors = check_neighbor_count("AttentiveUpsampling", num_neighbors)
-        if point_dim < 2:
-            raise ValueError(f"AttentiveUpsampling: need point_dim >= 2, got {point_dim}")
+        coarse_dim, skip_dim, out_dim = check_dims("AttentiveUpsampling", coarse_dim=coarse_dim, skip_dim=skip_dim,
+                                                   out_dim=out_dim)
+        (point_dim,) = check_dims("AttentiveUpsampling", minimum=2, point_dim=point_dim)
         self.coarse_dim, self.skip_dim, self.out_dim = coarse_dim, skip_dim, out_dim
         self.mode, self.point_dim = mode, point_dim
         self.num_neighbors = num_neighbors if mode == "attentive" else 3
@@ -271,6 +273,9 @@ class AttentiveUpsampling(nn.Module):
                                      self.coarse_dim, offset_name="coarse_offset")
         fine_offset = check_packed(name, fine_points, fine_features, fine_offset, self.point_dim,
                                    self.skip_dim, offset_name="fine_offset")
+        for arg, feats in (("coarse_features", coarse_features), ("fine_features", fine_features)):
+            if feats is not None:
+                check_feature_dtype(name, feats, self.skip_proj[0].weight.dtype, arg)
         _check_coarse_covers_fine(name, coarse_offset, fine_offset)
         return coarse_offset, fine_offset
 
