@@ -425,6 +425,25 @@ def test_fps_compile_without_num_samples():
     assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
 
 
+def test_sample_offsets_compiles_without_dynamo_warnings():
+    """sample_offsets under torch.compile: the ratio's fraction is traced as a constant, with no
+    warning about a cache wrapper dynamo skips (users saw "Silent incorrectness ... risk")."""
+    import warnings
+
+    from torch._dynamo.utils import warn_once_cache
+
+    for msg in [m for m in warn_once_cache if "lru_cache" in m]:
+        warn_once_cache.discard(msg)  # dynamo warns once per process: let it warn again here
+    torch._dynamo.reset()
+    offset = torch.tensor([30, 30, 37, 38])
+    fn = torch.compile(lambda o: grt.ops.sample_offsets(o, 0.37), fullgraph=True, backend="eager")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = fn(offset)
+    assert torch.equal(got, grt.ops.sample_offsets(offset, 0.37))
+    assert not [str(w.message) for w in caught if "lru_cache" in str(w.message)]
+
+
 def test_fps_cpu_vector_paths_agree(tmp_path):
     """The AVX2 and the portable 16-byte CPU paths pick the same rows
     (``GRT_NO_AVX2=1`` forces the latter, read once per process)."""

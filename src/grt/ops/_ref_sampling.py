@@ -47,10 +47,14 @@ def sqdist_rows(points: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
     return d
 
 
-@functools.lru_cache(maxsize=256)
-def _fraction(text: str) -> Tuple[int, int]:
+def _fraction_of(text: str) -> Tuple[int, int]:
     f = Fraction(text).limit_denominator(MAX_RATIO_DENOMINATOR)
     return f.numerator, f.denominator
+
+
+#: the eager path's cache; dynamo traces :func:`_fraction_of` itself (it would only warn that it
+#: skips an ``lru_cache`` wrapper, and the result is a constant of the traced graph either way)
+_fraction = functools.lru_cache(maxsize=256)(_fraction_of)
 
 
 def ratio_fraction(ratio) -> Tuple[int, int]:
@@ -66,7 +70,7 @@ def ratio_fraction(ratio) -> Tuple[int, int]:
         raise TypeError(f"ratio must be a float, got {type(ratio).__name__}")
     if not 0.0 < float(ratio) <= 1.0:  # NaN fails too
         raise ValueError(f"ratio must be in (0, 1], got {ratio}")
-    return _fraction(str(ratio))
+    return _fraction_of(str(ratio)) if torch.compiler.is_compiling() else _fraction(str(ratio))
 
 
 def sample_offsets(offset: torch.Tensor, ratio: float) -> torch.Tensor:
