@@ -18,7 +18,8 @@ import torch
 from torch import nn
 
 from .. import ops
-from ..packed import check_feature_dtype, check_neighbors as check_neighbors_index, check_packed, flat_rows, gather_rows, host_readable
+from ..packed import (check_feature_dtype, check_neighbors as check_neighbors_index, check_packed, flat_rows,
+                      gather_rows, host_readable)
 from .attention import FCNormGELU, check_dims, check_neighbor_count
 from .linear import NarrowLinear
 
