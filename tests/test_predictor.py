@@ -157,6 +157,8 @@ def test_bad_input_names_the_argument():
         nan_model.head[-1].bias[0] = float("inf")
     with pytest.raises(ValueError, match=r"model: head\.3\.bias holds NaN or inf"):
         Predictor(nan_model, device="cpu")
+    with pytest.raises(TypeError, match=r"model: the Predictor runs float32 models, this one has torch\.float64"):
+        Predictor(_model().double(), device="cpu")
 
 
 def _checkpoint(path, net, norm, *, normalizer=None, **over):

@@ -370,6 +370,10 @@ class Predictor:
         bad = first_non_finite(model.state_dict().items())
         if bad is not None:
             raise ValueError(f"model: {bad} holds NaN or inf values; a non-finite model cannot predict")
+        dtypes = sorted({str(p.dtype) for p in model.parameters()} - {str(torch.float32)})
+        if dtypes:  # the inputs are made float32 (see _as_rows); the network's layers need the same
+            raise TypeError(f"model: the Predictor runs float32 models, this one has {', '.join(dtypes)} "
+                            f"parameters (model.float())")
         self.model = model.to(self.device).eval()
         self.feature_names = tuple(feature_names)
         self.class_names = tuple(class_names)
