@@ -37,11 +37,12 @@ Choices where the paper leaves room (``docs/model.md`` is followed otherwise):
   data-dependent output size, no graph break).  No other module syncs: the
   cloud-wide softmax (:func:`grt.ops.segment_softmax`) reads the offsets on
   the device.
-* Validation: each module checks its own arguments (widths, ``point_dim``,
-  ``num_neighbors <= grt.ops.knn.MAX_K``) and the packed input once per call
-  (:func:`grt.packed.check_packed`; offset values where host-readable, i.e.
-  on the CPU), with messages naming the user's argument; the ops check the
-  rest.  CUDA values (offsets, a caller's ``neighbors``) are trusted, as by
+* Validation: each module checks its own arguments (widths and ``point_dim``
+  as ints >= 1 and >= 2, ``num_neighbors <= grt.ops.knn.MAX_K``) and the
+  packed input once per call (:func:`grt.packed.check_packed`: shapes,
+  dtypes, devices, features in the parameters' dtype unless autocast casts
+  them; offset values where host-readable, i.e. on the CPU), with messages
+  naming the user's argument; the ops check the rest.  CUDA values (offsets, a caller's ``neighbors``) are trusted, as by
   the ops (``docs/ops.md``, "Validation").
 * Determinism: on the CPU every forward and backward is bitwise repeatable.
   On CUDA the cloud-wide sums use ``index_add`` atomics by default (last-bit
