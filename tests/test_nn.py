@@ -245,6 +245,9 @@ def test_modules_name_bad_widths_and_feature_dtypes():
             make(0)
     with pytest.raises(ValueError, match="AttentiveUpsampling: point_dim must be >= 2, got 1"):
         AttentiveUpsampling(8, 8, 8, point_dim=1)
+    for bad, kind in (("0.5", TypeError), (None, TypeError), (True, TypeError), (float("nan"), ValueError), (2, ValueError)):
+        with pytest.raises(kind, match="^AttentiveDownsampling: ratio must be"):
+            AttentiveDownsampling(8, 8, ratio=bad)
     points, features, offset = make_batch([12, 20], channels=8)
     modules = {"GaussianTransformerLayer": GaussianTransformerLayer(8), "GaussianTransformerBlock":
                GaussianTransformerBlock(8), "AttentiveDownsampling": AttentiveDownsampling(8, 16)}

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from .. import ops
+from ..ops._ref_sampling import ratio_fraction
 from ..packed import (check_feature_dtype, check_neighbors as check_neighbors_index, check_packed, flat_rows,
                       gather_rows, host_readable)
 from .attention import FCNormGELU, check_dims, check_neighbor_count
@@ -121,8 +122,10 @@ class AttentiveDownsampling(nn.Module):
         super().__init__()
         if mode not in ("attentive", "maxpool"):
             raise ValueError(f"AttentiveDownsampling: mode must be 'attentive' or 'maxpool', got {mode!r}")
-        if not 0.0 < ratio <= 1.0:
-            raise ValueError(f"AttentiveDownsampling: ratio must be in (0, 1], got {ratio}")
+        try:  # the rule sample_offsets reads the ratio by: a real number in (0, 1], bools refused
+            ratio_fraction(ratio)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"AttentiveDownsampling: {e}") from None
         num_neighbors = check_neighbor_count("AttentiveDownsampling", num_neighbors)
         in_dim, out_dim = check_dims("AttentiveDownsampling", in_dim=in_dim, out_dim=out_dim)
         (point_dim,) = check_dims("AttentiveDownsampling", minimum=2, point_dim=point_dim)
