@@ -800,6 +800,23 @@ def test_collate_errors():
     floats["labels"] = np.array([0.0, 1.7, np.nan])  # a cast would give 1 and the lowest int64
     with pytest.raises(TypeError, match=r"items\[1\]\['labels'\] must hold integer class ids"):
         collate([_item(3), floats])
+    three_d = _item(3)
+    three_d["points"] = np.zeros((3, 3), np.float32)
+    with pytest.raises(ValueError, match=r"collate: items have different point dimensions \[2, 3\]"):
+        collate([_item(3), three_d])
+    flat = _item(3)
+    flat["features"] = np.zeros(3, np.float32)
+    with pytest.raises(ValueError, match=r"collate: items\[0\]\['features'\] must be \(n, F\), got shape \(3,\)"):
+        collate([flat])
+    # finite float64 values that float32 would make inf are refused; inf and NaN themselves pass
+    huge = _item(3)
+    huge["features"] = huge["features"].astype(np.float64)
+    huge["features"][2, 1] = 1e300
+    with pytest.raises(ValueError, match=r"items\[0\]\['features'\] holds finite values beyond float32's "
+                                         r"range \(first in row 2: 1e\+300\)"):
+        collate([huge])
+    huge["features"][2, 1] = np.inf
+    assert torch.isinf(collate([huge])["features"][2, 1])
 
 
 def test_feature_normalizer(synth, tmp_path):

@@ -32,7 +32,19 @@ def _as_tensor(x, dtype, key, i):
     if key == "labels" and (t.is_floating_point() or t.is_complex() or t.dtype == torch.bool):
         # a cast would turn 1.7 into 1 and NaN into the lowest int64, silently
         raise TypeError(f"collate: items[{i}]['labels'] must hold integer class ids, got dtype {t.dtype}")
+    if t.dtype == torch.float64 and dtype == torch.float32:
+        _check_float32_range(t, key, i)
     return t.to(dtype)
+
+
+def _check_float32_range(t: torch.Tensor, key: str, i: int) -> None:
+    """Refuse finite float64 values that the float32 batch would turn into inf (a silent change of
+    the data; NaN and inf themselves pass through, for the reader and the model to deal with)."""
+    big = torch.isfinite(t) & (t.abs() > torch.finfo(torch.float32).max)
+    if bool(big.any()):
+        row = int(big.nonzero()[0, 0])
+        raise ValueError(f"collate: items[{i}]['{key}'] holds finite values beyond float32's range "
+                         f"(first in row {row}: {float(t[big][0]):.3g}); the batch is float32")
 
 
 def collate(items: Sequence[dict]) -> dict:
@@ -57,9 +69,14 @@ def collate(items: Sequence[dict]) -> dict:
             raise ValueError(f"collate: items[{i}] has {n} points but {len(it['features'])} feature rows"
                              + (f" and {len(it['labels'])} labels" if "labels" in it else ""))
         sizes.append(n)
-    widths = {np.shape(it["features"])[1] for it in items}
-    if len(widths) != 1:
-        raise ValueError(f"collate: items have different feature widths {sorted(widths)}")
+    for key, what in (("points", "point dimensions"), ("features", "feature widths")):
+        for i, it in enumerate(items):
+            if len(np.shape(it[key])) != 2:
+                raise ValueError(f"collate: items[{i}]['{key}'] must be (n, {'D' if key == 'points' else 'F'}), "
+                                 f"got shape {tuple(np.shape(it[key]))}")
+        widths = {np.shape(it[key])[1] for it in items}
+        if len(widths) != 1:
+            raise ValueError(f"collate: items have different {what} {sorted(widths)}")
     for key, dt in _PACKED.items():
         if key == "labels" and not all("labels" in it for it in items):
             continue
