@@ -316,6 +316,12 @@ def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, base
     fbytes, fbbytes, gbytes = min_bytes(n, n, kk, c, torch.finfo(dtype).bits // 8)
     roof = lambda nbytes, ms: nbytes / (ms * 1e-3) / copy_bw if copy_bw else float("nan")  # noqa: E731
     rows, deferred = [], []  # deferred: (row, forward, forward+backward or None), timed at the end on the CPU
+
+    def fill(row, tf, tfb, mem):
+        row.update(fwd_ms=tf, fwd_roof=roof(fbytes, tf))
+        if tfb is not None:
+            row.update(fb_ms=tfb, fb_roof=roof(fbbytes, tfb), fb_peak_MB=mem / 2**20, peak_over_grads=mem / gbytes)
+
     with torch.no_grad():
         expect = gva(*tensors[:4], idx, check_idx=False)
     for impl in impls:
@@ -352,19 +358,12 @@ def bench_case(n, c, kk, dtype, pattern, idx, impls, device, copy_bw, reps, base
             print(f"  {impl} failed: {rows[-1]['note']}", flush=True)
             continue
         if cuda:
-            row.update(fwd_ms=tf, fwd_roof=roof(fbytes, tf))
-            if tfb is not None:
-                row.update(fb_ms=tfb, fb_roof=roof(fbbytes, tfb), fb_peak_MB=mem / 2**20,
-                           peak_over_grads=mem / gbytes)
+            fill(row, tf, tfb, mem)
         rows.append(row)
     if deferred:
         ms = iter(time_round_robin([f for _, fwd, fb in deferred for f in (fwd, fb) if f is not None], reps))
         for row, _, fb in deferred:
-            tf = next(ms)
-            row.update(fwd_ms=tf, fwd_roof=roof(fbytes, tf))
-            if fb is not None:
-                tfb = next(ms)
-                row.update(fb_ms=tfb, fb_roof=roof(fbbytes, tfb), fb_peak_MB=0.0, peak_over_grads=0.0)
+            fill(row, next(ms), next(ms) if fb is not None else None, 0)  # no allocator statistics on the CPU
     grt_row = next((r for r in rows if r["impl"] == "grt" and "fwd_ms" in r), None)
     for r in rows:
         if grt_row:

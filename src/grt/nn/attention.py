@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from .. import ops, packed
+from ..ops._checks import check_int
 from ..ops.knn import MAX_K
 from ..packed import check_packed, relative_positions
 from .linear import NarrowLinear
@@ -44,17 +45,10 @@ class FCNormGELU(nn.Sequential):
 
 
 def check_dims(name: str, *, minimum: int = 1, **dims) -> tuple:
-    """Each keyword (a width, or ``point_dim`` with ``minimum=2``) as an int ``>= minimum``: a Python or
-    numpy integer; bools, floats and tensors raise TypeError, smaller values ValueError, naming it."""
-    out = []
-    for arg, value in dims.items():
-        if isinstance(value, (bool, torch.Tensor)) or not hasattr(type(value), "__index__"):
-            raise TypeError(f"{name}: {arg} must be an int, got {type(value).__name__}")
-        value = operator.index(value)
-        if value < minimum:
-            raise ValueError(f"{name}: {arg} must be >= {minimum}, got {value}")
-        out.append(value)
-    return tuple(out)
+    """Each keyword (a width, or ``point_dim`` with ``minimum=2``) as an int ``>= minimum``
+    (:func:`grt.ops._checks.check_int`: bools, floats and tensors raise TypeError, smaller values
+    ValueError, naming it)."""
+    return tuple(check_int(f"{name}: {arg}", value, minimum) for arg, value in dims.items())
 
 
 def check_neighbor_count(name: str, num_neighbors) -> int:

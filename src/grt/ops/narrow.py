@@ -71,7 +71,8 @@ torch.library.register_autograd("grt::narrow_linear", _backward, setup_context=_
 
 def _check_shapes(x, weight, bias) -> None:
     """The shape faults every path would meet, as the kernel words them (``F.linear``'s own message
-    names no argument); dtype and device faults keep ``F.linear``'s behaviour off the kernel."""
+    names no argument); dtype and device faults keep ``F.linear``'s behaviour off the kernel.
+    Past it, tensor ``x`` and ``weight`` (and a tensor ``bias``) have matching shapes."""
     if not (isinstance(x, torch.Tensor) and isinstance(weight, torch.Tensor)):
         return
     if x.dim() < 1:
@@ -95,10 +96,8 @@ def narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | No
     float64.  So results agree with ``F.linear``'s to rounding, not bit for bit."""
     _check_shapes(x, weight, bias)
     if (reference_enabled() or not isinstance(x, torch.Tensor) or not isinstance(weight, torch.Tensor)
-            or x.device.type != "cpu" or x.dim() < 1 or weight.dim() != 2 or x.shape[-1] != weight.shape[1]
-            or weight.shape[1] > MAX_FEATURES or weight.device != x.device
-            or (bias is not None and (not isinstance(bias, torch.Tensor) or bias.device != x.device
-                                      or bias.shape != (weight.shape[0],)))):
+            or x.device.type != "cpu" or weight.shape[1] > MAX_FEATURES or weight.device != x.device
+            or (bias is not None and (not isinstance(bias, torch.Tensor) or bias.device != x.device))):
         return F.linear(x, weight, bias)
     if torch.is_autocast_enabled("cpu"):
         if x.dtype == torch.float64 or not all(t.dtype in _AUTOCAST_IN for t in (x, weight, bias) if t is not None):
